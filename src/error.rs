@@ -1,0 +1,48 @@
+//! The crate's error type. Every error caused by input names the file (or stream) and,
+//! where it can, the field, element row or byte offset that is wrong.
+
+use std::path::Path;
+
+/// Errors of anygs2mesh. Input errors are values, never panics.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// An I/O failure on a named file.
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// Malformed, truncated or semantically invalid input, with its location in `message`.
+    #[error("{file}: {message}")]
+    Input { file: String, message: String },
+    /// An invalid configuration value (a CLI flag or an API argument).
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    /// The TSDF would need more blocks than its configured budget.
+    #[error(
+        "TSDF block budget exceeded: {needed} blocks needed, budget is {budget} blocks \
+         ({budget_mib:.0} MiB); raise --max-blocks, use a larger --voxel-size or a tighter --depth-max"
+    )]
+    BlockBudget { needed: usize, budget: usize, budget_mib: f64 },
+}
+
+/// Result alias used across the crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// An input error about `file` (any displayable name: a path, a topic, a stream).
+    pub fn input(file: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Error::Input { file: file.as_ref().display().to_string(), message: message.into() }
+    }
+
+    /// An I/O error on `path`.
+    pub fn io(path: impl AsRef<Path>, source: std::io::Error) -> Self {
+        Error::Io { path: path.as_ref().display().to_string(), source }
+    }
+}
+
+/// Reads a whole file, mapping the error to [`Error::Io`] with the path.
+pub fn read_file(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| Error::io(path, e))
+}

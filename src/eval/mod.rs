@@ -1,0 +1,239 @@
+//! Mesh evaluation: accuracy (prediction to ground truth), completeness (ground truth to
+//! prediction), Chamfer (their mean) and F-score at a distance threshold.
+//!
+//! Both meshes are sampled area-uniformly (seeded, so results are reproducible); each
+//! sample's distance to the other mesh is the exact point-to-triangle distance to the
+//! best of the triangles owning its nearest samples there (a k-d tree of samples finds
+//! the candidates), i.e. a point-to-surface distance without the sampling bias of
+//! point-to-point Chamfer.
+
+mod transform;
+
+pub use transform::MeshTransform;
+
+use crate::fusion::Mesh;
+use glam::Vec3;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Evaluation settings.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalSettings {
+    /// Samples drawn on each mesh.
+    pub samples: usize,
+    /// F-score distance threshold, scene units.
+    pub threshold: f32,
+    /// RNG seed for sampling.
+    pub seed: u64,
+}
+
+impl Default for EvalSettings {
+    fn default() -> Self {
+        EvalSettings { samples: 200_000, threshold: 0.01, seed: 7 }
+    }
+}
+
+/// The metrics, in scene units.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct EvalReport {
+    pub accuracy: f64,
+    pub completeness: f64,
+    pub chamfer: f64,
+    pub precision: f64,
+    pub recall: f64,
+    pub fscore: f64,
+    pub threshold: f32,
+    /// Median accuracy and completeness distances.
+    pub accuracy_median: f64,
+    pub completeness_median: f64,
+    pub pred_triangles: usize,
+    pub gt_triangles: usize,
+}
+
+/// Area-uniform samples of `mesh` with the triangle each sample lies on.
+pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64) -> Vec<(Vec3, u32)> {
+    let mut cdf = Vec::with_capacity(mesh.triangles.len());
+    let mut acc = 0f64;
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+        acc += 0.5 * (b - a).cross(c - a).length() as f64;
+        cdf.push(acc);
+    }
+    if acc <= 0.0 || n == 0 {
+        return vec![];
+    }
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            let r = rng.random::<f64>() * acc;
+            let ti = cdf.partition_point(|&c| c < r).min(cdf.len() - 1);
+            let [a, b, c] = mesh.triangles[ti].map(|i| mesh.positions[i as usize]);
+            let (mut u, mut v): (f32, f32) = (rng.random(), rng.random());
+            if u + v > 1.0 {
+                u = 1.0 - u;
+                v = 1.0 - v;
+            }
+            (a + (b - a) * u + (c - a) * v, ti as u32)
+        })
+        .collect()
+}
+
+/// Exact distance from `p` to triangle `abc` (Ericson, Real-Time Collision Detection 5.1.5).
+pub fn point_triangle_distance(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> f32 {
+    let ab = b - a;
+    let ac = c - a;
+    let ap = p - a;
+    let d1 = ab.dot(ap);
+    let d2 = ac.dot(ap);
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return ap.length();
+    }
+    let bp = p - b;
+    let d3 = ab.dot(bp);
+    let d4 = ac.dot(bp);
+    if d3 >= 0.0 && d4 <= d3 {
+        return bp.length();
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        let v = d1 / (d1 - d3);
+        return (p - (a + ab * v)).length();
+    }
+    let cp = p - c;
+    let d5 = ab.dot(cp);
+    let d6 = ac.dot(cp);
+    if d6 >= 0.0 && d5 <= d6 {
+        return cp.length();
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        let w = d2 / (d2 - d6);
+        return (p - (a + ac * w)).length();
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        return (p - (b + (c - b) * w)).length();
+    }
+    let denom = 1.0 / (va + vb + vc);
+    let v = vb * denom;
+    let w = vc * denom;
+    (p - (a + ab * v + ac * w)).length()
+}
+
+/// Point-to-surface distances from `queries` to `target` (sampled as `target_samples`).
+fn distances(queries: &[(Vec3, u32)], target: &Mesh, target_samples: &[(Vec3, u32)]) -> Vec<f32> {
+    let pts: Vec<[f32; 3]> = target_samples.iter().map(|(p, _)| p.to_array()).collect();
+    let tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice(&pts);
+    const K: usize = 8;
+    queries
+        .par_iter()
+        .map(|(q, _)| {
+            let nn = tree.nearest_n::<SquaredEuclidean>(&q.to_array(), std::num::NonZero::new(K).unwrap());
+            let mut best = f32::MAX;
+            let mut seen = [u32::MAX; K];
+            for (k, n) in nn.iter().enumerate() {
+                best = best.min(n.distance.sqrt());
+                let tri = target_samples[n.item as usize].1;
+                if seen[..k].contains(&tri) {
+                    continue;
+                }
+                seen[k] = tri;
+                let [a, b, c] = target.triangles[tri as usize].map(|i| target.positions[i as usize]);
+                best = best.min(point_triangle_distance(*q, a, b, c));
+            }
+            best
+        })
+        .collect()
+}
+
+fn mean(v: &[f32]) -> f64 {
+    v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64
+}
+
+fn median(v: &[f32]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    let mid = s.len() / 2;
+    let (_, m, _) = s.select_nth_unstable_by(mid, f32::total_cmp);
+    *m as f64
+}
+
+/// Compares `pred` against `gt`.
+pub fn evaluate(pred: &Mesh, gt: &Mesh, s: &EvalSettings) -> EvalReport {
+    let ps = sample_surface(pred, s.samples, s.seed);
+    let gs = sample_surface(gt, s.samples, s.seed.wrapping_add(1));
+    if ps.is_empty() || gs.is_empty() {
+        return EvalReport {
+            accuracy: f64::INFINITY,
+            completeness: f64::INFINITY,
+            chamfer: f64::INFINITY,
+            precision: 0.0,
+            recall: 0.0,
+            fscore: 0.0,
+            threshold: s.threshold,
+            accuracy_median: f64::INFINITY,
+            completeness_median: f64::INFINITY,
+            pred_triangles: pred.triangles.len(),
+            gt_triangles: gt.triangles.len(),
+        };
+    }
+    let acc = distances(&ps, gt, &gs);
+    let comp = distances(&gs, pred, &ps);
+    let precision = acc.iter().filter(|&&d| d < s.threshold).count() as f64 / acc.len() as f64;
+    let recall = comp.iter().filter(|&&d| d < s.threshold).count() as f64 / comp.len() as f64;
+    let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+    let (a, c) = (mean(&acc), mean(&comp));
+    EvalReport {
+        accuracy: a,
+        completeness: c,
+        chamfer: 0.5 * (a + c),
+        precision,
+        recall,
+        fscore,
+        threshold: s.threshold,
+        accuracy_median: median(&acc),
+        completeness_median: median(&comp),
+        pred_triangles: pred.triangles.len(),
+        gt_triangles: gt.triangles.len(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn quad(z: f32) -> Mesh {
+        Mesh {
+            positions: vec![Vec3::new(0.0, 0.0, z), Vec3::new(1.0, 0.0, z), Vec3::new(1.0, 1.0, z), Vec3::new(0.0, 1.0, z)],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn identical_meshes_score_perfectly() {
+        let r = evaluate(&quad(0.0), &quad(0.0), &EvalSettings { samples: 5000, ..Default::default() });
+        assert!(r.chamfer < 1e-6, "{r:?}");
+        assert_eq!(r.fscore, 1.0);
+    }
+
+    #[test]
+    fn offset_plane_measures_the_offset() {
+        let r = evaluate(&quad(0.02), &quad(0.0), &EvalSettings { samples: 5000, threshold: 0.01, seed: 1 });
+        assert!((r.accuracy - 0.02).abs() < 1e-4 && (r.completeness - 0.02).abs() < 1e-4, "{r:?}");
+        assert_eq!(r.fscore, 0.0);
+    }
+
+    #[test]
+    fn point_triangle_distance_regions() {
+        let (a, b, c) = (Vec3::ZERO, Vec3::X, Vec3::Y);
+        assert!((point_triangle_distance(Vec3::new(0.2, 0.2, 0.5), a, b, c) - 0.5).abs() < 1e-6);
+        assert!((point_triangle_distance(Vec3::new(-1.0, 0.0, 0.0), a, b, c) - 1.0).abs() < 1e-6);
+        assert!((point_triangle_distance(Vec3::new(1.0, 1.0, 0.0), a, b, c) - 0.5f32.sqrt()).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,240 @@
+//! Incremental marching cubes over TSDF blocks.
+//!
+//! A block owns the cubes whose minimum corner lies in it; their `+1` corners come from
+//! the up to seven positive neighbours. A cube is skipped when any corner's weight is
+//! below `min_weight` (unobserved) or a crossing edge jumps by more than
+//! `max_crossing_jump` (a false surface between clamped `+trunc` and `-trunc` values).
+//! Every vertex is keyed by its global edge (minimum voxel, axis), so per-block meshes
+//! weld exactly, and re-meshing the dirty blocks reproduces a full re-mesh.
+
+use super::mc_table::{CORNERS, EDGES, case_triangles};
+use super::mesh::Mesh;
+use super::tsdf::{BLOCK, BlockKey, Tsdf, VoxelBlock};
+use glam::{IVec3, Vec3};
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// A mesh vertex's identity: the grid edge it lies on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct EdgeKey {
+    /// Global voxel index of the edge's lower end.
+    pub voxel: [i32; 3],
+    /// 0, 1 or 2.
+    pub axis: u8,
+}
+
+/// Marching-cubes settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MeshSettings {
+    /// Corners with a smaller weight count as unobserved.
+    pub min_weight: f32,
+    /// Crossing edges whose signed distances differ by more than this (scene units) are
+    /// false surfaces; `f32::INFINITY` disables the test.
+    pub max_crossing_jump: f32,
+}
+
+impl MeshSettings {
+    /// Defaults for a volume with truncation `trunc`: any observation counts, jumps above
+    /// 1.5 truncations are rejected.
+    pub fn for_truncation(trunc: f32) -> Self {
+        MeshSettings { min_weight: 1.0, max_crossing_jump: 1.5 * trunc }
+    }
+}
+
+/// One block's triangles with globally keyed vertices.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BlockMesh {
+    pub keys: Vec<EdgeKey>,
+    pub positions: Vec<Vec3>,
+    pub colors: Vec<[f32; 3]>,
+    /// Indices into this block's vertex arrays.
+    pub triangles: Vec<[u32; 3]>,
+}
+
+const P: i32 = BLOCK + 1; // padded edge: the block plus the +1 layer
+
+/// The per-block meshes, updated from dirty blocks.
+#[derive(Default)]
+pub struct IncrementalMesher {
+    blocks: HashMap<BlockKey, BlockMesh>,
+}
+
+impl IncrementalMesher {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Re-meshes `dirty` blocks of `tsdf` (in parallel). Returns the number of triangles
+    /// in the re-meshed blocks.
+    pub fn update(&mut self, tsdf: &Tsdf, dirty: &[BlockKey], settings: &MeshSettings) -> usize {
+        let meshes: Vec<(BlockKey, BlockMesh)> =
+            dirty.par_iter().map(|&k| (k, mesh_block(tsdf, k, settings))).collect();
+        let mut tris = 0;
+        for (k, m) in meshes {
+            tris += m.triangles.len();
+            if m.triangles.is_empty() {
+                self.blocks.remove(&k);
+            } else {
+                self.blocks.insert(k, m);
+            }
+        }
+        tris
+    }
+
+    /// Meshes every block of `tsdf` from scratch.
+    pub fn full(tsdf: &Tsdf, settings: &MeshSettings) -> Self {
+        let mut m = IncrementalMesher::new();
+        m.update(tsdf, &tsdf.block_keys(), settings);
+        m
+    }
+
+    /// Blocks that currently hold triangles.
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Triangles over all blocks.
+    pub fn triangle_count(&self) -> usize {
+        self.blocks.values().map(|b| b.triangles.len()).sum()
+    }
+
+    /// The mesh of one block.
+    pub fn block(&self, key: BlockKey) -> Option<&BlockMesh> {
+        self.blocks.get(&key)
+    }
+
+    /// Welds all block meshes into one mesh (blocks in sorted order, so the result is
+    /// deterministic), with area-weighted vertex normals.
+    pub fn assemble(&self) -> Mesh {
+        let mut keys: Vec<&BlockKey> = self.blocks.keys().collect();
+        keys.sort_by_key(|k| (k.x, k.y, k.z));
+        let mut mesh = Mesh::default();
+        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity(self.triangle_count());
+        let mut edge_keys = Vec::new();
+        for k in keys {
+            let b = &self.blocks[k];
+            let map: Vec<u32> = (0..b.keys.len())
+                .map(|i| {
+                    *ids.entry(b.keys[i]).or_insert_with(|| {
+                        mesh.positions.push(b.positions[i]);
+                        mesh.colors.push(b.colors[i]);
+                        edge_keys.push(b.keys[i]);
+                        (mesh.positions.len() - 1) as u32
+                    })
+                })
+                .collect();
+            mesh.triangles.extend(b.triangles.iter().map(|t| t.map(|i| map[i as usize])));
+        }
+        mesh.compute_normals();
+        mesh
+    }
+
+    /// Every triangle as its three edge keys, rotated so the smallest comes first, sorted:
+    /// a canonical form for comparing meshes "up to order".
+    pub fn canonical_triangles(&self) -> Vec<[EdgeKey; 3]> {
+        let mut out: Vec<[EdgeKey; 3]> = self
+            .blocks
+            .values()
+            .flat_map(|b| {
+                b.triangles.iter().map(move |t| {
+                    let k = t.map(|i| b.keys[i as usize]);
+                    let m = (0..3).min_by_key(|&i| k[i]).unwrap();
+                    [k[m], k[(m + 1) % 3], k[(m + 2) % 3]]
+                })
+            })
+            .collect();
+        out.sort();
+        out
+    }
+}
+
+/// Meshes the cubes owned by block `key`.
+pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
+    let mut out = BlockMesh::default();
+    let Some(_) = tsdf.block(key) else { return out };
+    // Gather the padded 9^3 corner field from the block and its positive neighbours.
+    let n = (P * P * P) as usize;
+    let mut sdf = vec![0f32; n];
+    let mut wgt = vec![0f32; n];
+    let mut col = vec![[0f32; 3]; n];
+    let pidx = |x: i32, y: i32, z: i32| (x + P * (y + P * z)) as usize;
+    for d in 0..8 {
+        let off = IVec3::new(d & 1, (d >> 1) & 1, (d >> 2) & 1);
+        let Some(b) = tsdf.block(key + off) else { continue };
+        let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
+        for z in r(off.z) {
+            for y in r(off.y) {
+                for x in r(off.x) {
+                    let i = VoxelBlock::index(x, y, z);
+                    let p = pidx(x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK);
+                    sdf[p] = b.sdf[i];
+                    wgt[p] = b.weight[i];
+                    col[p] = b.color[i];
+                }
+            }
+        }
+    }
+    let vs = tsdf.config().voxel_size;
+    let base = key * BLOCK;
+    // Vertex slots per local edge: index ((x * P + y) * P + z) * 3 + axis.
+    let mut slot = vec![u32::MAX; n * 3];
+    for z in 0..BLOCK {
+        for y in 0..BLOCK {
+            for x in 0..BLOCK {
+                let mut case = 0u8;
+                let mut observed = true;
+                let mut f = [0f32; 8];
+                for (c, o) in CORNERS.iter().enumerate() {
+                    let p = pidx(x + o[0] as i32, y + o[1] as i32, z + o[2] as i32);
+                    if wgt[p] < s.min_weight || wgt[p] <= 0.0 {
+                        observed = false;
+                        break;
+                    }
+                    f[c] = sdf[p];
+                    if f[c] < 0.0 {
+                        case |= 1 << c;
+                    }
+                }
+                if !observed || case == 0 || case == 255 {
+                    continue;
+                }
+                let tris = case_triangles(case);
+                // Reject false surfaces.
+                let jump = tris.iter().flatten().any(|&e| {
+                    let (c0, axis) = EDGES[e as usize];
+                    let c1 = c0 | (1 << axis);
+                    (f[c0 as usize] - f[c1 as usize]).abs() > s.max_crossing_jump
+                });
+                if jump {
+                    continue;
+                }
+                for t in tris {
+                    let tri = t.map(|e| {
+                        let (c0, axis) = EDGES[e as usize];
+                        let o = CORNERS[c0 as usize];
+                        let (ex, ey, ez) = (x + o[0] as i32, y + o[1] as i32, z + o[2] as i32);
+                        let si = (pidx(ex, ey, ez)) * 3 + axis as usize;
+                        if slot[si] == u32::MAX {
+                            let c1 = c0 | (1 << axis);
+                            let (f0, f1) = (f[c0 as usize], f[c1 as usize]);
+                            let t = (f0 / (f0 - f1)).clamp(0.0, 1.0);
+                            let g = base + IVec3::new(ex, ey, ez);
+                            let mut p = g.as_vec3() * vs;
+                            p[axis as usize] += t * vs;
+                            let o1 = CORNERS[c1 as usize];
+                            let ca = col[pidx(ex, ey, ez)];
+                            let cb = col[pidx(x + o1[0] as i32, y + o1[1] as i32, z + o1[2] as i32)];
+                            out.keys.push(EdgeKey { voxel: g.to_array(), axis });
+                            out.positions.push(p);
+                            out.colors.push([0, 1, 2].map(|k| ca[k] + (cb[k] - ca[k]) * t));
+                            slot[si] = (out.positions.len() - 1) as u32;
+                        }
+                        slot[si]
+                    });
+                    out.triangles.push(tri);
+                }
+            }
+        }
+    }
+    out
+}

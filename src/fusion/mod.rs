@@ -1,0 +1,12 @@
+//! Fusion: a persistent sparse block TSDF, incremental marching cubes over dirty blocks,
+//! and the triangle mesh with its readers and writers.
+
+mod mc_table;
+mod mesh;
+mod mesher;
+mod tsdf;
+
+pub use mc_table::{CORNERS, EDGES, case_triangles};
+pub use mesh::{Mesh, read_mesh, write_mesh};
+pub use mesher::{BlockMesh, EdgeKey, IncrementalMesher, MeshSettings};
+pub use tsdf::{BLOCK, BlockKey, DepthSampling, IntegrationReport, Tsdf, TsdfConfig, VoxelBlock};

@@ -1,0 +1,457 @@
+//! A persistent sparse TSDF of `8^3`-voxel blocks in a hash map (voxblox/nvblox style).
+//!
+//! Voxel `g` (a global integer index) samples the signed distance at world position
+//! `g * voxel_size`; block `B` holds voxels `8B .. 8B + 7`. Each voxel keeps a
+//! truncated signed distance along the camera ray (metres, positive in front of the
+//! surface, clamped to `+truncation`), an integration weight and a colour.
+//!
+//! Integration is projective: a voxel is projected into the depth map, and updated when
+//! it lies within `-truncation` behind the observed surface or anywhere in front of it
+//! up to `+truncation` (clamped). Every block whose voxels changed is reported dirty, and
+//! so are the up to seven neighbours at `-x/-y/-z` whose marching cubes read the changed
+//! voxels on this block's minimum faces.
+
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use glam::{IVec3, Vec3};
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// Voxels per block edge.
+pub const BLOCK: i32 = 8;
+const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
+
+/// A block's integer coordinates (voxel index divided by [`BLOCK`], floored).
+pub type BlockKey = IVec3;
+
+/// How depth is read at a voxel's projection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DepthSampling {
+    /// The pixel containing the projection.
+    Nearest,
+    /// Bilinear between the four surrounding pixel centres when all four are valid and
+    /// within 5 % of each other (no blending across depth edges), else nearest.
+    #[default]
+    Bilinear,
+}
+
+/// TSDF parameters, in scene units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TsdfConfig {
+    /// Voxel edge length.
+    pub voxel_size: f32,
+    /// Truncation distance (typically 4 voxels).
+    pub truncation: f32,
+    /// Weights saturate here, so old observations fade slowly (a running average
+    /// afterwards).
+    pub max_weight: f32,
+    /// Depths outside `[depth_min, depth_max]` are ignored.
+    pub depth_min: f32,
+    pub depth_max: f32,
+    /// Upper bound on allocated blocks (memory: about [`VoxelBlock::BYTES`] each).
+    pub max_blocks: usize,
+    pub sampling: DepthSampling,
+}
+
+impl TsdfConfig {
+    /// Defaults for a scene whose extent (longest side of its bounds) is `extent`:
+    /// voxel `extent / 512`, truncation 4 voxels, max weight 64, depths up to
+    /// `depth_max`, and a 4 GiB block budget.
+    pub fn for_extent(extent: f32, depth_max: f32) -> Self {
+        let voxel = (extent / 512.0).max(1e-6);
+        TsdfConfig {
+            voxel_size: voxel,
+            truncation: 4.0 * voxel,
+            max_weight: 64.0,
+            depth_min: 0.0,
+            depth_max,
+            max_blocks: (4usize << 30) / VoxelBlock::BYTES,
+            sampling: DepthSampling::Bilinear,
+        }
+    }
+
+    /// Checks the values are usable.
+    pub fn validate(&self) -> Result<()> {
+        let ok = self.voxel_size.is_finite()
+            && self.voxel_size > 0.0
+            && self.truncation.is_finite()
+            && self.truncation >= self.voxel_size
+            && self.max_weight >= 1.0
+            && self.depth_min >= 0.0
+            && self.depth_max > self.depth_min
+            && self.max_blocks > 0;
+        if ok {
+            Ok(())
+        } else {
+            Err(Error::Config(format!(
+                "TSDF settings {self:?}: need voxel > 0, truncation >= voxel, max weight >= 1, 0 <= depth_min < depth_max, max_blocks > 0"
+            )))
+        }
+    }
+}
+
+/// One block of voxels. Arrays are indexed `x + 8 y + 64 z` (local coordinates).
+#[derive(Clone)]
+pub struct VoxelBlock {
+    pub sdf: [f32; BLOCK_VOXELS],
+    pub weight: [f32; BLOCK_VOXELS],
+    pub color: [[f32; 3]; BLOCK_VOXELS],
+}
+
+impl VoxelBlock {
+    /// Memory per block, bytes.
+    pub const BYTES: usize = std::mem::size_of::<VoxelBlock>();
+
+    fn new() -> Box<Self> {
+        Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], color: [[0.0; 3]; BLOCK_VOXELS] })
+    }
+
+    /// Local index of local coordinates.
+    #[inline]
+    pub fn index(x: i32, y: i32, z: i32) -> usize {
+        (x + BLOCK * (y + BLOCK * z)) as usize
+    }
+}
+
+/// What one integration did.
+#[derive(Debug, Clone, Default)]
+pub struct IntegrationReport {
+    /// Blocks whose voxels were visited.
+    pub blocks_touched: usize,
+    /// Blocks newly allocated.
+    pub blocks_allocated: usize,
+    /// Voxel updates.
+    pub voxels_updated: usize,
+    /// Blocks whose marching cubes must be re-run (changed blocks and the neighbours that
+    /// read their minimum faces), sorted.
+    pub dirty: Vec<BlockKey>,
+}
+
+/// The sparse TSDF volume.
+pub struct Tsdf {
+    config: TsdfConfig,
+    index: HashMap<BlockKey, u32>,
+    keys: Vec<BlockKey>,
+    blocks: Vec<Box<VoxelBlock>>,
+}
+
+impl Tsdf {
+    /// An empty volume.
+    pub fn new(config: TsdfConfig) -> Result<Self> {
+        config.validate()?;
+        Ok(Tsdf { config, index: HashMap::new(), keys: vec![], blocks: vec![] })
+    }
+
+    pub fn config(&self) -> &TsdfConfig {
+        &self.config
+    }
+
+    /// Allocated blocks.
+    pub fn block_count(&self) -> usize {
+        self.blocks.len()
+    }
+
+    /// Approximate memory held by voxel data, bytes.
+    pub fn memory_bytes(&self) -> usize {
+        self.blocks.len() * VoxelBlock::BYTES
+    }
+
+    /// The block at `key`, if allocated.
+    pub fn block(&self, key: BlockKey) -> Option<&VoxelBlock> {
+        self.index.get(&key).map(|&i| &*self.blocks[i as usize])
+    }
+
+    /// All allocated block keys, sorted.
+    pub fn block_keys(&self) -> Vec<BlockKey> {
+        let mut k = self.keys.clone();
+        k.sort_by_key(|k| (k.x, k.y, k.z));
+        k
+    }
+
+    /// The block containing voxel `g`, and the voxel's local index.
+    #[inline]
+    pub fn split(g: IVec3) -> (BlockKey, usize) {
+        let b = IVec3::new(g.x.div_euclid(BLOCK), g.y.div_euclid(BLOCK), g.z.div_euclid(BLOCK));
+        let l = g - b * BLOCK;
+        (b, VoxelBlock::index(l.x, l.y, l.z))
+    }
+
+    /// Integrates one depth map (`H x W`, camera z in scene units, 0 = invalid) and an
+    /// optional colour image (`H x W x 3` in `[0, 1]`) seen from `camera`.
+    ///
+    /// Fails without changing the volume if the depth or colour size is wrong or the
+    /// block budget would be exceeded.
+    pub fn integrate(&mut self, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        if depth.len() != w * h {
+            return Err(Error::Config(format!("depth map has {} pixels, camera '{}' is {w}x{h}", depth.len(), camera.name)));
+        }
+        if let Some(c) = color {
+            if c.len() != w * h * 3 {
+                return Err(Error::Config(format!("colour image has {} values, camera '{}' needs {}", c.len(), camera.name, w * h * 3)));
+            }
+        }
+        let cfg = self.config;
+        let touched = self.candidate_blocks(camera, depth);
+        let new: Vec<BlockKey> = touched.iter().filter(|k| !self.index.contains_key(k)).copied().collect();
+        if self.blocks.len() + new.len() > cfg.max_blocks {
+            return Err(Error::BlockBudget {
+                needed: self.blocks.len() + new.len(),
+                budget: cfg.max_blocks,
+                budget_mib: (cfg.max_blocks * VoxelBlock::BYTES) as f64 / (1 << 20) as f64,
+            });
+        }
+        for k in &new {
+            self.index.insert(*k, self.blocks.len() as u32);
+            self.keys.push(*k);
+            self.blocks.push(VoxelBlock::new());
+        }
+        // Disjoint mutable access to the touched blocks.
+        let mut mark = vec![false; self.blocks.len()];
+        for k in &touched {
+            mark[self.index[k] as usize] = true;
+        }
+        let keys = &self.keys;
+        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self
+            .blocks
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| mark[*i])
+            .map(|(i, b)| (keys[i], b))
+            .collect();
+        let ctx = ProjectCtx::new(camera, depth, color, &cfg);
+        let results: Vec<(BlockKey, usize, u8)> =
+            work.into_par_iter().map(|(key, block)| { let (n, m) = integrate_block(&ctx, key, block); (key, n, m) }).collect();
+
+        let mut dirty = Vec::new();
+        let mut updated = 0;
+        for (key, n, neg_mask) in results {
+            if n == 0 {
+                continue;
+            }
+            updated += n;
+            dirty.push(key);
+            for d in 1..8u8 {
+                if neg_mask & (1 << d) != 0 {
+                    let nb = key - IVec3::new((d & 1) as i32, ((d >> 1) & 1) as i32, ((d >> 2) & 1) as i32);
+                    if self.index.contains_key(&nb) {
+                        dirty.push(nb);
+                    }
+                }
+            }
+        }
+        dirty.sort_by_key(|k| (k.x, k.y, k.z));
+        dirty.dedup();
+        Ok(IntegrationReport { blocks_touched: touched.len(), blocks_allocated: new.len(), voxels_updated: updated, dirty })
+    }
+
+    /// Blocks within the truncation band of any valid depth sample, sorted, unique.
+    fn candidate_blocks(&self, cam: &Camera, depth: &[f32]) -> Vec<BlockKey> {
+        let cfg = &self.config;
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let block_m = cfg.voxel_size * BLOCK as f32;
+        // Pixel stride: neighbouring samples stay well inside one block at the farthest depth.
+        let far = depth.iter().copied().filter(|&d| d > cfg.depth_min && d <= cfg.depth_max).fold(0f32, f32::max);
+        if far <= 0.0 {
+            return vec![];
+        }
+        let stride = ((0.5 * block_m * cam.fx.min(cam.fy) / far).floor() as usize).clamp(1, 8);
+        let step = 0.5 * block_m;
+        let inv_voxel = 1.0 / cfg.voxel_size;
+        let mut keys: Vec<BlockKey> = (0..h)
+            .into_par_iter()
+            .step_by(stride)
+            .flat_map_iter(|y| {
+                let mut out = Vec::new();
+                for x in (0..w).step_by(stride) {
+                    let d = depth[y * w + x];
+                    if !(d > cfg.depth_min && d <= cfg.depth_max) {
+                        continue;
+                    }
+                    let ray = cam.ray_cam(x as f32 + 0.5, y as f32 + 0.5);
+                    let (z0, z1) = ((d - cfg.truncation).max(cfg.depth_min.max(1e-6)), d + cfg.truncation);
+                    let n = ((z1 - z0) / step).ceil().max(1.0) as usize;
+                    for k in 0..=n {
+                        let z = z0 + (z1 - z0) * k as f32 / n as f32;
+                        let p = cam.to_world(ray * z) * inv_voxel;
+                        let g = p.floor().as_ivec3();
+                        // A voxel sample's cube may straddle blocks: include the block of g and g+1.
+                        let (b0, _) = Tsdf::split(g);
+                        let (b1, _) = Tsdf::split(g + IVec3::ONE);
+                        out.push(b0);
+                        if b1 != b0 {
+                            for dz in b0.z..=b1.z {
+                                for dy in b0.y..=b1.y {
+                                    for dx in b0.x..=b1.x {
+                                        out.push(IVec3::new(dx, dy, dz));
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        keys.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
+        keys.dedup();
+        keys
+    }
+
+    /// Removes every voxel (keeps the configuration).
+    pub fn clear(&mut self) {
+        self.index.clear();
+        self.keys.clear();
+        self.blocks.clear();
+    }
+}
+
+/// Per-view constants for voxel projection.
+struct ProjectCtx<'a> {
+    cam: &'a Camera,
+    depth: &'a [f32],
+    color: Option<&'a [f32]>,
+    cfg: &'a TsdfConfig,
+}
+
+impl<'a> ProjectCtx<'a> {
+    fn new(cam: &'a Camera, depth: &'a [f32], color: Option<&'a [f32]>, cfg: &'a TsdfConfig) -> Self {
+        ProjectCtx { cam, depth, color, cfg }
+    }
+
+    #[inline]
+    fn valid(&self, d: f32) -> bool {
+        d > self.cfg.depth_min && d <= self.cfg.depth_max
+    }
+
+    /// Depth (and pixel index for colour) at continuous image point `(u, v)`.
+    #[inline]
+    fn sample(&self, u: f32, v: f32) -> Option<(f32, usize)> {
+        let (w, h) = (self.cam.width as i32, self.cam.height as i32);
+        let (ix, iy) = (u.floor() as i32, v.floor() as i32);
+        if ix < 0 || iy < 0 || ix >= w || iy >= h {
+            return None;
+        }
+        let p = (iy * w + ix) as usize;
+        let d = self.depth[p];
+        if !self.valid(d) {
+            return None;
+        }
+        if self.cfg.sampling == DepthSampling::Bilinear {
+            // Pixel centres at +0.5: interpolate between the four surrounding centres.
+            let (fu, fv) = (u - 0.5, v - 0.5);
+            let (x0, y0) = (fu.floor() as i32, fv.floor() as i32);
+            if x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h {
+                let (tx, ty) = (fu - x0 as f32, fv - y0 as f32);
+                let at = |x: i32, y: i32| self.depth[(y * w + x) as usize];
+                let q = [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)];
+                let (lo, hi) = q.iter().fold((f32::MAX, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+                if q.iter().all(|&v| self.valid(v)) && hi - lo <= 0.05 * lo {
+                    let top = q[0] + (q[1] - q[0]) * tx;
+                    let bot = q[2] + (q[3] - q[2]) * tx;
+                    return Some((top + (bot - top) * ty, p));
+                }
+            }
+        }
+        Some((d, p))
+    }
+}
+
+/// Integrates the view into one block. Returns the voxels updated and the mask of
+/// backward neighbour directions `d` (bit `d`, d = x | 2y | 4z) whose cubes read changed
+/// voxels.
+fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (usize, u8) {
+    let cam = ctx.cam;
+    let cfg = ctx.cfg;
+    let vs = cfg.voxel_size;
+    let trunc = cfg.truncation;
+    let base = key * BLOCK;
+    let mut updated = 0;
+    let mut neg_mask = 0u8;
+    // The camera-frame position is affine in the local voxel index.
+    let origin = cam.to_camera(base.as_vec3() * vs);
+    let ax = cam.rotation * Vec3::new(vs, 0.0, 0.0);
+    let ay = cam.rotation * Vec3::new(0.0, vs, 0.0);
+    let az = cam.rotation * Vec3::new(0.0, 0.0, vs);
+    for lz in 0..BLOCK {
+        for ly in 0..BLOCK {
+            for lx in 0..BLOCK {
+                let p = origin + ax * lx as f32 + ay * ly as f32 + az * lz as f32;
+                if p.z <= 1e-6 {
+                    continue;
+                }
+                let inv_z = 1.0 / p.z;
+                let (xn, yn) = (p.x * inv_z, p.y * inv_z);
+                let u = cam.fx * xn + cam.cx;
+                let v = cam.fy * yn + cam.cy;
+                let Some((d, pix)) = ctx.sample(u, v) else { continue };
+                let ray_len = (1.0 + xn * xn + yn * yn).sqrt();
+                let sdf = (d - p.z) * ray_len;
+                if sdf < -trunc {
+                    continue;
+                }
+                let s = sdf.min(trunc);
+                let i = VoxelBlock::index(lx, ly, lz);
+                let w0 = block.weight[i];
+                let w1 = (w0 + 1.0).min(cfg.max_weight);
+                // Running average with the new sample's share 1 / (w0 + 1) (saturating).
+                let a = 1.0 / (w0 + 1.0).min(cfg.max_weight);
+                block.sdf[i] += (s - block.sdf[i]) * a;
+                if let Some(col) = ctx.color {
+                    for ch in 0..3 {
+                        block.color[i][ch] += (col[pix * 3 + ch] - block.color[i][ch]) * a;
+                    }
+                }
+                block.weight[i] = w1;
+                updated += 1;
+                let m = (lx == 0) as u8 | (((ly == 0) as u8) << 1) | (((lz == 0) as u8) << 2);
+                // Every non-empty subset of the axes at local 0.
+                let mut d = m;
+                while d != 0 {
+                    neg_mask |= 1 << d;
+                    d = (d - 1) & m;
+                }
+            }
+        }
+    }
+    (updated, neg_mask)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cam() -> Camera {
+        crate::camera::Camera::from_cam_to_world("t".into(), 32, 32, [32.0, 32.0, 16.0, 16.0], glam::Mat3::IDENTITY, Vec3::ZERO)
+    }
+
+    #[test]
+    fn flat_wall_gives_signed_distances() {
+        let cfg = TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 10_000, sampling: DepthSampling::Nearest };
+        let mut t = Tsdf::new(cfg).unwrap();
+        let depth = vec![2.0f32; 32 * 32];
+        let r = t.integrate(&cam(), &depth, None).unwrap();
+        assert!(r.voxels_updated > 0 && !r.dirty.is_empty());
+        // The voxel on the optical axis at z = 1.9 is 0.1 in front of the wall.
+        let (b, l) = Tsdf::split(IVec3::new(0, 0, 38));
+        let blk = t.block(b).unwrap();
+        assert!((blk.sdf[l] - 0.1).abs() < 1e-4, "{}", blk.sdf[l]);
+        assert_eq!(blk.weight[l], 1.0);
+    }
+
+    #[test]
+    fn budget_error_leaves_volume_untouched() {
+        let cfg = TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 3, sampling: DepthSampling::Nearest };
+        let mut t = Tsdf::new(cfg).unwrap();
+        let e = t.integrate(&cam(), &vec![2.0f32; 32 * 32], None).unwrap_err();
+        assert!(matches!(e, Error::BlockBudget { .. }), "{e}");
+        assert_eq!(t.block_count(), 0);
+    }
+
+    #[test]
+    fn wrong_sizes_are_errors() {
+        let mut t = Tsdf::new(TsdfConfig::for_extent(1.0, 5.0)).unwrap();
+        assert!(t.integrate(&cam(), &[1.0; 10], None).is_err());
+        assert!(t.integrate(&cam(), &vec![1.0; 32 * 32], Some(&[0.0; 5])).is_err());
+    }
+}

@@ -1,0 +1,5 @@
+//! The streaming session and its data types.
+
+mod session;
+
+pub use session::{Reconstructor, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};

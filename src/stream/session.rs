@@ -1,0 +1,195 @@
+//! The `Reconstructor` session: owns the scene, the TSDF and the per-block meshes, and
+//! integrates one view at a time. Every source (internal renderer, replay, live stream)
+//! goes through [`Reconstructor::push_view`].
+
+use crate::camera::Camera;
+use crate::depth::DepthMode;
+use crate::error::{Error, Result};
+use crate::fusion::{IncrementalMesher, Mesh, MeshSettings, Tsdf, TsdfConfig};
+use crate::render::{RenderOutput, RenderSettings, render};
+use crate::scene::GaussianScene;
+use glam::Vec3;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Everything that configures a session.
+#[derive(Debug, Clone)]
+pub struct SessionConfig {
+    pub tsdf: TsdfConfig,
+    pub mesh: MeshSettings,
+    pub render: RenderSettings,
+    pub depth: DepthMode,
+}
+
+impl SessionConfig {
+    /// Defaults derived from the scene's robust bounds and the cameras: voxel = extent /
+    /// 512, truncation 4 voxels, depth range up to the farthest camera-to-bounds distance.
+    pub fn for_scene(scene: &GaussianScene, cameras: &[Camera]) -> Self {
+        let (lo, hi) = scene.robust_bounds(0.01);
+        let extent = (hi - lo).max_element().max(1e-6);
+        let centre = (lo + hi) * 0.5;
+        let radius = (hi - lo).length() * 0.5;
+        let far = cameras.iter().map(|c| (c.centre() - centre).length() + radius).fold(0f32, f32::max);
+        let far = if far > 0.0 { far * 1.05 } else { 100.0 * extent };
+        let tsdf = TsdfConfig::for_extent(extent, far);
+        SessionConfig {
+            mesh: MeshSettings::for_truncation(tsdf.truncation),
+            tsdf,
+            render: RenderSettings::default(),
+            depth: DepthMode::default(),
+        }
+    }
+}
+
+/// A view as it arrives: a camera, and optionally priors that the source already has
+/// (a trainer's renders); missing priors are rendered from the scene.
+#[derive(Debug, Clone)]
+pub struct ViewFrame {
+    /// Sequence number assigned by the source.
+    pub sequence: u64,
+    pub camera: Camera,
+    pub priors: Option<RenderOutput>,
+}
+
+/// Milliseconds per stage.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StageTimings {
+    pub priors_ms: f64,
+    pub depth_ms: f64,
+    pub fusion_ms: f64,
+    pub meshing_ms: f64,
+}
+
+/// What one `push_view` did.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepReport {
+    pub sequence: u64,
+    pub camera: String,
+    pub timings: StageTimings,
+    pub blocks_touched: usize,
+    pub blocks_allocated: usize,
+    pub blocks_total: usize,
+    pub dirty_blocks: usize,
+    pub voxels_updated: usize,
+    /// Triangles in the whole partial mesh after this view.
+    pub mesh_triangles: usize,
+    /// Valid depth pixels fused.
+    pub depth_pixels: usize,
+}
+
+/// The persistent reconstruction session.
+pub struct Reconstructor {
+    config: SessionConfig,
+    scene: Option<GaussianScene>,
+    tsdf: Tsdf,
+    mesher: IncrementalMesher,
+    views: u64,
+}
+
+impl Reconstructor {
+    /// A session with no scene yet.
+    pub fn new(config: SessionConfig) -> Result<Self> {
+        let tsdf = Tsdf::new(config.tsdf)?;
+        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0 })
+    }
+
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
+    /// Sets (or replaces) the Gaussian scene used to render priors. The TSDF is kept: a
+    /// trainer may publish refined Gaussians mid-stream.
+    pub fn set_scene(&mut self, scene: GaussianScene) {
+        self.scene = Some(scene);
+    }
+
+    pub fn scene(&self) -> Option<&GaussianScene> {
+        self.scene.as_ref()
+    }
+
+    /// Views integrated so far.
+    pub fn views(&self) -> u64 {
+        self.views
+    }
+
+    pub fn tsdf(&self) -> &Tsdf {
+        &self.tsdf
+    }
+
+    pub fn mesher(&self) -> &IncrementalMesher {
+        &self.mesher
+    }
+
+    /// Integrates one view: priors (rendered if absent), depth selection, TSDF fusion and
+    /// re-meshing of the dirty blocks. On error nothing already integrated is lost.
+    pub fn push_view(&mut self, frame: ViewFrame) -> Result<StepReport> {
+        frame.camera.validate().map_err(|m| Error::Config(format!("view {}: camera '{}': {m}", frame.sequence, frame.camera.name)))?;
+        let t0 = Instant::now();
+        let priors = match frame.priors {
+            Some(p) => {
+                if p.width != frame.camera.width || p.height != frame.camera.height {
+                    return Err(Error::Config(format!(
+                        "view {}: priors are {}x{}, camera is {}x{}",
+                        frame.sequence, p.width, p.height, frame.camera.width, frame.camera.height
+                    )));
+                }
+                p
+            }
+            None => {
+                let scene = self.scene.as_ref().ok_or_else(|| {
+                    Error::Config(format!("view {} carries no priors and no scene has been set to render them", frame.sequence))
+                })?;
+                render(scene, &frame.camera, &self.config.render)
+            }
+        };
+        let t1 = Instant::now();
+        let depth = self.config.depth.select(&priors);
+        let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
+        let t2 = Instant::now();
+        let ir = self.tsdf.integrate(&frame.camera, &depth, Some(&priors.rgb))?;
+        let t3 = Instant::now();
+        self.mesher.update(&self.tsdf, &ir.dirty, &self.config.mesh);
+        let t4 = Instant::now();
+        self.views += 1;
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        Ok(StepReport {
+            sequence: frame.sequence,
+            camera: frame.camera.name,
+            timings: StageTimings { priors_ms: ms(t0, t1), depth_ms: ms(t1, t2), fusion_ms: ms(t2, t3), meshing_ms: ms(t3, t4) },
+            blocks_touched: ir.blocks_touched,
+            blocks_allocated: ir.blocks_allocated,
+            blocks_total: self.tsdf.block_count(),
+            dirty_blocks: ir.dirty.len(),
+            voxels_updated: ir.voxels_updated,
+            mesh_triangles: self.mesher.triangle_count(),
+            depth_pixels,
+        })
+    }
+
+    /// The current (partial) mesh, welded, with normals and colours.
+    pub fn mesh(&self) -> Mesh {
+        self.mesher.assemble()
+    }
+}
+
+/// A one-line description of the volume settings, for users to check bounds and sizes.
+pub fn describe_settings(scene: &GaussianScene, cfg: &SessionConfig) -> String {
+    let (lo, hi) = scene.robust_bounds(0.01);
+    let t = &cfg.tsdf;
+    let fmt = |v: Vec3| format!("[{:.4}, {:.4}, {:.4}]", v.x, v.y, v.z);
+    format!(
+        "scene bounds (1%-trimmed) {} .. {} (extent {:.4}); voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, \
+         max weight {}, min mesh weight {}, block budget {} ({:.0} MiB)",
+        fmt(lo),
+        fmt(hi),
+        (hi - lo).max_element(),
+        t.voxel_size,
+        t.truncation,
+        t.depth_min,
+        t.depth_max,
+        t.max_weight,
+        cfg.mesh.min_weight,
+        t.max_blocks,
+        (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64
+    )
+}
