@@ -123,30 +123,69 @@ pub fn point_triangle_distance(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> f32 {
     (p - (a + ab * v + ac * w)).length()
 }
 
+/// A nearest-triangle index over a mesh: a k-d tree of its vertices and of surface
+/// samples, each pointing to the triangles to test exactly. Vertices catch the nearest
+/// triangle on finely tessellated meshes, samples on coarse ones (large triangles).
+struct SurfaceIndex<'a> {
+    mesh: &'a Mesh,
+    tree: ImmutableKdTree<f32, 3>,
+    /// For point `i`: `triangles[offsets[i]..offsets[i + 1]]`.
+    offsets: Vec<u32>,
+    triangles: Vec<u32>,
+}
+
+impl<'a> SurfaceIndex<'a> {
+    fn new(mesh: &'a Mesh, samples: &[(Vec3, u32)]) -> Self {
+        let nv = mesh.positions.len();
+        // Vertex -> incident triangles (CSR).
+        let mut count = vec![0u32; nv + 1];
+        for t in &mesh.triangles {
+            for &v in t {
+                count[v as usize + 1] += 1;
+            }
+        }
+        for i in 0..nv {
+            count[i + 1] += count[i];
+        }
+        let mut fill = count.clone();
+        let mut inc = vec![0u32; count[nv] as usize];
+        for (ti, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                inc[fill[v as usize] as usize] = ti as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        let mut offsets = count;
+        let mut triangles = inc;
+        let mut pts: Vec<[f32; 3]> = mesh.positions.iter().map(|p| p.to_array()).collect();
+        for (p, t) in samples {
+            pts.push(p.to_array());
+            triangles.push(*t);
+            offsets.push(triangles.len() as u32);
+        }
+        SurfaceIndex { mesh, tree: ImmutableKdTree::new_from_slice(&pts), offsets, triangles }
+    }
+
+    /// Distance from `q` to the surface (exact to the best candidate triangle).
+    fn distance(&self, q: Vec3) -> f32 {
+        const K: usize = 8;
+        let nn = self.tree.nearest_n::<SquaredEuclidean>(&q.to_array(), std::num::NonZero::new(K).unwrap());
+        let mut best = f32::MAX;
+        for n in &nn {
+            let i = n.item as usize;
+            for &tri in &self.triangles[self.offsets[i] as usize..self.offsets[i + 1] as usize] {
+                let [a, b, c] = self.mesh.triangles[tri as usize].map(|v| self.mesh.positions[v as usize]);
+                best = best.min(point_triangle_distance(q, a, b, c));
+            }
+        }
+        best
+    }
+}
+
 /// Point-to-surface distances from `queries` to `target` (sampled as `target_samples`).
 fn distances(queries: &[(Vec3, u32)], target: &Mesh, target_samples: &[(Vec3, u32)]) -> Vec<f32> {
-    let pts: Vec<[f32; 3]> = target_samples.iter().map(|(p, _)| p.to_array()).collect();
-    let tree: ImmutableKdTree<f32, 3> = ImmutableKdTree::new_from_slice(&pts);
-    const K: usize = 8;
-    queries
-        .par_iter()
-        .map(|(q, _)| {
-            let nn = tree.nearest_n::<SquaredEuclidean>(&q.to_array(), std::num::NonZero::new(K).unwrap());
-            let mut best = f32::MAX;
-            let mut seen = [u32::MAX; K];
-            for (k, n) in nn.iter().enumerate() {
-                best = best.min(n.distance.sqrt());
-                let tri = target_samples[n.item as usize].1;
-                if seen[..k].contains(&tri) {
-                    continue;
-                }
-                seen[k] = tri;
-                let [a, b, c] = target.triangles[tri as usize].map(|i| target.positions[i as usize]);
-                best = best.min(point_triangle_distance(*q, a, b, c));
-            }
-            best
-        })
-        .collect()
+    let index = SurfaceIndex::new(target, target_samples);
+    queries.par_iter().map(|(q, _)| index.distance(*q)).collect()
 }
 
 fn mean(v: &[f32]) -> f64 {

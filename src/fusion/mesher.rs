@@ -98,6 +98,13 @@ impl IncrementalMesher {
         self.blocks.values().map(|b| b.triangles.len()).sum()
     }
 
+    /// Keys of the blocks that hold triangles, sorted.
+    pub fn block_keys(&self) -> Vec<BlockKey> {
+        let mut k: Vec<BlockKey> = self.blocks.keys().copied().collect();
+        k.sort_by_key(|k| (k.x, k.y, k.z));
+        k
+    }
+
     /// The mesh of one block.
     pub fn block(&self, key: BlockKey) -> Option<&BlockMesh> {
         self.blocks.get(&key)

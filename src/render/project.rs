@@ -24,6 +24,8 @@ pub struct ProjectedSplat {
     pub z_lim: f32,
     /// Unit normal facing the camera, world frame.
     pub normal: Vec3,
+    /// Half extents in pixels (opacity-aware, `ceil`ed): outside them alpha < 1/255.
+    pub radius: [f32; 2],
     /// Tile rectangle `[x0, x1) x [y0, y1)`, in tiles.
     pub tiles: [u32; 4],
     /// Index in the scene.
@@ -159,6 +161,7 @@ fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, 
         plane,
         z_lim: 3.0 * sc.max_element(),
         normal: n,
+        radius: [rx, ry],
         tiles,
         index: i as u32,
     })

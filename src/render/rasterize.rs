@@ -105,6 +105,10 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
     out
 }
 
+/// Composites one tile. Splats are visited front to back and each touches only the
+/// pixels inside its extent, which is the same per-pixel front-to-back sum as gsplat's
+/// pixel-major loop (pixels outside a splat's extent have alpha below the threshold and
+/// are skipped there too) at a fraction of the work on a CPU.
 fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32, h: u32, s: &RenderSettings) -> TileResult {
     let n = (TILE * TILE) as usize;
     let mut r = TileResult {
@@ -114,27 +118,36 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
         d_med: vec![0.0; n],
         normal: vec![[0.0; 3]; n],
     };
-    // Gather this tile's splats contiguously (cache friendly inner loop).
-    let local: Vec<&ProjectedSplat> = list.iter().map(|&i| &splats[i as usize]).collect();
-    for ly in 0..TILE {
-        let y = ty * TILE + ly;
-        if y >= h {
+    let mut trans = vec![1.0f32; n];
+    let mut dsum = vec![0.0f32; n];
+    let mut nsum = vec![glam::Vec3::ZERO; n];
+    let mut done = vec![false; n];
+    let (x0, y0) = (tx * TILE, ty * TILE);
+    let (x1, y1) = ((x0 + TILE).min(w), (y0 + TILE).min(h));
+    let mut remaining = ((x1 - x0) * (y1 - y0)) as usize;
+    for &i in list {
+        if remaining == 0 {
             break;
         }
-        for lx in 0..TILE {
-            let x = tx * TILE + lx;
-            if x >= w {
-                break;
-            }
-            let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);
-            let mut t = 1.0f32;
-            let mut c = [0f32; 3];
-            let mut dsum = 0f32;
-            let mut nsum = glam::Vec3::ZERO;
-            let mut median = 0f32;
-            for sp in &local {
+        let sp = &splats[i as usize];
+        // Pixels whose centre lies within the extent.
+        let px_lo = ((sp.mean.x - sp.radius[0] - 0.5).ceil().max(x0 as f32)) as u32;
+        let px_hi = ((sp.mean.x + sp.radius[0] - 0.5).floor().min(x1 as f32 - 1.0)) as i64;
+        let py_lo = ((sp.mean.y - sp.radius[1] - 0.5).ceil().max(y0 as f32)) as u32;
+        let py_hi = ((sp.mean.y + sp.radius[1] - 0.5).floor().min(y1 as f32 - 1.0)) as i64;
+        if (px_hi as i64) < px_lo as i64 || (py_hi as i64) < py_lo as i64 {
+            continue;
+        }
+        for y in py_lo..=py_hi as u32 {
+            let py = y as f32 + 0.5;
+            let dy = sp.mean.y - py;
+            for x in px_lo..=px_hi as u32 {
+                let l = ((y - y0) * TILE + (x - x0)) as usize;
+                if done[l] {
+                    continue;
+                }
+                let px = x as f32 + 0.5;
                 let dx = sp.mean.x - px;
-                let dy = sp.mean.y - py;
                 let sigma = 0.5 * (sp.conic[0] * dx * dx + sp.conic[2] * dy * dy) + sp.conic[1] * dx * dy;
                 if sigma < 0.0 {
                     continue;
@@ -143,31 +156,38 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
                 if alpha < s.alpha_threshold {
                     continue;
                 }
+                let t = trans[l];
                 let next_t = t * (1.0 - alpha);
                 if next_t <= s.transmittance_stop {
-                    break;
+                    done[l] = true;
+                    remaining -= 1;
+                    continue;
                 }
                 let wgt = alpha * t;
+                let c = &mut r.rgb[l];
                 for ch in 0..3 {
                     c[ch] += sp.color[ch] * wgt;
                 }
                 let z = sp.depth_at(px, py, s.depth);
-                dsum += z * wgt;
-                nsum += sp.normal * wgt;
+                dsum[l] += z * wgt;
+                nsum[l] += sp.normal * wgt;
                 if t > 0.5 && next_t <= 0.5 {
-                    median = z;
+                    r.d_med[l] = z;
                 }
-                t = next_t;
+                trans[l] = next_t;
             }
-            let l = (ly * TILE + lx) as usize;
-            let a = 1.0 - t;
-            r.rgb[l] = [0, 1, 2].map(|ch| c[ch] + t * s.background[ch]);
-            r.alpha[l] = a;
-            if a > 0.0 {
-                r.d_exp[l] = dsum / a;
-                r.normal[l] = nsum.normalize_or_zero().to_array();
-            }
-            r.d_med[l] = median;
+        }
+    }
+    for l in 0..n {
+        let t = trans[l];
+        let a = 1.0 - t;
+        for ch in 0..3 {
+            r.rgb[l][ch] += t * s.background[ch];
+        }
+        r.alpha[l] = a;
+        if a > 0.0 {
+            r.d_exp[l] = dsum[l] / a;
+            r.normal[l] = nsum[l].normalize_or_zero().to_array();
         }
     }
     r

@@ -239,10 +239,16 @@ impl RawGaussians {
     }
 }
 
-/// Normalises a (w, x, y, z) quaternion in f64 and returns it as a glam `Quat`.
+/// Normalises a (w, x, y, z) quaternion in f64 and returns it as a glam `Quat`. A
+/// quaternion that is already unit to f32 precision is kept bit for bit, so writing a
+/// scene and reading it back is exact.
 pub fn quat_from_wxyz_normalized(w: f32, x: f32, y: f32, z: f32) -> Quat {
     let (w, x, y, z) = (w as f64, x as f64, y as f64, z as f64);
-    let n = (w * w + x * x + y * y + z * z).sqrt();
+    let n2 = w * w + x * x + y * y + z * z;
+    if (n2 - 1.0).abs() < 1e-6 {
+        return Quat::from_xyzw(x as f32, y as f32, z as f32, w as f32);
+    }
+    let n = n2.sqrt();
     Quat::from_xyzw((x / n) as f32, (y / n) as f32, (z / n) as f32, (w / n) as f32)
 }
 

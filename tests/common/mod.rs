@@ -1,0 +1,40 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+/// `../shared/data` next to the project. The real test material is required: tests that
+/// need it fail loudly when it is missing rather than passing without checking anything.
+pub fn data_dir() -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    assert!(d.is_dir(), "test data not found at {} (the project expects ../shared/data)", d.display());
+    d
+}
+
+/// A float32 tensor from a safetensors file.
+pub struct Tensor {
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+/// Reads every F32 tensor of a `.safetensors` file (8-byte header length, JSON header,
+/// raw little-endian data).
+pub fn read_safetensors(path: &std::path::Path) -> HashMap<String, Tensor> {
+    let b = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&b[8..8 + n]).unwrap();
+    let data = &b[8 + n..];
+    let mut out = HashMap::new();
+    for (k, v) in header.as_object().unwrap() {
+        if k == "__metadata__" {
+            continue;
+        }
+        assert_eq!(v["dtype"], "F32", "{k}");
+        let shape: Vec<usize> = v["shape"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
+        let off: Vec<usize> = v["data_offsets"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
+        let vals = data[off[0]..off[1]].chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+        out.insert(k.clone(), Tensor { shape, data: vals });
+    }
+    out
+}
