@@ -100,7 +100,8 @@ struct FusionArgs {
     /// Weight cap per voxel.
     #[arg(long)]
     max_weight: Option<f32>,
-    /// Minimum voxel weight for a cube to be meshed.
+    /// Minimum voxel weight for a cube to be meshed; default grows with the views
+    /// integrated: clamp(views / 8, 1, 3).
     #[arg(long)]
     min_weight: Option<f32>,
     /// Block budget (each 8^3-voxel block takes 20 KiB).
@@ -236,7 +237,7 @@ fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> Ses
         cfg.tsdf.max_weight = w;
     }
     if let Some(w) = f.min_weight {
-        cfg.mesh.min_weight = w;
+        cfg.min_weight = anygs2mesh::stream::MinWeight::Fixed(w);
     }
     if let Some(b) = f.max_blocks {
         cfg.tsdf.max_blocks = b;

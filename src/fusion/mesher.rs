@@ -54,7 +54,7 @@ pub struct BlockMesh {
 const P: i32 = BLOCK + 1; // padded edge: the block plus the +1 layer
 
 /// The per-block meshes, updated from dirty blocks.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub struct IncrementalMesher {
     blocks: HashMap<BlockKey, BlockMesh>,
 }
@@ -158,52 +158,85 @@ impl IncrementalMesher {
 /// Meshes the cubes owned by block `key`.
 pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     let mut out = BlockMesh::default();
-    let Some(_) = tsdf.block(key) else { return out };
-    // Gather the padded 9^3 corner field from the block and its positive neighbours.
+    if tsdf.block(key).is_none() {
+        return out;
+    }
+    // The block and its seven positive neighbours, by offset bits x | 2y | 4z.
+    let nb: [Option<&VoxelBlock>; 8] =
+        std::array::from_fn(|d| tsdf.block(key + IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1)));
+    // Gather the padded 9^3 field (sdf, and weight with unobserved = 0).
     let n = (P * P * P) as usize;
-    let mut sdf = vec![0f32; n];
-    let mut wgt = vec![0f32; n];
-    let mut col = vec![[0f32; 3]; n];
+    let mut sdf = [0f32; (P * P * P) as usize];
+    let mut wgt = [0f32; (P * P * P) as usize];
     let pidx = |x: i32, y: i32, z: i32| (x + P * (y + P * z)) as usize;
-    for d in 0..8 {
-        let off = IVec3::new(d & 1, (d >> 1) & 1, (d >> 2) & 1);
-        let Some(b) = tsdf.block(key + off) else { continue };
+    let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+    for (d, b) in nb.iter().enumerate() {
+        let Some(b) = b else { continue };
+        let off = IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1);
         let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
         for z in r(off.z) {
             for y in r(off.y) {
                 for x in r(off.x) {
                     let i = VoxelBlock::index(x, y, z);
                     let p = pidx(x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK);
-                    sdf[p] = b.sdf[i];
-                    wgt[p] = b.weight[i];
-                    col[p] = b.color[i];
+                    let w = b.weight[i];
+                    if w >= s.min_weight && w > 0.0 {
+                        sdf[p] = b.sdf[i];
+                        wgt[p] = w;
+                        lo = lo.min(b.sdf[i]);
+                        hi = hi.max(b.sdf[i]);
+                    }
                 }
             }
         }
     }
+    // No observed sign change anywhere in reach: no surface.
+    if !(lo < 0.0 && hi >= 0.0) {
+        return out;
+    }
+    // Colour of the voxel at padded coordinates (x, y, z).
+    let color_at = |x: i32, y: i32, z: i32| -> [f32; 3] {
+        let d = ((x >= BLOCK) as usize) | (((y >= BLOCK) as usize) << 1) | (((z >= BLOCK) as usize) << 2);
+        nb[d].map(|b| b.color[VoxelBlock::index(x % BLOCK, y % BLOCK, z % BLOCK)]).unwrap_or([0.0; 3])
+    };
     let vs = tsdf.config().voxel_size;
     let base = key * BLOCK;
-    // Vertex slots per local edge: index ((x * P + y) * P + z) * 3 + axis.
+    // Vertex slots per local edge: index (padded voxel) * 3 + axis.
     let mut slot = vec![u32::MAX; n * 3];
+    // Per padded row (y, z): bit x set when voxel x is observed / negative.
+    let mut obs_row = [0u16; (P * P) as usize];
+    let mut neg_row = [0u16; (P * P) as usize];
+    for z in 0..P {
+        for y in 0..P {
+            let (mut o, mut ng) = (0u16, 0u16);
+            for x in 0..P {
+                let p = pidx(x, y, z);
+                o |= ((wgt[p] > 0.0) as u16) << x;
+                ng |= ((sdf[p] < 0.0) as u16) << x;
+            }
+            obs_row[(y + P * z) as usize] = o;
+            neg_row[(y + P * z) as usize] = ng & o;
+        }
+    }
+    let pair = |m: u16| m & (m >> 1); // bit x: voxels x and x+1 both set
+    let either = |m: u16| m | (m >> 1);
     for z in 0..BLOCK {
         for y in 0..BLOCK {
-            for x in 0..BLOCK {
+            let r = |dy: i32, dz: i32| ((y + dy) + P * (z + dz)) as usize;
+            let (r00, r10, r01, r11) = (r(0, 0), r(1, 0), r(0, 1), r(1, 1));
+            let observed = pair(obs_row[r00]) & pair(obs_row[r10]) & pair(obs_row[r01]) & pair(obs_row[r11]);
+            let some_neg = either(neg_row[r00]) | either(neg_row[r10]) | either(neg_row[r01]) | either(neg_row[r11]);
+            let all_neg = pair(neg_row[r00]) & pair(neg_row[r10]) & pair(neg_row[r01]) & pair(neg_row[r11]);
+            let mut cubes = observed & some_neg & !all_neg & ((1u16 << BLOCK) - 1);
+            while cubes != 0 {
+                let x = cubes.trailing_zeros() as i32;
+                cubes &= cubes - 1;
                 let mut case = 0u8;
-                let mut observed = true;
                 let mut f = [0f32; 8];
                 for (c, o) in CORNERS.iter().enumerate() {
                     let p = pidx(x + o[0] as i32, y + o[1] as i32, z + o[2] as i32);
-                    if wgt[p] < s.min_weight || wgt[p] <= 0.0 {
-                        observed = false;
-                        break;
-                    }
                     f[c] = sdf[p];
-                    if f[c] < 0.0 {
-                        case |= 1 << c;
-                    }
-                }
-                if !observed || case == 0 || case == 255 {
-                    continue;
+                    case |= ((f[c] < 0.0) as u8) << c;
                 }
                 let tris = case_triangles(case);
                 // Reject false surfaces.
@@ -229,8 +262,8 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
                             let mut p = g.as_vec3() * vs;
                             p[axis as usize] += t * vs;
                             let o1 = CORNERS[c1 as usize];
-                            let ca = col[pidx(ex, ey, ez)];
-                            let cb = col[pidx(x + o1[0] as i32, y + o1[1] as i32, z + o1[2] as i32)];
+                            let ca = color_at(ex, ey, ez);
+                            let cb = color_at(x + o1[0] as i32, y + o1[1] as i32, z + o1[2] as i32);
                             out.keys.push(EdgeKey { voxel: g.to_array(), axis });
                             out.positions.push(p);
                             out.colors.push([0, 1, 2].map(|k| ca[k] + (cb[k] - ca[k]) * t));

@@ -96,6 +96,8 @@ pub struct VoxelBlock {
     pub sdf: [f32; BLOCK_VOXELS],
     pub weight: [f32; BLOCK_VOXELS],
     pub color: [[f32; 3]; BLOCK_VOXELS],
+    /// Observations that updated the colour (those within the truncation band).
+    pub color_weight: [f32; BLOCK_VOXELS],
 }
 
 impl VoxelBlock {
@@ -103,7 +105,12 @@ impl VoxelBlock {
     pub const BYTES: usize = std::mem::size_of::<VoxelBlock>();
 
     fn new() -> Box<Self> {
-        Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], color: [[0.0; 3]; BLOCK_VOXELS] })
+        Box::new(VoxelBlock {
+            sdf: [0.0; BLOCK_VOXELS],
+            weight: [0.0; BLOCK_VOXELS],
+            color: [[0.0; 3]; BLOCK_VOXELS],
+            color_weight: [0.0; BLOCK_VOXELS],
+        })
     }
 
     /// Local index of local coordinates.
@@ -128,6 +135,7 @@ pub struct IntegrationReport {
 }
 
 /// The sparse TSDF volume.
+#[derive(Clone)]
 pub struct Tsdf {
     config: TsdfConfig,
     index: HashMap<BlockKey, u32>,
@@ -275,19 +283,7 @@ impl Tsdf {
                         let z = z0 + (z1 - z0) * k as f32 / n as f32;
                         let p = cam.to_world(ray * z) * inv_voxel;
                         let g = p.floor().as_ivec3();
-                        // A voxel sample's cube may straddle blocks: include the block of g and g+1.
-                        let (b0, _) = Tsdf::split(g);
-                        let (b1, _) = Tsdf::split(g + IVec3::ONE);
-                        out.push(b0);
-                        if b1 != b0 {
-                            for dz in b0.z..=b1.z {
-                                for dy in b0.y..=b1.y {
-                                    for dx in b0.x..=b1.x {
-                                        out.push(IVec3::new(dx, dy, dz));
-                                    }
-                                }
-                            }
-                        }
+                        out.push(Tsdf::split(g).0);
                     }
                 }
                 out
@@ -324,36 +320,29 @@ impl<'a> ProjectCtx<'a> {
         d > self.cfg.depth_min && d <= self.cfg.depth_max
     }
 
-    /// Depth (and pixel index for colour) at continuous image point `(u, v)`.
+    /// Bilinear depth between the four pixel centres around `(u, v)` when all four are
+    /// valid and within one truncation distance of each other (no blending across depth
+    /// edges), else `nearest`. The result differs from `nearest` by at most `truncation`.
     #[inline]
-    fn sample(&self, u: f32, v: f32) -> Option<(f32, usize)> {
+    fn bilinear(&self, u: f32, v: f32, nearest: f32) -> f32 {
         let (w, h) = (self.cam.width as i32, self.cam.height as i32);
-        let (ix, iy) = (u.floor() as i32, v.floor() as i32);
-        if ix < 0 || iy < 0 || ix >= w || iy >= h {
-            return None;
+        let (fu, fv) = (u - 0.5, v - 0.5);
+        let (x0, y0) = (fu.floor() as i32, fv.floor() as i32);
+        if x0 < 0 || y0 < 0 || x0 + 1 >= w || y0 + 1 >= h {
+            return nearest;
         }
-        let p = (iy * w + ix) as usize;
-        let d = self.depth[p];
-        if !self.valid(d) {
-            return None;
+        let (tx, ty) = (fu - x0 as f32, fv - y0 as f32);
+        let i = (y0 * w + x0) as usize;
+        let wu = w as usize;
+        let q = [self.depth[i], self.depth[i + 1], self.depth[i + wu], self.depth[i + wu + 1]];
+        let lo = q[0].min(q[1]).min(q[2]).min(q[3]);
+        let hi = q[0].max(q[1]).max(q[2]).max(q[3]);
+        if !(self.valid(lo) && self.valid(hi)) || hi - lo > self.cfg.truncation {
+            return nearest;
         }
-        if self.cfg.sampling == DepthSampling::Bilinear {
-            // Pixel centres at +0.5: interpolate between the four surrounding centres.
-            let (fu, fv) = (u - 0.5, v - 0.5);
-            let (x0, y0) = (fu.floor() as i32, fv.floor() as i32);
-            if x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h {
-                let (tx, ty) = (fu - x0 as f32, fv - y0 as f32);
-                let at = |x: i32, y: i32| self.depth[(y * w + x) as usize];
-                let q = [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)];
-                let (lo, hi) = q.iter().fold((f32::MAX, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
-                if q.iter().all(|&v| self.valid(v)) && hi - lo <= 0.05 * lo {
-                    let top = q[0] + (q[1] - q[0]) * tx;
-                    let bot = q[2] + (q[3] - q[2]) * tx;
-                    return Some((top + (bot - top) * ty, p));
-                }
-            }
-        }
-        Some((d, p))
+        let top = q[0] + (q[1] - q[0]) * tx;
+        let bot = q[2] + (q[3] - q[2]) * tx;
+        top + (bot - top) * ty
     }
 }
 
@@ -373,33 +362,82 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
     let ax = cam.rotation * Vec3::new(vs, 0.0, 0.0);
     let ay = cam.rotation * Vec3::new(0.0, vs, 0.0);
     let az = cam.rotation * Vec3::new(0.0, 0.0, vs);
+    let (w, h) = (cam.width as i32, cam.height as i32);
+    let last = (w * h - 1) as usize;
     for lz in 0..BLOCK {
         for ly in 0..BLOCK {
-            for lx in 0..BLOCK {
-                let p = origin + ax * lx as f32 + ay * ly as f32 + az * lz as f32;
-                if p.z <= 1e-6 {
-                    continue;
-                }
-                let inv_z = 1.0 / p.z;
+            let row = origin + ay * ly as f32 + az * lz as f32;
+            // Pass 1, branch free over the 8 voxels of the row (vectorised): project,
+            // fetch the nearest pixel's depth, classify.
+            let mut pz = [0f32; 8];
+            let mut uu = [0f32; 8];
+            let mut vv = [0f32; 8];
+            let mut pix = [0usize; 8];
+            let mut ok = [false; 8];
+            let mut dn = [0f32; 8];
+            let mut rl = [0f32; 8];
+            for lx in 0..8 {
+                let p = row + ax * lx as f32;
+                let front = p.z > 1e-6;
+                let inv_z = 1.0 / p.z.max(1e-6);
                 let (xn, yn) = (p.x * inv_z, p.y * inv_z);
                 let u = cam.fx * xn + cam.cx;
                 let v = cam.fy * yn + cam.cy;
-                let Some((d, pix)) = ctx.sample(u, v) else { continue };
-                let ray_len = (1.0 + xn * xn + yn * yn).sqrt();
-                let sdf = (d - p.z) * ray_len;
-                if sdf < -trunc {
+                let (fu, fv) = (u.floor(), v.floor());
+                let inside = front && fu >= 0.0 && fv >= 0.0 && fu < w as f32 && fv < h as f32;
+                let idx = ((fv.clamp(0.0, (h - 1) as f32) as i32) * w + fu.clamp(0.0, (w - 1) as f32) as i32) as usize;
+                let idx = idx.min(last);
+                let d = ctx.depth[idx];
+                pz[lx] = p.z;
+                uu[lx] = u;
+                vv[lx] = v;
+                pix[lx] = idx;
+                dn[lx] = d;
+                rl[lx] = (1.0 + xn * xn + yn * yn).sqrt();
+                ok[lx] = inside && ctx.valid(d);
+            }
+            // Pass 2: update the voxels that saw a valid depth.
+            for lx in 0..8 {
+                if !ok[lx] {
                     continue;
                 }
-                let s = sdf.min(trunc);
+                let (ray_len, d_near) = (rl[lx], dn[lx]);
+                // Bilinear moves the depth by at most `trunc`: decide what we can from the
+                // nearest pixel and interpolate only inside the band.
+                let sdf_near = (d_near - pz[lx]) * ray_len;
+                if sdf_near < -trunc - trunc * ray_len {
+                    continue;
+                }
+                let s = if sdf_near - trunc * ray_len >= trunc {
+                    trunc
+                } else {
+                    let d = match cfg.sampling {
+                        DepthSampling::Nearest => d_near,
+                        DepthSampling::Bilinear => ctx.bilinear(uu[lx], vv[lx], d_near),
+                    };
+                    let sdf = (d - pz[lx]) * ray_len;
+                    if sdf < -trunc {
+                        continue;
+                    }
+                    sdf.min(trunc)
+                };
+                let lx = lx as i32;
                 let i = VoxelBlock::index(lx, ly, lz);
                 let w0 = block.weight[i];
                 let w1 = (w0 + 1.0).min(cfg.max_weight);
                 // Running average with the new sample's share 1 / (w0 + 1) (saturating).
-                let a = 1.0 / (w0 + 1.0).min(cfg.max_weight);
+                let a = 1.0 / w1;
                 block.sdf[i] += (s - block.sdf[i]) * a;
-                if let Some(col) = ctx.color {
-                    for ch in 0..3 {
-                        block.color[i][ch] += (col[pix * 3 + ch] - block.color[i][ch]) * a;
+                // Colour only matters near the surface (voxblox does the same).
+                if s < trunc {
+                    if let Some(col) = ctx.color {
+                        let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
+                        let ca = 1.0 / cw;
+                        let px = pix[lx as usize];
+                        for ch in 0..3 {
+                            block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * ca;
+                        }
+                        block.color_weight[i] = cw;
                     }
                 }
                 block.weight[i] = w1;

@@ -16,6 +16,8 @@ pub struct ProjectedSplat {
     /// Inverse 2D covariance (a, b, c): `sigma = 0.5 (a dx^2 + c dy^2) + b dx dy`.
     pub conic: [f32; 3],
     pub opacity: f32,
+    /// `ln(opacity / alpha_threshold)`: where `sigma` exceeds it, alpha is below the threshold.
+    pub sigma_cut: f32,
     pub color: [f32; 3],
     /// Camera z of the centre.
     pub z: f32,
@@ -156,6 +158,7 @@ fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, 
         mean,
         conic,
         opacity,
+        sigma_cut: (opacity / s.alpha_threshold).ln(),
         color,
         z: p.z,
         plane,

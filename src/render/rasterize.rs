@@ -46,13 +46,27 @@ fn bin(splats: &[ProjectedSplat], tiles_x: u32, tiles_y: u32) -> TileBins {
     TileBins { offsets, items }
 }
 
-/// What one tile produced: `TILE x TILE` pixel planes (clipped pixels left zero).
-struct TileResult {
-    rgb: Vec<[f32; 3]>,
-    alpha: Vec<f32>,
-    d_exp: Vec<f32>,
-    d_med: Vec<f32>,
-    normal: Vec<[f32; 3]>,
+/// Per-tile accumulation state, reused across the tiles of a row.
+struct TileState {
+    rgb: [[f32; 3]; PX],
+    trans: [f32; PX],
+    dsum: [f32; PX],
+    dmed: [f32; PX],
+    nsum: [glam::Vec3; PX],
+    done: [bool; PX],
+}
+
+const PX: usize = (TILE * TILE) as usize;
+
+impl TileState {
+    fn reset(&mut self) {
+        self.rgb = [[0.0; 3]; PX];
+        self.trans = [1.0; PX];
+        self.dsum = [0.0; PX];
+        self.dmed = [0.0; PX];
+        self.nsum = [glam::Vec3::ZERO; PX];
+        self.done = [false; PX];
+    }
 }
 
 pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSettings) -> RenderOutput {
@@ -60,13 +74,6 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
     let tiles_x = w.div_ceil(TILE);
     let tiles_y = h.div_ceil(TILE);
     let bins = bin(splats, tiles_x, tiles_y);
-    let results: Vec<TileResult> = (0..tiles_x * tiles_y)
-        .into_par_iter()
-        .map(|t| {
-            let (a, b) = (bins.offsets[t as usize] as usize, bins.offsets[t as usize + 1] as usize);
-            render_tile(splats, &bins.items[a..b], t % tiles_x, t / tiles_x, w, h, s)
-        })
-        .collect();
     let npx = (w * h) as usize;
     let mut out = RenderOutput {
         width: w,
@@ -80,28 +87,55 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
         visible: splats.len(),
         intersections: bins.items.len(),
     };
-    for (t, r) in results.iter().enumerate() {
-        let (tx, ty) = (t as u32 % tiles_x, t as u32 / tiles_x);
-        for ly in 0..TILE {
-            let y = ty * TILE + ly;
-            if y >= h {
-                break;
-            }
-            for lx in 0..TILE {
-                let x = tx * TILE + lx;
-                if x >= w {
-                    break;
+    // Each band of TILE image rows is contiguous in every plane: render bands in parallel
+    // straight into the output.
+    let band = (TILE * w) as usize;
+    out.rgb
+        .par_chunks_mut(band * 3)
+        .zip(out.alpha.par_chunks_mut(band))
+        .zip(out.depth_expected.par_chunks_mut(band))
+        .zip(out.depth_median.par_chunks_mut(band))
+        .zip(out.normal.par_chunks_mut(band * 3))
+        .zip(out.mask.par_chunks_mut(band))
+        .enumerate()
+        .for_each(|(ty, (((((rgb, alpha), d_exp), d_med), normal), mask))| {
+            let mut st = Box::new(TileState {
+                rgb: [[0.0; 3]; PX],
+                trans: [1.0; PX],
+                dsum: [0.0; PX],
+                dmed: [0.0; PX],
+                nsum: [glam::Vec3::ZERO; PX],
+                done: [false; PX],
+            });
+            let ty = ty as u32;
+            for tx in 0..tiles_x {
+                let t = (ty * tiles_x + tx) as usize;
+                let list = &bins.items[bins.offsets[t] as usize..bins.offsets[t + 1] as usize];
+                st.reset();
+                render_tile(splats, list, tx, ty, w, h, s, &mut st);
+                // Write the tile's pixels into the band.
+                let x0 = tx * TILE;
+                for ly in 0..TILE.min(h - ty * TILE) {
+                    for lx in 0..TILE.min(w - x0) {
+                        let l = (ly * TILE + lx) as usize;
+                        let p = (ly * w + x0 + lx) as usize;
+                        let tr = st.trans[l];
+                        let a = 1.0 - tr;
+                        for ch in 0..3 {
+                            rgb[3 * p + ch] = st.rgb[l][ch] + tr * s.background[ch];
+                        }
+                        alpha[p] = a;
+                        if a > 0.0 {
+                            d_exp[p] = st.dsum[l] / a;
+                            let n = st.nsum[l].normalize_or_zero();
+                            normal[3 * p..3 * p + 3].copy_from_slice(&n.to_array());
+                        }
+                        d_med[p] = st.dmed[l];
+                        mask[p] = a >= s.mask_alpha && st.dmed[l] > 0.0;
+                    }
                 }
-                let (p, l) = ((y * w + x) as usize, (ly * TILE + lx) as usize);
-                out.rgb[3 * p..3 * p + 3].copy_from_slice(&r.rgb[l]);
-                out.normal[3 * p..3 * p + 3].copy_from_slice(&r.normal[l]);
-                out.alpha[p] = r.alpha[l];
-                out.depth_expected[p] = r.d_exp[l];
-                out.depth_median[p] = r.d_med[l];
-                out.mask[p] = r.alpha[l] >= s.mask_alpha && r.d_med[l] > 0.0;
             }
-        }
-    }
+        });
     out
 }
 
@@ -109,19 +143,9 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
 /// pixels inside its extent, which is the same per-pixel front-to-back sum as gsplat's
 /// pixel-major loop (pixels outside a splat's extent have alpha below the threshold and
 /// are skipped there too) at a fraction of the work on a CPU.
-fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32, h: u32, s: &RenderSettings) -> TileResult {
-    let n = (TILE * TILE) as usize;
-    let mut r = TileResult {
-        rgb: vec![[0.0; 3]; n],
-        alpha: vec![0.0; n],
-        d_exp: vec![0.0; n],
-        d_med: vec![0.0; n],
-        normal: vec![[0.0; 3]; n],
-    };
-    let mut trans = vec![1.0f32; n];
-    let mut dsum = vec![0.0f32; n];
-    let mut nsum = vec![glam::Vec3::ZERO; n];
-    let mut done = vec![false; n];
+#[allow(clippy::too_many_arguments)]
+fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32, h: u32, s: &RenderSettings, st: &mut TileState) {
+    let TileState { rgb, trans, dsum, dmed, nsum, done } = st;
     let (x0, y0) = (tx * TILE, ty * TILE);
     let (x1, y1) = ((x0 + TILE).min(w), (y0 + TILE).min(h));
     let mut remaining = ((x1 - x0) * (y1 - y0)) as usize;
@@ -138,18 +162,37 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
         if (px_hi as i64) < px_lo as i64 || (py_hi as i64) < py_lo as i64 {
             continue;
         }
+        // Beyond sigma_cut the alpha is below the threshold: solve the conic per row for
+        // the exact span of pixel centres inside it (half a pixel of slack each side).
+        let sigma_cut = sp.sigma_cut;
+        let [ca, cb, cc] = sp.conic;
         for y in py_lo..=py_hi as u32 {
             let py = y as f32 + 0.5;
             let dy = sp.mean.y - py;
-            for x in px_lo..=px_hi as u32 {
+            // 0.5 a dx^2 + (b dy) dx + (0.5 c dy^2 - cut) <= 0
+            let half_b = cb * dy;
+            let disc = half_b * half_b - ca * (cc * dy * dy - 2.0 * sigma_cut);
+            if !(disc >= 0.0) || !(ca > 0.0) {
+                continue;
+            }
+            let root = disc.sqrt();
+            // dx = mean.x - px, so px = mean.x - dx.
+            let dx_lo = (-half_b - root) / ca;
+            let dx_hi = (-half_b + root) / ca;
+            let x_lo = ((sp.mean.x - dx_hi - 1.0).ceil()).max(px_lo as f32) as u32;
+            let x_hi = ((sp.mean.x - dx_lo).floor() as i64).min(px_hi);
+            if (x_hi as i64) < x_lo as i64 {
+                continue;
+            }
+            for x in x_lo..=x_hi as u32 {
                 let l = ((y - y0) * TILE + (x - x0)) as usize;
                 if done[l] {
                     continue;
                 }
                 let px = x as f32 + 0.5;
                 let dx = sp.mean.x - px;
-                let sigma = 0.5 * (sp.conic[0] * dx * dx + sp.conic[2] * dy * dy) + sp.conic[1] * dx * dy;
-                if sigma < 0.0 {
+                let sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+                if sigma < 0.0 || sigma > sigma_cut + 1e-3 {
                     continue;
                 }
                 let alpha = (sp.opacity * (-sigma).exp()).min(s.max_alpha);
@@ -164,7 +207,7 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
                     continue;
                 }
                 let wgt = alpha * t;
-                let c = &mut r.rgb[l];
+                let c = &mut rgb[l];
                 for ch in 0..3 {
                     c[ch] += sp.color[ch] * wgt;
                 }
@@ -172,23 +215,10 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
                 dsum[l] += z * wgt;
                 nsum[l] += sp.normal * wgt;
                 if t > 0.5 && next_t <= 0.5 {
-                    r.d_med[l] = z;
+                    dmed[l] = z;
                 }
                 trans[l] = next_t;
             }
         }
     }
-    for l in 0..n {
-        let t = trans[l];
-        let a = 1.0 - t;
-        for ch in 0..3 {
-            r.rgb[l][ch] += t * s.background[ch];
-        }
-        r.alpha[l] = a;
-        if a > 0.0 {
-            r.d_exp[l] = dsum[l] / a;
-            r.normal[l] = nsum[l].normalize_or_zero().to_array();
-        }
-    }
-    r
 }

@@ -2,4 +2,4 @@
 
 mod session;
 
-pub use session::{Reconstructor, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
+pub use session::{MinWeight, Reconstructor, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};

@@ -12,11 +12,35 @@ use glam::Vec3;
 use serde::Serialize;
 use std::time::Instant;
 
+/// The minimum voxel weight for a cube to be meshed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum MinWeight {
+    /// A fixed threshold.
+    Fixed(f32),
+    /// Grows with the evidence: `clamp(floor(views / 8), 1, 3)`. Few views keep every
+    /// observed surface; many views drop thinly observed voxels (the inside of open
+    /// shells seen through holes, single-view noise) as Open3D's default weight 3 does.
+    /// When the threshold steps up, the whole volume is re-meshed once.
+    Auto,
+}
+
+impl MinWeight {
+    /// The threshold after `views` integrated views.
+    pub fn after(self, views: u64) -> f32 {
+        match self {
+            MinWeight::Fixed(w) => w,
+            MinWeight::Auto => ((views / 8) as f32).clamp(1.0, 3.0),
+        }
+    }
+}
+
 /// Everything that configures a session.
 #[derive(Debug, Clone)]
 pub struct SessionConfig {
     pub tsdf: TsdfConfig,
+    /// Marching-cubes settings; `mesh.min_weight` is managed by `min_weight`.
     pub mesh: MeshSettings,
+    pub min_weight: MinWeight,
     pub render: RenderSettings,
     pub depth: DepthMode,
 }
@@ -34,6 +58,7 @@ impl SessionConfig {
         let tsdf = TsdfConfig::for_extent(extent, far);
         SessionConfig {
             mesh: MeshSettings::for_truncation(tsdf.truncation),
+            min_weight: MinWeight::Auto,
             tsdf,
             render: RenderSettings::default(),
             depth: DepthMode::default(),
@@ -88,8 +113,9 @@ pub struct Reconstructor {
 
 impl Reconstructor {
     /// A session with no scene yet.
-    pub fn new(config: SessionConfig) -> Result<Self> {
+    pub fn new(mut config: SessionConfig) -> Result<Self> {
         let tsdf = Tsdf::new(config.tsdf)?;
+        config.mesh.min_weight = config.min_weight.after(0);
         Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0 })
     }
 
@@ -148,9 +174,16 @@ impl Reconstructor {
         let t2 = Instant::now();
         let ir = self.tsdf.integrate(&frame.camera, &depth, Some(&priors.rgb))?;
         let t3 = Instant::now();
-        self.mesher.update(&self.tsdf, &ir.dirty, &self.config.mesh);
-        let t4 = Instant::now();
         self.views += 1;
+        let w = self.config.min_weight.after(self.views);
+        if w != self.config.mesh.min_weight {
+            // The threshold changed: every block's mesh may change.
+            self.config.mesh.min_weight = w;
+            self.mesher = IncrementalMesher::full(&self.tsdf, &self.config.mesh);
+        } else {
+            self.mesher.update(&self.tsdf, &ir.dirty, &self.config.mesh);
+        }
+        let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         Ok(StepReport {
             sequence: frame.sequence,
@@ -179,7 +212,7 @@ pub fn describe_settings(scene: &GaussianScene, cfg: &SessionConfig) -> String {
     let fmt = |v: Vec3| format!("[{:.4}, {:.4}, {:.4}]", v.x, v.y, v.z);
     format!(
         "scene bounds (1%-trimmed) {} .. {} (extent {:.4}); voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, \
-         max weight {}, min mesh weight {}, block budget {} ({:.0} MiB)",
+         max weight {}, min mesh weight {:?}, block budget {} ({:.0} MiB)",
         fmt(lo),
         fmt(hi),
         (hi - lo).max_element(),
@@ -188,7 +221,7 @@ pub fn describe_settings(scene: &GaussianScene, cfg: &SessionConfig) -> String {
         t.depth_min,
         t.depth_max,
         t.max_weight,
-        cfg.mesh.min_weight,
+        cfg.min_weight,
         t.max_blocks,
         (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64
     )

@@ -1,0 +1,91 @@
+"""Peers side by side on the same depth maps: Open3D VoxelBlockGrid (CPU) integration and
+mesh extraction, scikit-image marching cubes on anygs2mesh's own volume (dense copy).
+
+Reads the folder written by `examples/peer_bench.rs` and prints ratios. Run through
+`scripts/bench-peers.sh`, which builds everything and installs the pinned peers.
+"""
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def open3d_vbg(run, d):
+    import open3d as o3d
+    import open3d.core as o3c
+
+    dev = o3c.Device("CPU:0")
+    voxel, trunc, dmax = run["voxel"], run["truncation"], run["depth_max"]
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)),
+        voxel_size=voxel,
+        block_resolution=16,
+        block_count=200000,
+        device=dev,
+    )
+    mult = trunc / voxel
+    times = []
+    for i, c in enumerate(run["cameras"]):
+        depth = np.load(f"{d}/depth_{i:03d}.npy")
+        color = np.load(f"{d}/color_{i:03d}.npy").astype(np.float32)
+        # Open3D puts pixel centres at integers; ours are at +0.5.
+        K = o3c.Tensor(np.array([[c["fx"], 0, c["cx"] - 0.5], [0, c["fy"], c["cy"] - 0.5], [0, 0, 1]], dtype=np.float64))
+        E = o3c.Tensor(np.array(c["world_to_camera"], dtype=np.float64))
+        dimg = o3d.t.geometry.Image(o3c.Tensor(depth)).to(dev)
+        cimg = o3d.t.geometry.Image(o3c.Tensor(color)).to(dev)
+        t = time.perf_counter()
+        coords = vbg.compute_unique_block_coordinates(dimg, K, E, 1.0, dmax, mult)
+        vbg.integrate(coords, dimg, cimg, K, K, E, 1.0, dmax, mult)
+        times.append((time.perf_counter() - t) * 1e3)
+    t = time.perf_counter()
+    mesh = vbg.extract_triangle_mesh(weight_threshold=1.0)
+    ext_ms = (time.perf_counter() - t) * 1e3
+    legacy = mesh.to_legacy()
+    o3d.io.write_triangle_mesh(f"{d}/open3d.ply", legacy)
+    return times, ext_ms, len(legacy.triangles)
+
+
+def skimage_mc(run, d):
+    from skimage.measure import marching_cubes
+
+    sdf = np.load(f"{d}/dense_sdf.npy")
+    mask = np.load(f"{d}/dense_mask.npy") > 0.5
+    v = run["voxel"]
+    best = None
+    for _ in range(3):
+        t = time.perf_counter()
+        verts, faces, _, _ = marching_cubes(sdf, level=0.0, spacing=(v, v, v), mask=mask, method="lewiner")
+        ms = (time.perf_counter() - t) * 1e3
+        best = ms if best is None else min(best, ms)
+    return best, len(faces)
+
+
+def main():
+    d = sys.argv[1]
+    run = json.load(open(f"{d}/run.json"))
+    ours = run["ours"]
+    o3_times, o3_ext, o3_tris = open3d_vbg(run, d)
+    o3_med = float(np.median(o3_times))
+    print(f"config: {run['views']} views at {run['width']}x{run['height']}, voxel {run['voxel']:.5f}, trunc {run['truncation']:.5f}")
+    print(f"integration ms/view (median): anygs2mesh {ours['integrate_ms_median']:.1f}  Open3D VBG {o3_med:.1f}  "
+          f"-> anygs2mesh is {o3_med / ours['integrate_ms_median']:.2f}x Open3D's throughput")
+    print(f"full mesh extraction: anygs2mesh {ours['full_mesh_ms']:.0f} ms ({ours['full_mesh_triangles']} tris)  "
+          f"Open3D {o3_ext:.0f} ms ({o3_tris} tris)")
+    print(f"incremental meshing ms/view (median): anygs2mesh {ours['incremental_mesh_ms_median']:.1f} "
+          f"(Open3D has no incremental mode: {o3_ext:.0f} ms per full extraction)")
+    out = {"open3d_integrate_ms_median": o3_med, "open3d_extract_ms": o3_ext, "open3d_triangles": o3_tris}
+    if run.get("dense"):
+        sk_ms, sk_tris = skimage_mc(run, d)
+        ours_rate = ours["full_mesh_triangles"] / (ours["full_mesh_ms"] / 1e3)
+        sk_rate = sk_tris / (sk_ms / 1e3)
+        print(f"marching cubes on the same volume: anygs2mesh {ours_rate / 1e6:.2f} M tris/s, scikit-image (lewiner, masked) "
+              f"{sk_rate / 1e6:.2f} M tris/s ({sk_tris} tris) -> {ours_rate / sk_rate:.1f}x")
+        out.update({"skimage_ms": sk_ms, "skimage_triangles": sk_tris, "ours_mtris_per_s": ours_rate / 1e6, "skimage_mtris_per_s": sk_rate / 1e6})
+    json.dump(out, open(f"{d}/peers.json", "w"), indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+//! The command line, run as a user would: sample, render, mesh, eval, and its errors.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn run(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_anygs2mesh")).args(args).output().expect("binary runs")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let o = run(args);
+    assert!(o.status.success(), "{args:?} failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+/// Shape of a float32 `.npy` file.
+fn npy_shape(p: &Path) -> Vec<usize> {
+    let b = std::fs::read(p).unwrap();
+    assert_eq!(&b[..6], b"\x93NUMPY");
+    let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
+    let h = std::str::from_utf8(&b[10..10 + hl]).unwrap();
+    assert!(h.contains("'<f4'"));
+    let s = &h[h.find("'shape': (").unwrap() + 10..];
+    let s = &s[..s.find(')').unwrap()];
+    let shape: Vec<usize> = s.split(',').filter(|t| !t.trim().is_empty()).map(|t| t.trim().parse().unwrap()).collect();
+    assert_eq!(b.len(), 10 + hl + 4 * shape.iter().product::<usize>());
+    shape
+}
+
+#[test]
+fn sample_render_mesh_eval() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sample = d.join("sample");
+    ok(&["sample", "-o", sample.to_str().unwrap()]);
+    let scene = sample.join("scene.ply");
+    for f in ["scene.ply", "gt.obj", "cameras.json"] {
+        assert!(sample.join(f).is_file(), "{f}");
+    }
+    // render with loaded cameras, rescaled
+    let r = d.join("r");
+    ok(&["render", scene.to_str().unwrap(), "--cameras", sample.join("cameras.json").to_str().unwrap(), "--resolution", "96x64", "--view", "2", "-o", r.to_str().unwrap()]);
+    assert_eq!(npy_shape(&r.join("depth_median.npy")), vec![64, 96]);
+    assert_eq!(npy_shape(&r.join("depth_expected.npy")), vec![64, 96]);
+    assert_eq!(npy_shape(&r.join("alpha.npy")), vec![64, 96]);
+    assert_eq!(npy_shape(&r.join("normal.npy")), vec![64, 96, 3]);
+    let png = image::open(r.join("rgb.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (96, 64));
+    // mesh with orbit cameras to OBJ, then evaluate against the analytic ground truth
+    let m = d.join("m.obj");
+    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "16", "--resolution", "160x160", "--depth", "expected", "-o", m.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("voxel") && err.contains("bounds"), "settings are printed: {err}");
+    let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
+    let line = String::from_utf8_lossy(&e.stdout);
+    let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
+    assert!(v["chamfer"].as_f64().unwrap() < 0.01, "{v}");
+    assert!(v["fscore"].as_f64().unwrap() > 0.8, "{v}");
+}
+
+#[test]
+fn errors_are_clear_and_fail_the_command() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope.ply");
+    let o = run(&["mesh", missing.to_str().unwrap(), "--orbit", "4"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("nope.ply"));
+
+    let trunc = dir.path().join("trunc.ply");
+    let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nend_header\n".to_vec();
+    b.extend([0u8; 12]);
+    std::fs::write(&trunc, b).unwrap();
+    let o = run(&["render", trunc.to_str().unwrap(), "--orbit", "2"]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("trunc.ply") && err.contains("truncated"), "{err}");
+
+    let o = run(&["mesh", trunc.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let o = run(&["eval", missing.to_str().unwrap(), "--gt", missing.to_str().unwrap()]);
+    assert!(!o.status.success());
+}
