@@ -21,5 +21,6 @@ pub mod render;
 pub mod scene;
 pub mod stream;
 pub mod synth;
+pub mod viz;
 
 pub use error::{Error, Result};

@@ -7,7 +7,12 @@ use anygs2mesh::eval::{EvalSettings, MeshTransform, evaluate};
 use anygs2mesh::fusion::{DepthSampling, read_mesh, write_mesh};
 use anygs2mesh::render::{DepthChoice, GaussianDepth, render, write_render_outputs};
 use anygs2mesh::scene::{GaussianScene, InvalidPolicy, LoadOptions, load_scene, write_inria_ply};
-use anygs2mesh::stream::{Reconstructor, SessionConfig, ViewFrame, describe_settings};
+use anygs2mesh::stream::ipc::{ServeOptions, TrainerPublisher, serve};
+use anygs2mesh::stream::mcap_io::{Recorder, replay};
+use anygs2mesh::stream::pipeline::{self, PipelineConfig, Sink, Step, install_ctrlc};
+use anygs2mesh::stream::{Input, SessionConfig, ViewFrame, describe_settings};
+use anygs2mesh::viz::{RerunSink, RerunTarget};
+use std::sync::atomic::{AtomicBool, Ordering};
 use anygs2mesh::synth;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -34,11 +39,109 @@ enum Command {
         #[arg(short, long, default_value = "out/sample")]
         out: PathBuf,
     },
-    /// The main job on the shipped sample: generate it, mesh it, evaluate it.
+    /// The main job: replay the shipped sample recording, write out/mesh.ply and out/demo.rrd.
     Demo {
         #[arg(short, long, default_value = "out")]
         out: PathBuf,
+        /// The recording to replay.
+        #[arg(long, default_value = "recordings/sample.mcap")]
+        recording: PathBuf,
     },
+    /// Reconstruct from a live iceoryx2 stream (a trainer publishing a scene and views).
+    Serve(ServeArgs),
+    /// Reconstruct from an MCAP recording.
+    Replay(ReplayArgs),
+    /// Render views of a scene and publish them over iceoryx2, as a trainer would.
+    Publish(PublishArgs),
+    /// Render views of a scene into an MCAP recording.
+    Record(RecordArgs),
+}
+
+#[derive(Args, Clone)]
+struct SinkArgs {
+    /// Output mesh (.ply binary with colours and normals, or .obj).
+    #[arg(short, long, default_value = "mesh.ply")]
+    out: PathBuf,
+    /// Log every view to this Rerun recording (.rrd).
+    #[arg(long)]
+    rrd: Option<PathBuf>,
+    /// Log to a running Rerun viewer (optionally at this gRPC URL).
+    #[arg(long, num_args = 0..=1, default_missing_value = "")]
+    connect: Option<String>,
+    /// Spawn a Rerun viewer and log to it.
+    #[arg(long)]
+    spawn: bool,
+    /// Publish the partial mesh after every view on iceoryx2 service NAME/mesh.
+    #[arg(long, value_name = "NAME")]
+    publish_mesh: Option<String>,
+    /// Session log: write every received scene and view to this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Print one JSON step report per view to stdout.
+    #[arg(long)]
+    report_json: bool,
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// iceoryx2 base service name (NAME/scene, NAME/views, NAME/events).
+    #[arg(long, default_value = "anygs2mesh")]
+    service: String,
+    /// End after this many seconds without a sample (default: run until the publisher ends the stream or Ctrl-C).
+    #[arg(long)]
+    idle_timeout: Option<f64>,
+    #[command(flatten)]
+    fusion: FusionArgs,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// The MCAP recording.
+    recording: PathBuf,
+    #[command(flatten)]
+    fusion: FusionArgs,
+    #[command(flatten)]
+    sinks: SinkArgs,
+}
+
+#[derive(Args)]
+struct PublishArgs {
+    /// Scene file to render views of (omit with --from).
+    scene: Option<PathBuf>,
+    /// Publish the scene and views of this MCAP recording instead, as recorded.
+    #[arg(long, conflicts_with = "scene")]
+    from: Option<PathBuf>,
+    #[arg(long)]
+    drop_invalid: bool,
+    #[command(flatten)]
+    cameras: CameraArgs,
+    #[arg(long, default_value = "anygs2mesh")]
+    service: String,
+    /// Views per second (default: as fast as the subscriber takes them).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Send rendered RGB and depth with every view (a trainer's own renders) instead of cameras only.
+    #[arg(long)]
+    with_priors: bool,
+    /// Seconds to wait for a subscriber before publishing.
+    #[arg(long, default_value_t = 30.0)]
+    wait: f64,
+}
+
+#[derive(Args)]
+struct RecordArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    #[command(flatten)]
+    cameras: CameraArgs,
+    /// Output recording.
+    #[arg(short, long)]
+    out: PathBuf,
+    /// Store cameras only (replay renders the priors from the recorded scene).
+    #[arg(long)]
+    no_priors: bool,
 }
 
 #[derive(Args, Clone)]
@@ -120,12 +223,8 @@ struct MeshArgs {
     cameras: CameraArgs,
     #[command(flatten)]
     fusion: FusionArgs,
-    /// Output mesh (.ply binary with colours and normals, or .obj).
-    #[arg(short, long, default_value = "mesh.ply")]
-    out: PathBuf,
-    /// Print one JSON step report per view to stdout.
-    #[arg(long)]
-    report_json: bool,
+    #[command(flatten)]
+    sinks: SinkArgs,
 }
 
 #[derive(Args)]
@@ -222,6 +321,12 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
 
 fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> SessionConfig {
     let mut cfg = SessionConfig::for_scene(scene, cams);
+    apply_overrides(f, &mut cfg);
+    cfg
+}
+
+/// Applies the command-line fusion overrides to a configuration.
+fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     if let Some(v) = f.voxel_size {
         cfg.tsdf.voxel_size = v;
         cfg.tsdf.truncation = 4.0 * v;
@@ -250,7 +355,6 @@ fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> Ses
         DepthArg::Expected => DepthChoice::Expected,
     });
     cfg.render.depth = gaussian_depth(f.gaussian_depth);
-    cfg
 }
 
 fn gaussian_depth(g: GaussianDepthArg) -> GaussianDepth {
@@ -260,47 +364,133 @@ fn gaussian_depth(g: GaussianDepthArg) -> GaussianDepth {
     }
 }
 
-/// Runs the internal-renderer source through a session and writes the mesh.
-fn run_mesh(scene: GaussianScene, cams: Vec<Camera>, cfg: SessionConfig, out: &Path, report_json: bool) -> Result<anygs2mesh::fusion::Mesh> {
-    eprintln!("{}", describe_settings(&scene, &cfg));
-    let mut session = Reconstructor::new(cfg)?;
-    session.set_scene(scene);
-    let pb = ProgressBar::new(cams.len() as u64);
-    pb.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} views {elapsed_precise} eta {eta} {msg}").unwrap());
-    let t = Instant::now();
-    let mut last = None;
-    for (i, cam) in cams.into_iter().enumerate() {
-        let rep = session.push_view(ViewFrame { sequence: i as u64, camera: cam, priors: None })?;
-        pb.set_message(format!("{} blocks, {} triangles", rep.blocks_total, rep.mesh_triangles));
-        pb.inc(1);
-        if report_json {
-            println!("{}", serde_json::to_string(&rep)?);
-        }
-        last = Some(rep);
+/// Builds the sinks the flags ask for.
+fn make_sinks(a: &SinkArgs) -> Result<Vec<Box<dyn Sink>>> {
+    let mut sinks: Vec<Box<dyn Sink>> = vec![];
+    if let Some(p) = &a.rrd {
+        sinks.push(Box::new(RerunSink::new(&RerunTarget::File(p.clone()))?));
     }
-    pb.finish_and_clear();
-    let mesh = session.mesh();
-    write_mesh(&mesh, out)?;
+    if let Some(url) = &a.connect {
+        sinks.push(Box::new(RerunSink::new(&RerunTarget::Connect((!url.is_empty()).then(|| url.clone())))?));
+    }
+    if a.spawn {
+        sinks.push(Box::new(RerunSink::new(&RerunTarget::Spawn)?));
+    }
+    if let Some(name) = &a.publish_mesh {
+        sinks.push(Box::new(anygs2mesh::stream::ipc::MeshPublisher::new(name)?));
+    }
+    sinks.push(Box::new(Progress::new(a.report_json)));
+    Ok(sinks)
+}
+
+/// Progress bar and optional JSON step reports.
+struct Progress {
+    bar: ProgressBar,
+    json: bool,
+    start: Instant,
+}
+
+impl Progress {
+    fn new(json: bool) -> Self {
+        let bar = ProgressBar::new_spinner();
+        bar.set_style(ProgressStyle::with_template("{spinner} {pos} views {elapsed_precise} {msg}").unwrap());
+        Progress { bar, json, start: Instant::now() }
+    }
+}
+
+impl Sink for Progress {
+    fn needs_mesh(&self) -> bool {
+        false
+    }
+    fn on_step(&mut self, s: &Step) -> anygs2mesh::Result<()> {
+        self.bar.inc(1);
+        self.bar.set_message(format!("{} blocks, {} triangles", s.report.blocks_total, s.report.mesh_triangles));
+        if self.json {
+            println!("{}", serde_json::to_string(&s.report).unwrap_or_default());
+        }
+        Ok(())
+    }
+    fn finish(&mut self, _m: &anygs2mesh::fusion::Mesh) -> anygs2mesh::Result<()> {
+        self.bar.finish_and_clear();
+        let _ = self.start;
+        Ok(())
+    }
+}
+
+/// Runs a source through the pipeline into the sinks, writes the mesh and reports.
+fn run_pipeline(
+    source: impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send,
+    config: PipelineConfig,
+    sinks_args: &SinkArgs,
+) -> Result<anygs2mesh::fusion::Mesh> {
+    let mut sinks = make_sinks(sinks_args)?;
+    let mut config = config;
+    if let Some(p) = &sinks_args.record {
+        config.record = Some(Recorder::create(p)?);
+    }
+    let stop = install_ctrlc();
+    let t = Instant::now();
+    let result = pipeline::run(source, config, &mut sinks, &stop);
+    let (mesh, report) = match result {
+        Ok(r) => r,
+        Err(e) => bail!("{e}"),
+    };
+    drop(sinks);
+    write_mesh(&mesh, &sinks_args.out)?;
     let secs = t.elapsed().as_secs_f64();
-    let views = session.views();
+    let n = report.views_integrated;
     eprintln!(
-        "{} views in {:.2} s ({:.0} ms/view); {} blocks ({:.0} MiB); mesh {} vertices, {} triangles -> {}",
-        views,
-        secs,
-        secs * 1e3 / views.max(1) as f64,
-        session.tsdf().block_count(),
-        session.tsdf().memory_bytes() as f64 / (1 << 20) as f64,
+        "{n} views in {secs:.2} s ({:.0} ms/view); mesh {} vertices, {} triangles -> {}",
+        secs * 1e3 / n.max(1) as f64,
         mesh.positions.len(),
         mesh.triangles.len(),
-        out.display()
+        sinks_args.out.display()
     );
+    if !report.rejected.is_empty() {
+        eprintln!("{} inputs rejected:", report.rejected.len());
+        for (seq, r) in report.rejected.iter().take(20) {
+            eprintln!("  {seq}: {r}");
+        }
+    }
     if mesh.triangles.is_empty() {
-        let r = last.map(|r| r.depth_pixels).unwrap_or(0);
-        eprintln!(
-            "warning: the mesh is empty (last view had {r} valid depth pixels); check the cameras see the scene and --depth-max"
-        );
+        eprintln!("warning: the mesh is empty; check that the cameras see the scene and --depth-max");
+    }
+    if let Some(p) = &sinks_args.rrd {
+        eprintln!("Rerun recording: {} (open it with `rerun {}`, from PyPI rerun-sdk==0.36.3)", p.display(), p.display());
     }
     Ok(mesh)
+}
+
+/// The internal-renderer source: the scene, then one view per camera.
+fn render_source(scene: GaussianScene, cams: Vec<Camera>) -> impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send {
+    move |tx, stop| {
+        if tx.send(Input::Scene(scene)).is_err() {
+            return Ok(());
+        }
+        for (i, camera) in cams.into_iter().enumerate() {
+            if stop.load(Ordering::SeqCst) || tx.send(Input::View(ViewFrame { sequence: i as u64, camera, priors: None })).is_err() {
+                break;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn replay_source(path: PathBuf) -> impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send {
+    move |tx, stop| {
+        let st = replay(&path, |i| !stop.load(Ordering::SeqCst) && tx.send(i).is_ok())?;
+        tracing::info!("replayed {} messages: {} scenes, {} views, {} rejected", st.messages, st.scenes, st.views, st.rejected);
+        match st.damaged {
+            Some(d) => Err(anygs2mesh::Error::input(&path, d)),
+            None => Ok(()),
+        }
+    }
+}
+
+fn streaming_config(f: &FusionArgs) -> PipelineConfig {
+    let f = f.clone();
+    let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
+    PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), render, ..Default::default() }
 }
 
 fn print_eval(r: &anygs2mesh::eval::EvalReport, json_only: bool) -> Result<()> {
@@ -338,7 +528,10 @@ fn main() -> Result<()> {
             let scene = load(&a.scene)?;
             let cams = cameras(&a.cameras, &scene)?;
             let cfg = session_config(&a.fusion, &scene, &cams);
-            run_mesh(scene, cams, cfg, &a.out, a.report_json)?;
+            eprintln!("{}", describe_settings(&scene, &cfg));
+            let render = cfg.render;
+            let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
+            run_pipeline(render_source(scene, cams), pc, &a.sinks)?;
         }
         Command::Render(a) => {
             let scene = load(&a.scene)?;
@@ -370,17 +563,108 @@ fn main() -> Result<()> {
             print_eval(&r, a.json)?;
         }
         Command::Sample { out } => write_sample(&out)?,
-        Command::Demo { out } => {
-            let dir = out.join("sample");
-            write_sample(&dir)?;
-            let scene = load(&SceneArgs { scene: dir.join("scene.ply"), drop_invalid: false })?;
-            let cams = load_cameras(&dir.join("cameras.json"))?;
-            let cfg = SessionConfig::for_scene(&scene, &cams);
-            let mesh = run_mesh(scene, cams, cfg, &out.join("mesh.ply"), false)?;
-            let gt = read_mesh(&dir.join("gt.obj"))?;
+        Command::Demo { out, recording } => {
+            if !recording.is_file() {
+                bail!("{} not found: run the demo from the repository root (or pass --recording)", recording.display());
+            }
+            std::fs::create_dir_all(&out)?;
+            let sinks = SinkArgs {
+                out: out.join("mesh.ply"),
+                rrd: Some(out.join("demo.rrd")),
+                connect: None,
+                spawn: false,
+                publish_mesh: None,
+                record: None,
+                report_json: false,
+            };
+            // A coarser grid than the default (extent/256) keeps the per-view meshes in the
+            // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
+            let pc = PipelineConfig {
+                adjust: Box::new(|c| {
+                    c.tsdf.voxel_size *= 2.0;
+                    c.tsdf.truncation *= 2.0;
+                    c.mesh.max_crossing_jump *= 2.0;
+                }),
+                ..Default::default()
+            };
+            let mesh = run_pipeline(replay_source(recording.clone()), pc, &sinks)?;
+            let gt = synth::sample_scene().ground_truth(192);
             let r = evaluate(&mesh, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
             print_eval(&r, false)?;
-            eprintln!("mesh written to {}", out.join("mesh.ply").display());
+            eprintln!("mesh: {}; view the reconstruction view by view with `rerun {}`", out.join("mesh.ply").display(), out.join("demo.rrd").display());
+        }
+        Command::Serve(a) => {
+            let name = a.service.clone();
+            let opts = ServeOptions { idle_timeout: a.idle_timeout.map(std::time::Duration::from_secs_f64) };
+            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts), streaming_config(&a.fusion), &a.sinks)?;
+        }
+        Command::Replay(a) => {
+            run_pipeline(replay_source(a.recording.clone()), streaming_config(&a.fusion), &a.sinks)?;
+        }
+        Command::Publish(a) => {
+            let p = TrainerPublisher::new(&a.service)?;
+            if !p.waiting_for_subscriber(std::time::Duration::from_secs_f64(a.wait)) {
+                bail!("no subscriber on '{}/views' after {} s: start `anygs2mesh serve --service {}` first", a.service, a.wait, a.service);
+            }
+            let period = a.rate.map(|r| std::time::Duration::from_secs_f64(1.0 / r.max(1e-3)));
+            let pace = |t: Instant| {
+                if let Some(d) = period {
+                    std::thread::sleep(d.saturating_sub(t.elapsed()));
+                }
+            };
+            let mut views = 0;
+            if let Some(rec) = &a.from {
+                let mut err = None;
+                replay(rec, |i| {
+                    let t = Instant::now();
+                    let r = match &i {
+                        Input::Scene(s) => p.publish_scene(s, 0),
+                        Input::View(v) => {
+                            views += 1;
+                            p.publish_view(v)
+                        }
+                        Input::Rejected { sequence, reason } => {
+                            eprintln!("skipping {sequence}: {reason}");
+                            Ok(())
+                        }
+                    };
+                    pace(t);
+                    r.map_err(|e| err = Some(e)).is_ok()
+                })?;
+                if let Some(e) = err {
+                    return Err(e.into());
+                }
+            } else {
+                let Some(path) = a.scene.clone() else { bail!("give a scene file or --from REC.mcap") };
+                let scene = load(&SceneArgs { scene: path, drop_invalid: a.drop_invalid })?;
+                let cams = cameras(&a.cameras, &scene)?;
+                p.publish_scene(&scene, 0)?;
+                let settings = anygs2mesh::render::RenderSettings::default();
+                for (i, camera) in cams.into_iter().enumerate() {
+                    let t = Instant::now();
+                    let priors = a.with_priors.then(|| render(&scene, &camera, &settings));
+                    p.publish_view(&ViewFrame { sequence: i as u64, camera, priors })?;
+                    views += 1;
+                    pace(t);
+                }
+            }
+            let acked = p.end(std::time::Duration::from_secs(60))?;
+            eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
+        }
+        Command::Record(a) => {
+            let scene = load(&a.scene)?;
+            let cams = cameras(&a.cameras, &scene)?;
+            let mut r = Recorder::create(&a.out)?;
+            r.write_scene(&scene, 0, 0)?;
+            let settings = anygs2mesh::render::RenderSettings::default();
+            for (i, camera) in cams.into_iter().enumerate() {
+                let priors = (!a.no_priors).then(|| render(&scene, &camera, &settings));
+                // 100 ms apart on the log timeline.
+                r.write_view(&ViewFrame { sequence: i as u64, camera, priors }, (i as u64 + 1) * 100_000_000)?;
+            }
+            r.finish()?;
+            let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+            eprintln!("wrote {} ({:.2} MB)", a.out.display(), size as f64 / 1e6);
         }
     }
     Ok(())

@@ -1,5 +1,25 @@
-//! The streaming session and its data types.
+//! Streaming: the session, the staged pipeline, and the edge adapters that feed it (MCAP
+//! replay, iceoryx2, the internal renderer) or consume it (iceoryx2 mesh publisher, Rerun,
+//! MCAP logs).
 
+pub mod ipc;
+pub mod mcap_io;
+pub mod messages;
+pub mod pipeline;
+pub mod proto;
 mod session;
 
 pub use session::{MinWeight, Reconstructor, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
+
+use crate::scene::GaussianScene;
+
+/// What a source delivers to the pipeline.
+pub enum Input {
+    /// A (new or replacement) Gaussian scene.
+    Scene(GaussianScene),
+    /// A view to integrate.
+    View(ViewFrame),
+    /// Something that arrived but could not be decoded: counted and reported, never
+    /// silently dropped.
+    Rejected { sequence: u64, reason: String },
+}

@@ -1,0 +1,260 @@
+//! MCAP recording and replay of scenes, views and meshes (protobuf, schemas embedded).
+//!
+//! Topics: `/scene` (`anygs2mesh.GaussianScene`), `/camera/pose`
+//! (`foxglove.FrameTransform`), `/camera/rgb` and `/camera/depth` (`foxglove.RawImage`,
+//! `rgb8` / `32FC1`), `/camera/calibration` (`foxglove.CameraCalibration`), `/mesh`
+//! (`foxglove.SceneUpdate`). The messages of one view share the MCAP `sequence`; a view is
+//! complete when both its pose and its calibration have been read (images must come
+//! before the later of the two). Every view ends an MCAP chunk, so a recording cut off by a
+//! crash keeps every complete view before the cut: the session log (`--record`) is a
+//! write-ahead log.
+
+use super::messages::*;
+use super::proto::schema::descriptor_set_for;
+use super::{Input, ViewFrame};
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::fusion::Mesh;
+use crate::render::RenderOutput;
+use crate::scene::GaussianScene;
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+pub const TOPIC_SCENE: &str = "/scene";
+pub const TOPIC_POSE: &str = "/camera/pose";
+pub const TOPIC_RGB: &str = "/camera/rgb";
+pub const TOPIC_DEPTH: &str = "/camera/depth";
+pub const TOPIC_CALIBRATION: &str = "/camera/calibration";
+pub const TOPIC_MESH: &str = "/mesh";
+
+/// Writes an MCAP recording.
+pub struct Recorder {
+    path: PathBuf,
+    w: mcap::Writer<BufWriter<File>>,
+    channels: HashMap<&'static str, u16>,
+}
+
+impl Recorder {
+    /// Creates `path` (zstd chunks) with every channel declared.
+    pub fn create(path: &Path) -> Result<Self> {
+        let mcap_err = |e: mcap::McapError| Error::input(path, format!("MCAP write error: {e}"));
+        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("")
+            .library("anygs2mesh")
+            .create(BufWriter::new(file))
+            .map_err(mcap_err)?;
+        let mut channels = HashMap::new();
+        for (topic, schema) in [
+            (TOPIC_SCENE, "anygs2mesh.GaussianScene"),
+            (TOPIC_POSE, "foxglove.FrameTransform"),
+            (TOPIC_RGB, "foxglove.RawImage"),
+            (TOPIC_DEPTH, "foxglove.RawImage"),
+            (TOPIC_CALIBRATION, "foxglove.CameraCalibration"),
+            (TOPIC_MESH, "foxglove.SceneUpdate"),
+        ] {
+            let sid = w.add_schema(schema, "protobuf", &descriptor_set_for(schema)).map_err(mcap_err)?;
+            let cid = w.add_channel(sid, topic, "protobuf", &BTreeMap::new()).map_err(mcap_err)?;
+            channels.insert(topic, cid);
+        }
+        Ok(Recorder { path: path.to_path_buf(), w, channels })
+    }
+
+    fn put(&mut self, topic: &str, sequence: u64, t_ns: u64, data: &[u8]) -> Result<()> {
+        let header = mcap::records::MessageHeader { channel_id: self.channels[topic], sequence: sequence as u32, log_time: t_ns, publish_time: t_ns };
+        self.w.write_to_known_channel(&header, data).map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))
+    }
+
+    fn end_chunk(&mut self) -> Result<()> {
+        self.w.flush().map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))
+    }
+
+    pub fn write_scene(&mut self, scene: &GaussianScene, sequence: u64, t_ns: u64) -> Result<()> {
+        self.put(TOPIC_SCENE, sequence, t_ns, &encode_scene(scene, sequence, t_ns))?;
+        self.end_chunk()
+    }
+
+    /// Writes a view (pose, images if it carries priors, calibration) and ends the chunk.
+    pub fn write_view(&mut self, v: &ViewFrame, t_ns: u64) -> Result<()> {
+        let c = &v.camera;
+        self.put(TOPIC_POSE, v.sequence, t_ns, &encode_pose(c, t_ns))?;
+        if let Some(p) = &v.priors {
+            self.put(TOPIC_RGB, v.sequence, t_ns, &encode_image(c.width, c.height, "rgb8", c.width * 3, &p.rgb_u8(), t_ns))?;
+            let d: Vec<u8> = p.masked_depth(crate::render::DepthChoice::Median).iter().flat_map(|x| x.to_le_bytes()).collect();
+            self.put(TOPIC_DEPTH, v.sequence, t_ns, &encode_image(c.width, c.height, "32FC1", c.width * 4, &d, t_ns))?;
+        }
+        self.put(TOPIC_CALIBRATION, v.sequence, t_ns, &encode_calibration(c, t_ns))?;
+        self.end_chunk()
+    }
+
+    pub fn write_mesh(&mut self, mesh: &Mesh, sequence: u64, t_ns: u64) -> Result<()> {
+        self.put(TOPIC_MESH, sequence, t_ns, &encode_mesh(mesh, t_ns))?;
+        self.end_chunk()
+    }
+
+    /// Writes the summary and closes the file.
+    pub fn finish(mut self) -> Result<()> {
+        self.w.finish().map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))?;
+        Ok(())
+    }
+}
+
+#[derive(Default)]
+struct PendingView {
+    pose: Option<(glam::Mat3, glam::Vec3)>,
+    intr: Option<(u32, u32, [f32; 4])>,
+    rgb: Option<Vec<u8>>,
+    depth: Option<Vec<f32>>,
+}
+
+/// What a replay did.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayStats {
+    pub messages: usize,
+    pub scenes: usize,
+    pub views: usize,
+    pub rejected: usize,
+    /// Set when the file is damaged: what went wrong and where; everything before it was
+    /// delivered.
+    pub damaged: Option<String>,
+}
+
+/// Priors from a view's own images: RGB and depth (mask = depth > 0).
+fn priors_from_images(w: u32, h: u32, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> RenderOutput {
+    let n = (w * h) as usize;
+    let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0 && d.is_finite()).collect();
+    let depth: Vec<f32> = depth.iter().zip(&mask).map(|(&d, &m)| if m { d } else { 0.0 }).collect();
+    let rgb = match rgb {
+        Some(b) => b.iter().map(|&v| v as f32 / 255.0).collect(),
+        None => vec![0.5; n * 3],
+    };
+    RenderOutput {
+        width: w,
+        height: h,
+        rgb,
+        alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
+        depth_expected: depth.clone(),
+        depth_median: depth,
+        normal: vec![0.0; n * 3],
+        mask,
+        visible: 0,
+        intersections: 0,
+    }
+}
+
+/// Replays `path`, sending every scene and view to `emit` in recording order; a view that
+/// cannot be decoded is sent as [`Input::Rejected`]. Stops early (returning what it
+/// delivered) if `emit` returns false. A damaged file ends the replay with
+/// `stats.damaged` set; a file that is not MCAP at all is an error.
+pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<ReplayStats> {
+    let bytes = crate::error::read_file(path)?;
+    if !bytes.starts_with(b"\x89MCAP0\r\n") {
+        return Err(Error::input(path, "not an MCAP file (it does not start with the MCAP magic)"));
+    }
+    // A file cut off mid-write has no end magic: read what is there.
+    let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+    let stream = mcap::MessageStream::new_with_options(&bytes, opts)
+        .map_err(|e| Error::input(path, format!("not a readable MCAP file: {e}")))?;
+    let mut st = ReplayStats::default();
+    let mut pending: BTreeMap<u64, PendingView> = BTreeMap::new();
+    let name = path.display().to_string();
+    for msg in stream {
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e) => {
+                st.damaged = Some(format!(
+                    "{name}: damaged or truncated after {} messages ({} views delivered): {e}",
+                    st.messages, st.views
+                ));
+                break;
+            }
+        };
+        st.messages += 1;
+        let seq = msg.sequence as u64;
+        let topic = msg.channel.topic.as_str();
+        let reject = |reason: String| Input::Rejected { sequence: seq, reason: format!("{name}: {topic} sequence {seq}: {reason}") };
+        if topic == TOPIC_SCENE {
+            match decode_scene(&msg.data, &name) {
+                Ok(s) => {
+                    st.scenes += 1;
+                    if !emit(Input::Scene(s)) {
+                        return Ok(st);
+                    }
+                }
+                Err(r) => {
+                    st.rejected += 1;
+                    if !emit(reject(r)) {
+                        return Ok(st);
+                    }
+                }
+            }
+            continue;
+        }
+        let pv = pending.entry(seq).or_default();
+        let res: Result<(), String> = match topic {
+            TOPIC_POSE => decode_pose(&msg.data).map(|p| pv.pose = Some(p)),
+            TOPIC_CALIBRATION => decode_calibration(&msg.data).map(|k| pv.intr = Some(k)),
+            TOPIC_RGB => decode_image(&msg.data).and_then(|im| {
+                if im.encoding != "rgb8" {
+                    return Err(format!("expected rgb8, got {}", im.encoding));
+                }
+                pv.rgb = Some(im.data.to_vec());
+                Ok(())
+            }),
+            TOPIC_DEPTH => decode_image(&msg.data).and_then(|im| {
+                if im.encoding != "32FC1" {
+                    return Err(format!("expected 32FC1, got {}", im.encoding));
+                }
+                pv.depth = Some(im.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect());
+                Ok(())
+            }),
+            _ => Ok(()), // other topics (our /mesh output, foreign channels) are not inputs
+        };
+        if let Err(r) = res {
+            pending.remove(&seq);
+            st.rejected += 1;
+            if !emit(reject(r)) {
+                return Ok(st);
+            }
+            continue;
+        }
+        let complete = pending.get(&seq).is_some_and(|p| p.pose.is_some() && p.intr.is_some());
+        if complete {
+            let p = pending.remove(&seq).unwrap();
+            let ((rot, centre), (w, h, k)) = (p.pose.unwrap(), p.intr.unwrap());
+            let camera = Camera::from_cam_to_world(format!("view_{seq:05}"), w, h, k, rot, centre);
+            if let Err(m) = camera.validate() {
+                st.rejected += 1;
+                if !emit(reject(format!("invalid camera: {m}"))) {
+                    return Ok(st);
+                }
+                continue;
+            }
+            let priors = match p.depth {
+                Some(d) if d.len() == (w * h) as usize && p.rgb.as_ref().is_none_or(|r| r.len() == (w * h * 3) as usize) => {
+                    Some(priors_from_images(w, h, p.rgb, d))
+                }
+                Some(_) => {
+                    st.rejected += 1;
+                    if !emit(reject(format!("image size does not match the calibration ({w}x{h})"))) {
+                        return Ok(st);
+                    }
+                    continue;
+                }
+                None => None,
+            };
+            st.views += 1;
+            if !emit(Input::View(ViewFrame { sequence: seq, camera, priors })) {
+                return Ok(st);
+            }
+        }
+    }
+    for (seq, _) in pending {
+        st.rejected += 1;
+        emit(Input::Rejected { sequence: seq, reason: format!("{name}: view {seq} is incomplete (needs a pose and a calibration)") });
+    }
+    Ok(st)
+}

@@ -1,0 +1,289 @@
+//! The staged streaming pipeline: source -> priors -> fusion + meshing -> sinks, each on
+//! its own thread, joined by bounded crossbeam channels (backpressure: a slow stage makes
+//! the ones before it wait; nothing is queued without bound and nothing is dropped).
+//! View i+1 renders while view i fuses.
+
+use super::mcap_io::Recorder;
+use super::session::{Reconstructor, SessionConfig, StepReport};
+use super::{Input, ViewFrame};
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::fusion::Mesh;
+use crate::render::{RenderOutput, RenderSettings, render};
+use crate::scene::GaussianScene;
+use crossbeam::channel::{Receiver, Sender, bounded};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// One integrated view, as the sinks see it.
+pub struct Step {
+    pub report: StepReport,
+    pub camera: Camera,
+    pub priors: RenderOutput,
+    /// The depth that was fused (`H x W`, 0 = invalid).
+    pub fused_depth: Vec<f32>,
+    /// The whole partial mesh after this view (when a sink asked for it).
+    pub mesh: Option<Arc<Mesh>>,
+}
+
+/// A consumer of steps (iceoryx2 mesh publisher, Rerun, MCAP mesh log, ...).
+pub trait Sink {
+    /// Whether `on_step` needs the assembled mesh.
+    fn needs_mesh(&self) -> bool;
+    fn on_step(&mut self, step: &Step) -> Result<()>;
+    /// Called once at the end of the stream with the final mesh.
+    fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// What the whole run did.
+#[derive(Debug, Clone, Default)]
+pub struct PipelineReport {
+    pub views_integrated: u64,
+    pub scenes: u64,
+    /// `(sequence, reason)` of every view or scene that was not integrated.
+    pub rejected: Vec<(u64, String)>,
+    pub steps: Vec<StepReport>,
+}
+
+/// Pipeline settings.
+pub struct PipelineConfig {
+    /// Fusion settings, or `None` to derive them from the first scene.
+    pub session: Option<SessionConfig>,
+    /// Applied to a derived configuration (CLI overrides).
+    pub adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
+    pub render: RenderSettings,
+    /// Views held while no scene has arrived (beyond that they are rejected).
+    pub hold_views: usize,
+    /// Write-ahead log of every received scene and view.
+    pub record: Option<Recorder>,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        PipelineConfig { session: None, adjust: Box::new(|_| {}), render: RenderSettings::default(), hold_views: 64, record: None }
+    }
+}
+
+enum Fused {
+    Scene(Arc<GaussianScene>),
+    View(ViewFrame),
+    Rejected(u64, String),
+}
+
+/// Runs `source` (which sends inputs until its stream ends or `stop` is set) through the
+/// pipeline into `sinks`. Returns the final mesh and the report. Rejected inputs are
+/// counted, logged with their sequence number and reason, and never stop the session.
+pub fn run(
+    source: impl FnOnce(Sender<Input>, &AtomicBool) -> Result<()> + Send,
+    config: PipelineConfig,
+    sinks: &mut [Box<dyn Sink + '_>],
+    stop: &AtomicBool,
+) -> Result<(Mesh, PipelineReport)> {
+    let (tx_in, rx_in) = bounded::<Input>(4);
+    let (tx_fuse, rx_fuse) = bounded::<Fused>(2);
+    let (tx_out, rx_out) = bounded::<std::result::Result<Step, (u64, String)>>(2);
+    let want_mesh = sinks.iter().any(|s| s.needs_mesh());
+    let PipelineConfig { session, adjust, render: rs, hold_views, record } = config;
+    std::thread::scope(|sc| {
+        let src = sc.spawn(move || source(tx_in, stop));
+        let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, rs, hold_views, record));
+        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, want_mesh));
+        // Sinks on this thread.
+        let mut report = PipelineReport::default();
+        let mut sink_err = None;
+        for item in rx_out.iter() {
+            match item {
+                Ok(step) => {
+                    report.views_integrated += 1;
+                    for s in sinks.iter_mut() {
+                        if let Err(e) = s.on_step(&step) {
+                            tracing::error!("sink failed at view {}: {e}", step.report.sequence);
+                            sink_err.get_or_insert(e);
+                        }
+                    }
+                    report.steps.push(step.report);
+                }
+                Err((seq, reason)) => {
+                    tracing::warn!("rejected input {seq}: {reason}");
+                    report.rejected.push((seq, reason));
+                }
+            }
+        }
+        let src_res = src.join().map_err(|_| Error::Config("the source thread panicked".into()))?;
+        let scenes = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
+        let session = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
+        report.scenes = scenes;
+        let mesh = session.map(|s| s.mesh()).unwrap_or_default();
+        for s in sinks.iter_mut() {
+            s.finish(&mesh)?;
+        }
+        if let Some(e) = sink_err {
+            return Err(e);
+        }
+        // A source error (e.g. a damaged file) is reported after everything before it was
+        // integrated and the final mesh was handed to the sinks.
+        src_res.map(|_| (mesh, report.clone())).or_else(|e| {
+            tracing::error!("source stopped: {e}");
+            Err(e)
+        })
+    })
+}
+
+fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold: usize, mut record: Option<Recorder>) -> Result<u64> {
+    let mut scene: Option<Arc<GaussianScene>> = None;
+    let mut held: Vec<ViewFrame> = vec![];
+    let mut scenes = 0;
+    let t0 = std::time::Instant::now();
+    let now = || t0.elapsed().as_nanos() as u64;
+    let process = |v: ViewFrame, scene: &Option<Arc<GaussianScene>>, tx: &Sender<Fused>| -> bool {
+        let mut v = v;
+        if v.priors.is_none() {
+            let s = scene.as_ref().expect("views wait for a scene");
+            v.priors = Some(render(s, &v.camera, &rs));
+        }
+        tx.send(Fused::View(v)).is_ok()
+    };
+    for input in rx.iter() {
+        match input {
+            Input::Scene(s) => {
+                if let Some(r) = record.as_mut() {
+                    r.write_scene(&s, scenes, now())?;
+                }
+                scenes += 1;
+                let s = Arc::new(s);
+                scene = Some(s.clone());
+                if tx.send(Fused::Scene(s)).is_err() {
+                    break;
+                }
+                for v in held.drain(..) {
+                    if !process(v, &scene, &tx) {
+                        break;
+                    }
+                }
+            }
+            Input::View(v) => {
+                if let Some(r) = record.as_mut() {
+                    r.write_view(&v, now())?;
+                }
+                if scene.is_none() && v.priors.is_none() {
+                    if held.len() < hold {
+                        tracing::info!("view {} arrived before any scene: held until the scene arrives", v.sequence);
+                        held.push(v);
+                    } else {
+                        let _ = tx.send(Fused::Rejected(
+                            v.sequence,
+                            format!("no scene received yet and {hold} views already held: publish the scene first"),
+                        ));
+                    }
+                    continue;
+                }
+                if !process(v, &scene, &tx) {
+                    break;
+                }
+            }
+            Input::Rejected { sequence, reason } => {
+                let _ = tx.send(Fused::Rejected(sequence, reason));
+            }
+        }
+    }
+    for v in held {
+        let _ = tx.send(Fused::Rejected(v.sequence, "the stream ended before any scene arrived".into()));
+    }
+    if let Some(r) = record {
+        r.finish()?;
+    }
+    Ok(scenes)
+}
+
+fn fusion_stage(
+    rx: Receiver<Fused>,
+    tx: Sender<std::result::Result<Step, (u64, String)>>,
+    mut config: Option<SessionConfig>,
+    adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
+    want_mesh: bool,
+) -> Result<Option<Reconstructor>> {
+    let mut session: Option<Reconstructor> = None;
+    for item in rx.iter() {
+        match item {
+            Fused::Scene(s) => {
+                if session.is_none() {
+                    let cfg = match config.take() {
+                        Some(c) => c,
+                        None => {
+                            let mut c = SessionConfig::for_scene(&s, &[]);
+                            adjust(&mut c);
+                            c
+                        }
+                    };
+                    tracing::info!("{}", super::describe_settings(&s, &cfg));
+                    session = Some(Reconstructor::new(cfg)?);
+                }
+            }
+            Fused::View(v) => {
+                let Some(sess) = session.as_mut() else {
+                    // Views that carry their own priors may come without a scene.
+                    let mut c = config.take().unwrap_or_else(|| default_config_for_view(&v));
+                    adjust(&mut c);
+                    session = Some(Reconstructor::new(c)?);
+                    let sess = session.as_mut().unwrap();
+                    if !push(sess, v, &tx, want_mesh) {
+                        break;
+                    }
+                    continue;
+                };
+                if !push(sess, v, &tx, want_mesh) {
+                    break;
+                }
+            }
+            Fused::Rejected(seq, r) => {
+                let _ = tx.send(Err((seq, r)));
+            }
+        }
+    }
+    Ok(session)
+}
+
+/// Settings for a stream without a scene: sized from the first view's depth range.
+fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
+    let p = v.priors.as_ref().expect("only views with priors come without a scene");
+    let far = p.depth_median.iter().copied().fold(0f32, f32::max).max(1e-3);
+    let extent = far; // a view's depth range bounds the visible extent
+    let tsdf = crate::fusion::TsdfConfig::for_extent(extent, 2.0 * far);
+    SessionConfig {
+        mesh: crate::fusion::MeshSettings::for_truncation(tsdf.truncation),
+        tsdf,
+        min_weight: super::MinWeight::Auto,
+        render: RenderSettings::default(),
+        depth: Default::default(),
+    }
+}
+
+fn push(sess: &mut Reconstructor, v: ViewFrame, tx: &Sender<std::result::Result<Step, (u64, String)>>, want_mesh: bool) -> bool {
+    let camera = v.camera.clone();
+    let seq = v.sequence;
+    let priors = v.priors.clone().expect("priors stage fills priors");
+    match sess.push_view(v) {
+        Ok(report) => {
+            let fused_depth = sess.config().depth.select(&priors);
+            let mesh = want_mesh.then(|| Arc::new(sess.mesh()));
+            tx.send(Ok(Step { report, camera, priors, fused_depth, mesh })).is_ok()
+        }
+        Err(e) => tx.send(Err((seq, e.to_string()))).is_ok(),
+    }
+}
+
+/// A shared stop flag set by Ctrl-C (SIGINT/SIGTERM): sources end their stream, the
+/// pipeline flushes and the final mesh is written.
+pub fn install_ctrlc() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        if s.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nstopping: finishing the views in flight and writing the mesh (Ctrl-C again to abort)");
+    });
+    stop
+}

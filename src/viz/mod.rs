@@ -1,0 +1,5 @@
+//! Visualisation sinks.
+
+mod rerun_sink;
+
+pub use rerun_sink::{RerunSink, RerunTarget};

@@ -1,0 +1,112 @@
+//! The Rerun sink: one time step (`view` sequence) per integrated view with the camera
+//! pose and pinhole, the RGB prior, the prior depth, the fused depth, the partial mesh as
+//! `Mesh3D` with vertex colours and normals, and per-stage timings as scalars.
+//!
+//! Entities: `world/camera` (Transform3D + Pinhole, OpenCV RDF axes),
+//! `world/camera/rgb`, `world/camera/depth_prior`, `world/camera/depth_fused`,
+//! `world/mesh`, `timings/{priors,depth,fusion,meshing}_ms`, `stats/triangles`.
+
+use crate::error::{Error, Result};
+use crate::fusion::Mesh;
+use crate::stream::pipeline::{Sink, Step};
+use std::path::PathBuf;
+
+/// Where the recording goes.
+#[derive(Debug, Clone)]
+pub enum RerunTarget {
+    /// An `.rrd` file to open later with `rerun FILE.rrd`.
+    File(PathBuf),
+    /// A running viewer (`rerun` started by the user) at this gRPC URL, or the default.
+    Connect(Option<String>),
+    /// Spawn a local viewer (needs the `rerun` binary on PATH).
+    Spawn,
+}
+
+/// Logs every step to Rerun.
+pub struct RerunSink {
+    rec: rerun::RecordingStream,
+}
+
+fn rr(e: impl std::fmt::Display) -> Error {
+    Error::Config(format!("rerun: {e}"))
+}
+
+impl RerunSink {
+    pub fn new(target: &RerunTarget) -> Result<Self> {
+        let b = rerun::RecordingStreamBuilder::new("anygs2mesh");
+        let rec = match target {
+            RerunTarget::File(p) => b.save(p).map_err(rr)?,
+            RerunTarget::Connect(url) => match url {
+                Some(u) => b.connect_grpc_opts(u.clone()).map_err(rr)?,
+                None => b.connect_grpc().map_err(rr)?,
+            },
+            RerunTarget::Spawn => b.spawn().map_err(rr)?,
+        };
+        rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_DOWN()).map_err(rr)?;
+        Ok(RerunSink { rec })
+    }
+
+    fn depth(&self, path: &str, d: &[f32], w: u32, h: u32) -> Result<()> {
+        let bytes: Vec<u8> = d.iter().flat_map(|v| v.to_le_bytes()).collect();
+        self.rec
+            .log(path, &rerun::DepthImage::from_data_type_and_bytes(bytes, [w, h], rerun::ChannelDatatype::F32).with_meter(1.0))
+            .map_err(rr)
+    }
+
+    fn mesh(&self, m: &Mesh) -> Result<()> {
+        let colors: Vec<rerun::Color> = m
+            .colors
+            .iter()
+            .map(|c| {
+                let [r, g, b] = c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
+                rerun::Color::from_rgb(r, g, b)
+            })
+            .collect();
+        let mut a = rerun::Mesh3D::new(m.positions.iter().map(|p| p.to_array())).with_triangle_indices(m.triangles.iter().copied());
+        if m.normals.len() == m.positions.len() {
+            a = a.with_vertex_normals(m.normals.iter().map(|n| n.to_array()));
+        }
+        if colors.len() == m.positions.len() {
+            a = a.with_vertex_colors(colors);
+        }
+        self.rec.log("world/mesh", &a).map_err(rr)
+    }
+}
+
+impl Sink for RerunSink {
+    fn needs_mesh(&self) -> bool {
+        true
+    }
+
+    fn on_step(&mut self, s: &Step) -> Result<()> {
+        let rec = &self.rec;
+        rec.set_time_sequence("view", s.report.sequence as i64);
+        let c = &s.camera;
+        let c2w = glam::Quat::from_mat3(&c.rotation.transpose());
+        rec.log("world/camera", &rerun::Transform3D::from_translation_rotation(c.centre(), c2w)).map_err(rr)?;
+        rec.log(
+            "world/camera",
+            &rerun::Pinhole::from_focal_length_and_resolution([c.fx, c.fy], [c.width as f32, c.height as f32])
+                .with_principal_point([c.cx, c.cy])
+                .with_camera_xyz(rerun::components::ViewCoordinates::RDF)
+                .with_image_plane_distance(0.2),
+        )
+        .map_err(rr)?;
+        rec.log("world/camera/rgb", &rerun::Image::from_rgb24(s.priors.rgb_u8(), [c.width, c.height])).map_err(rr)?;
+        self.depth("world/camera/depth_prior", &s.priors.depth_median, c.width, c.height)?;
+        self.depth("world/camera/depth_fused", &s.fused_depth, c.width, c.height)?;
+        if let Some(m) = &s.mesh {
+            self.mesh(m)?;
+        }
+        let t = &s.report.timings;
+        for (name, v) in [("priors_ms", t.priors_ms), ("depth_ms", t.depth_ms), ("fusion_ms", t.fusion_ms), ("meshing_ms", t.meshing_ms)] {
+            rec.log(format!("timings/{name}"), &rerun::Scalars::single(v)).map_err(rr)?;
+        }
+        rec.log("stats/triangles", &rerun::Scalars::single(s.report.mesh_triangles as f64)).map_err(rr)?;
+        Ok(())
+    }
+
+    fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
+        self.rec.flush_blocking().map_err(rr)
+    }
+}

@@ -1,0 +1,332 @@
+//! Streaming end to end: MCAP record/replay, the staged pipeline, damaged recordings,
+//! Rerun output, iceoryx2 (in-process, across processes, and from the Python example).
+
+use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
+use anygs2mesh::fusion::{IncrementalMesher, Mesh, read_mesh};
+use anygs2mesh::render::{RenderSettings, render};
+use anygs2mesh::scene::GaussianScene;
+use anygs2mesh::stream::ipc::{self, FrameHeader, TrainerPublisher};
+use anygs2mesh::stream::mcap_io::{Recorder, replay};
+use anygs2mesh::stream::pipeline::{self, PipelineConfig, PipelineReport, Sink};
+use anygs2mesh::stream::{Input, Reconstructor, SessionConfig, ViewFrame};
+use std::path::Path;
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+
+fn scene() -> GaussianScene {
+    anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 12_000, ..Default::default() })
+}
+
+fn cams(s: &GaussianScene, n: usize) -> Vec<Camera> {
+    let (lo, hi) = s.robust_bounds(0.005);
+    orbit_cameras(lo, hi, &OrbitSpec { count: n, width: 96, height: 80, ..Default::default() })
+}
+
+fn record(path: &Path, s: &GaussianScene, cams: &[Camera], priors: bool) {
+    let mut r = Recorder::create(path).unwrap();
+    r.write_scene(s, 0, 0).unwrap();
+    for (i, c) in cams.iter().enumerate() {
+        let p = priors.then(|| render(s, c, &RenderSettings::default()));
+        r.write_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: p }, (i as u64 + 1) * 1000).unwrap();
+    }
+    r.finish().unwrap();
+}
+
+fn run_replay(path: &Path) -> (Mesh, PipelineReport, anygs2mesh::Result<()>) {
+    let stop = AtomicBool::new(false);
+    let p = path.to_path_buf();
+    let mut sinks: Vec<Box<dyn Sink>> = vec![];
+    let mut outcome = Ok(());
+    let res = pipeline::run(
+        move |tx, _| {
+            let st = replay(&p, |i| tx.send(i).is_ok())?;
+            match st.damaged {
+                Some(d) => Err(anygs2mesh::Error::Config(d)),
+                None => Ok(()),
+            }
+        },
+        PipelineConfig::default(),
+        &mut sinks,
+        &stop,
+    );
+    let (mesh, report) = match res {
+        Ok(r) => r,
+        Err(e) => {
+            outcome = Err(e);
+            (Mesh::default(), PipelineReport::default())
+        }
+    };
+    (mesh, report, outcome)
+}
+
+#[test]
+fn mcap_round_trip_preserves_scene_cameras_and_priors() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.mcap");
+    let s = scene();
+    let cs = cams(&s, 5);
+    record(&p, &s, &cs, true);
+    let mut got = vec![];
+    let st = replay(&p, |i| {
+        got.push(i);
+        true
+    })
+    .unwrap();
+    assert_eq!((st.scenes, st.views, st.rejected, st.damaged.is_none()), (1, 5, 0, true));
+    let Input::Scene(s2) = &got[0] else { panic!("scene first") };
+    assert_eq!(s2.means, s.means);
+    assert_eq!(s2.sh, s.sh);
+    for (k, c) in cs.iter().enumerate() {
+        let Input::View(v) = &got[k + 1] else { panic!("view") };
+        assert_eq!(v.sequence, k as u64);
+        assert!(v.camera.rotation.abs_diff_eq(c.rotation, 1e-5) && v.camera.translation.abs_diff_eq(c.translation, 1e-5));
+        assert_eq!((v.camera.fx, v.camera.cx, v.camera.width), (c.fx, c.cx, c.width));
+        let want = render(&s, c, &RenderSettings::default());
+        let pr = v.priors.as_ref().unwrap();
+        assert_eq!(pr.depth_median, want.masked_depth(anygs2mesh::render::DepthChoice::Median));
+        assert_eq!(pr.rgb.iter().map(|v| (v * 255.0).round() as u8).collect::<Vec<_>>(), want.rgb_u8());
+    }
+}
+
+#[test]
+fn replay_is_deterministic_and_equals_the_batch_session() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.mcap");
+    let s = scene();
+    let cs = cams(&s, 8);
+    record(&p, &s, &cs, false);
+    let (m1, r1, o1) = run_replay(&p);
+    let (m2, _, _) = run_replay(&p);
+    o1.unwrap();
+    assert_eq!(r1.views_integrated, 8);
+    assert!(m1.triangles.len() > 1000);
+    assert!(m1 == m2, "two replays of one recording differ");
+    // Batch: the same inputs (as recorded: poses pass through quaternions) pushed through
+    // one session on this thread.
+    let mut inputs = vec![];
+    replay(&p, |i| {
+        inputs.push(i);
+        true
+    })
+    .unwrap();
+    let Input::Scene(s) = inputs.remove(0) else { panic!() };
+    assert_eq!(cs.len(), inputs.len());
+    let mut sess = Reconstructor::new(SessionConfig::for_scene(&s, &[])).unwrap();
+    sess.set_scene(s.clone());
+    for i in inputs {
+        let Input::View(v) = i else { panic!() };
+        sess.push_view(v).unwrap();
+    }
+    assert!(sess.mesh() == m1, "streaming through the pipeline differs from batch");
+    // And the incremental mesh equals a full re-mesh of the final volume.
+    let full = IncrementalMesher::full(sess.tsdf(), &sess.config().mesh);
+    assert_eq!(full.canonical_triangles(), sess.mesher().canonical_triangles());
+}
+
+#[test]
+fn damaged_recordings_keep_the_views_before_the_damage() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.mcap");
+    // A small scene, so that the views (not the scene) make up most of the file.
+    let s = anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 1500, ..Default::default() });
+    record(&p, &s, &cams(&s, 10), true);
+    let bytes = std::fs::read(&p).unwrap();
+    // Truncated at 70 %.
+    let t = dir.path().join("trunc.mcap");
+    std::fs::write(&t, &bytes[..bytes.len() * 7 / 10]).unwrap();
+    let mut views = 0;
+    let st = replay(&t, |i| {
+        views += matches!(i, Input::View(_)) as usize;
+        true
+    })
+    .unwrap();
+    let d = st.damaged.expect("truncation is reported");
+    assert!(d.contains("trunc.mcap") && d.contains("views delivered"), "{d}");
+    assert!(views >= 3 && views < 10, "{views} views before the cut");
+    let (mesh, _, outcome) = run_replay(&t);
+    assert!(outcome.is_err(), "the damage is reported as an error");
+    let _ = mesh;
+    // Corrupted in the middle: an error or rejected views, never a panic.
+    let mut c = bytes.clone();
+    let mid = c.len() / 2;
+    for b in &mut c[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let cp = dir.path().join("corrupt.mcap");
+    std::fs::write(&cp, &c).unwrap();
+    let mut n = 0;
+    let st = replay(&cp, |i| {
+        n += matches!(i, Input::View(_)) as usize;
+        true
+    })
+    .unwrap();
+    assert!(st.damaged.is_some() || st.rejected > 0, "{st:?}");
+    assert!(n >= 1);
+    // Not an MCAP file at all.
+    let bad = dir.path().join("bad.mcap");
+    std::fs::write(&bad, b"hello").unwrap();
+    let e = replay(&bad, |_| true).unwrap_err().to_string();
+    assert!(e.contains("bad.mcap"), "{e}");
+}
+
+#[test]
+fn rrd_holds_one_mesh_per_view() {
+    use rerun::external::re_log_encoding::DecoderApp;
+    use rerun::log::{Chunk, LogMsg};
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("t.rrd");
+    let s = scene();
+    let cs = cams(&s, 4);
+    {
+        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap())];
+        let stop = AtomicBool::new(false);
+        let sc = s.clone();
+        pipeline::run(
+            move |tx, _| {
+                tx.send(Input::Scene(sc)).ok();
+                for (i, c) in cs.into_iter().enumerate() {
+                    tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
+                }
+                Ok(())
+            },
+            PipelineConfig::default(),
+            &mut sinks,
+            &stop,
+        )
+        .unwrap();
+    }
+    let mut rows = std::collections::BTreeMap::<String, usize>::new();
+    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(std::fs::File::open(&rrd).unwrap())) {
+        if let LogMsg::ArrowMsg(_, m) = msg.unwrap() {
+            let c = Chunk::from_arrow_msg(&m).unwrap();
+            *rows.entry(c.entity_path().to_string()).or_default() += c.num_rows();
+        }
+    }
+    assert_eq!(rows.get("/world/mesh"), Some(&4), "{rows:?}");
+    for e in ["/world/camera/rgb", "/world/camera/depth_prior", "/world/camera/depth_fused", "/timings/fusion_ms"] {
+        assert_eq!(rows.get(e), Some(&4), "{e}: {rows:?}");
+    }
+}
+
+fn service_name(tag: &str) -> String {
+    format!("a2m-test-{}-{tag}", std::process::id())
+}
+
+#[test]
+fn malformed_iceoryx2_samples_are_rejected_and_counted() {
+    let name = service_name("malformed");
+    let s = scene();
+    let cs = cams(&s, 3);
+    let stop = AtomicBool::new(false);
+    let mut sinks: Vec<Box<dyn Sink>> = vec![];
+    let n2 = name.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let publisher = std::thread::spawn(move || {
+        ready_rx.recv().unwrap();
+        let p = TrainerPublisher::new(&n2).unwrap();
+        assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(10)));
+        p.publish_scene(&s, 0).unwrap();
+        let (h, pl) = ipc::encode_view(&ViewFrame { sequence: 0, camera: cs[0].clone(), priors: None });
+        p.publish_raw_view(h, &pl).unwrap();
+        p.publish_raw_view(FrameHeader { magic: 0xdead_beef, ..h }, &pl).unwrap();
+        p.publish_raw_view(FrameHeader { version: 9, sequence: 11, ..h }, &pl).unwrap();
+        p.publish_raw_view(FrameHeader { planes: ipc::PLANE_DEPTH_F32, sequence: 12, ..h }, &[0u8; 17]).unwrap();
+        let mut nan = h;
+        nan.intrinsics[0] = f32::NAN;
+        nan.sequence = 13;
+        p.publish_raw_view(nan, &pl).unwrap();
+        for (i, c) in cs.iter().enumerate().skip(1) {
+            p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+        }
+        assert!(p.end(std::time::Duration::from_secs(20)).unwrap(), "serve acknowledges the end");
+    });
+    let n3 = name.clone();
+    let (mesh, report) = pipeline::run(
+        move |tx, stop| {
+            ready_tx.send(()).unwrap();
+            ipc::serve(&n3, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
+        },
+        PipelineConfig::default(),
+        &mut sinks,
+        &stop,
+    )
+    .unwrap();
+    publisher.join().unwrap();
+    assert_eq!(report.views_integrated, 3, "{:?}", report.rejected);
+    assert_eq!(report.rejected.len(), 4, "{:?}", report.rejected);
+    let reasons: String = report.rejected.iter().map(|r| r.1.clone()).collect::<Vec<_>>().join("\n");
+    for want in ["magic", "version", "payload", "camera"] {
+        assert!(reasons.contains(want), "no '{want}' in {reasons}");
+    }
+    assert!(!mesh.triangles.is_empty());
+}
+
+fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_anygs2mesh")
+}
+
+#[test]
+fn iceoryx2_across_processes_gives_the_same_mesh_as_mcap() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sample = d.join("sample");
+    assert!(Command::new(bin()).args(["sample", "-o", sample.to_str().unwrap()]).status().unwrap().success());
+    let (scene, cams) = (sample.join("scene.ply"), sample.join("cameras.json"));
+    let name = service_name("procs");
+    // Record the views once; replay that recording (MCAP) and publish it over iceoryx2 to
+    // a server in another process: the same inputs through both transports.
+    let rec = d.join("r.mcap");
+    let r = Command::new(bin())
+        .args(["record", scene.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "--resolution", "120x90", "-o", rec.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let served = d.join("served.ply");
+    let mut server = Command::new(bin()).args(["serve", "--service", &name, "--idle-timeout", "30", "-o", served.to_str().unwrap()]).spawn().unwrap();
+    let p = Command::new(bin()).args(["publish", "--from", rec.to_str().unwrap(), "--service", &name]).output().unwrap();
+    assert!(p.status.success(), "publish: {}", String::from_utf8_lossy(&p.stderr));
+    assert!(String::from_utf8_lossy(&p.stderr).contains("published 24 views"), "{}", String::from_utf8_lossy(&p.stderr));
+    assert!(server.wait().unwrap().success());
+    let replayed = d.join("replayed.ply");
+    let o = Command::new(bin()).args(["replay", rec.to_str().unwrap(), "-o", replayed.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let a = read_mesh(&served).unwrap();
+    let b = read_mesh(&replayed).unwrap();
+    assert!(a.triangles.len() > 1000);
+    assert!(a.positions == b.positions && a.triangles == b.triangles, "iceoryx2 and MCAP meshes differ ({} vs {} triangles)", a.triangles.len(), b.triangles.len());
+}
+
+#[test]
+fn python_trainer_example_streams_into_serve() {
+    let python = std::env::var("ANYGS2MESH_PYTHON").unwrap_or_else(|_| "python3".into());
+    let probe = Command::new(&python).args(["-c", "import iceoryx2, numpy"]).output();
+    assert!(
+        probe.as_ref().is_ok_and(|o| o.status.success()),
+        "{python} cannot import iceoryx2 and numpy: run the tests with `bash scripts/test.sh`, which installs them in .venv-test"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sample = d.join("sample");
+    assert!(Command::new(bin()).args(["sample", "-o", sample.to_str().unwrap()]).status().unwrap().success());
+    let name = service_name("python");
+    let out = d.join("py.ply");
+    let server = Command::new(bin())
+        .args(["serve", "--service", &name, "--idle-timeout", "30", "-o", out.to_str().unwrap()])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/trainer_publisher.py");
+    let py = Command::new(&python)
+        .arg(example)
+        .args(["--service", &name, "--scene", sample.join("scene.ply").to_str().unwrap(), "--cameras", sample.join("cameras.json").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "python: {}", String::from_utf8_lossy(&py.stderr));
+    let so = server.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&so.stderr);
+    assert!(so.status.success() && log.contains("24 views in"), "serve: {log}");
+    let m = read_mesh(&out).unwrap();
+    let gt = anygs2mesh::synth::sample_scene().ground_truth(128);
+    let r = anygs2mesh::eval::evaluate(&m, &gt, &anygs2mesh::eval::EvalSettings { samples: 30_000, ..Default::default() });
+    assert!(r.fscore > 0.9, "{r:?}");
+}
