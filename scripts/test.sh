@@ -4,9 +4,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv-test
-if ! "$VENV/bin/python" -c "import iceoryx2, numpy" 2>/dev/null; then
+# PyPI iceoryx2 + numpy: the trainer-publisher example; mcap + mcap-protobuf-support:
+# decoding our recordings with the standard MCAP tools (schemas embedded in the file).
+if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf" 2>/dev/null; then
   python3 -m venv "$VENV"
-  "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy
+  "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0"
 fi
 export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
 cargo test --release --all-targets "$@"

@@ -330,3 +330,114 @@ fn python_trainer_example_streams_into_serve() {
     let r = anygs2mesh::eval::evaluate(&m, &gt, &anygs2mesh::eval::EvalSettings { samples: 30_000, ..Default::default() });
     assert!(r.fscore > 0.9, "{r:?}");
 }
+
+#[test]
+fn serve_survives_a_restarting_publisher_and_holds_views_sent_before_the_scene() {
+    let name = service_name("restart");
+    let s = scene();
+    let cs = cams(&s, 6);
+    let stop = AtomicBool::new(false);
+    let mut sinks: Vec<Box<dyn Sink>> = vec![];
+    let n2 = name.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let publisher = std::thread::spawn(move || {
+        ready_rx.recv().unwrap();
+        // First trainer process: two views before any scene, then it dies (no end).
+        {
+            let p = TrainerPublisher::new(&n2).unwrap();
+            assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(10)));
+            for (i, c) in cs.iter().enumerate().take(2) {
+                p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+            }
+            std::thread::sleep(std::time::Duration::from_millis(300));
+        }
+        // The trainer restarts: a new publisher sends the scene and the remaining views.
+        let p = TrainerPublisher::new(&n2).unwrap();
+        assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(10)));
+        p.publish_scene(&s, 0).unwrap();
+        for (i, c) in cs.iter().enumerate().skip(2) {
+            p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+        }
+        assert!(p.end(std::time::Duration::from_secs(20)).unwrap());
+    });
+    let (mesh, report) = pipeline::run(
+        move |tx, stop| {
+            ready_tx.send(()).unwrap();
+            ipc::serve(&name, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
+        },
+        PipelineConfig::default(),
+        &mut sinks,
+        &stop,
+    )
+    .unwrap();
+    publisher.join().unwrap();
+    assert_eq!(report.views_integrated, 6, "held views are integrated once the scene arrives: {:?}", report.rejected);
+    assert!(report.rejected.is_empty());
+    assert!(!mesh.triangles.is_empty());
+}
+
+#[test]
+fn ctrl_c_stops_serve_cleanly_and_writes_the_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("m.ply");
+    let name = service_name("ctrlc");
+    let s = scene();
+    let cs = cams(&s, 3);
+    let mut server = Command::new(bin()).args(["serve", "--service", &name, "-o", out.to_str().unwrap()]).spawn().unwrap();
+    let p = TrainerPublisher::new(&name).unwrap();
+    assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(20)));
+    p.publish_scene(&s, 0).unwrap();
+    for (i, c) in cs.iter().enumerate() {
+        p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+    }
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    // No end of stream: the user presses Ctrl-C.
+    assert!(Command::new("kill").args(["-INT", &server.id().to_string()]).status().unwrap().success());
+    let st = server.wait().unwrap();
+    assert!(st.success(), "{st:?}");
+    let m = read_mesh(&out).unwrap();
+    assert!(m.triangles.len() > 100);
+}
+
+#[test]
+fn proto_files_in_schemas_match_the_embedded_descriptors() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas");
+    for file in anygs2mesh::stream::proto::schema::all() {
+        let text = std::fs::read_to_string(root.join(file.path)).unwrap_or_else(|e| panic!("schemas/{}: {e}", file.path));
+        assert!(text.contains(&format!("package {};", file.package)), "{}", file.path);
+        for m in &file.messages {
+            assert!(text.contains(&format!("message {} {{", m.name)), "{}: message {}", file.path, m.name);
+            for f in &m.fields {
+                let needle = format!(" {} = {};", f.name, f.number);
+                assert!(text.contains(&needle), "schemas/{}: field '{}' = {} not declared", file.path, f.name, f.number);
+            }
+            // And nothing declared in the file is missing from the descriptor.
+            let declared = text.lines().filter(|l| l.trim_end().ends_with(';') && l.contains(" = ") && !l.trim_start().starts_with("syntax")).count();
+            assert_eq!(declared, file.messages.iter().map(|m| m.fields.len()).sum::<usize>(), "schemas/{}", file.path);
+        }
+    }
+}
+
+#[test]
+fn recordings_decode_with_the_standard_python_mcap_tools() {
+    let python = std::env::var("ANYGS2MESH_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/read_mcap.py");
+    let rec = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/sample.mcap");
+    let o = Command::new(&python).arg(&script).arg(&rec).output().expect("python runs");
+    assert!(
+        o.status.success(),
+        "{python} could not decode {}: {} (run the tests with `bash scripts/test.sh`, which installs mcap-protobuf-support)",
+        rec.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["counts"]["/camera/calibration"], 24, "{v}");
+    assert_eq!(v["counts"]["/scene"], 1);
+    assert_eq!(v["first"]["/camera/rgb"]["encoding"], "rgb8");
+    assert_eq!(v["first"]["/camera/depth"]["encoding"], "32FC1");
+    assert_eq!(v["first"]["/camera/pose"]["schema"], "foxglove.FrameTransform");
+    assert_eq!(v["first"]["/scene"]["count"], 40000);
+    let k: Vec<f64> = v["first"]["/camera/calibration"]["K"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert_eq!(k.len(), 9);
+    assert!(k[0] > 0.0 && k[8] == 1.0);
+}

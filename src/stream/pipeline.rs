@@ -68,7 +68,8 @@ impl Default for PipelineConfig {
 
 enum Fused {
     Scene(Arc<GaussianScene>),
-    View(ViewFrame),
+    /// A view with its priors, and the milliseconds spent rendering them (0 if it came with priors).
+    View(ViewFrame, f64),
     Rejected(u64, String),
 }
 
@@ -139,11 +140,12 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     let now = || t0.elapsed().as_nanos() as u64;
     let process = |v: ViewFrame, scene: &Option<Arc<GaussianScene>>, tx: &Sender<Fused>| -> bool {
         let mut v = v;
+        let t = std::time::Instant::now();
         if v.priors.is_none() {
             let s = scene.as_ref().expect("views wait for a scene");
             v.priors = Some(render(s, &v.camera, &rs));
         }
-        tx.send(Fused::View(v)).is_ok()
+        tx.send(Fused::View(v, t.elapsed().as_secs_f64() * 1e3)).is_ok()
     };
     for input in rx.iter() {
         match input {
@@ -221,19 +223,19 @@ fn fusion_stage(
                     session = Some(Reconstructor::new(cfg)?);
                 }
             }
-            Fused::View(v) => {
+            Fused::View(v, render_ms) => {
                 let Some(sess) = session.as_mut() else {
                     // Views that carry their own priors may come without a scene.
                     let mut c = config.take().unwrap_or_else(|| default_config_for_view(&v));
                     adjust(&mut c);
                     session = Some(Reconstructor::new(c)?);
                     let sess = session.as_mut().unwrap();
-                    if !push(sess, v, &tx, want_mesh) {
+                    if !push(sess, v, render_ms, &tx, want_mesh) {
                         break;
                     }
                     continue;
                 };
-                if !push(sess, v, &tx, want_mesh) {
+                if !push(sess, v, render_ms, &tx, want_mesh) {
                     break;
                 }
             }
@@ -260,12 +262,14 @@ fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
     }
 }
 
-fn push(sess: &mut Reconstructor, v: ViewFrame, tx: &Sender<std::result::Result<Step, (u64, String)>>, want_mesh: bool) -> bool {
+fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<Step, (u64, String)>>, want_mesh: bool) -> bool {
     let camera = v.camera.clone();
     let seq = v.sequence;
     let priors = v.priors.clone().expect("priors stage fills priors");
     match sess.push_view(v) {
-        Ok(report) => {
+        Ok(mut report) => {
+            // The priors were rendered by the priors stage, not inside push_view.
+            report.timings.priors_ms += render_ms;
             let fused_depth = sess.config().depth.select(&priors);
             let mesh = want_mesh.then(|| Arc::new(sess.mesh()));
             tx.send(Ok(Step { report, camera, priors, fused_depth, mesh })).is_ok()
