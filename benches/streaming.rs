@@ -95,7 +95,7 @@ fn main() {
         let mut lat = timed.latencies.clone();
         let med = median(&mut lat);
         let p90 = lat[(lat.len() * 9 / 10).min(lat.len() - 1)];
-        let mut col = |k: usize| median(&mut timed.stages.iter().map(|s| s[k]).collect::<Vec<_>>());
+        let col = |k: usize| median(&mut timed.stages.iter().map(|s| s[k]).collect::<Vec<_>>());
         let (pr, fu, me) = (col(0), col(2), col(3));
         let mode = if closed_loop { "one view in flight" } else { "all views queued" };
         println!("| {w}x{h} | {mode} | {n} | {:.2} | {med:.0} | {p90:.0} | {pr:.0} | {fu:.0} | {me:.0} |", n as f64 / secs);

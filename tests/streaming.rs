@@ -282,7 +282,11 @@ fn iceoryx2_across_processes_gives_the_same_mesh_as_mcap() {
         .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let served = d.join("served.ply");
-    let mut server = Command::new(bin()).args(["serve", "--service", &name, "--idle-timeout", "30", "-o", served.to_str().unwrap()]).spawn().unwrap();
+    let log = d.join("session.mcap");
+    let mut server = Command::new(bin())
+        .args(["serve", "--service", &name, "--idle-timeout", "30", "-o", served.to_str().unwrap(), "--record", log.to_str().unwrap()])
+        .spawn()
+        .unwrap();
     let p = Command::new(bin()).args(["publish", "--from", rec.to_str().unwrap(), "--service", &name]).output().unwrap();
     assert!(p.status.success(), "publish: {}", String::from_utf8_lossy(&p.stderr));
     assert!(String::from_utf8_lossy(&p.stderr).contains("published 24 views"), "{}", String::from_utf8_lossy(&p.stderr));
@@ -294,6 +298,12 @@ fn iceoryx2_across_processes_gives_the_same_mesh_as_mcap() {
     let b = read_mesh(&replayed).unwrap();
     assert!(a.triangles.len() > 1000);
     assert!(a.positions == b.positions && a.triangles == b.triangles, "iceoryx2 and MCAP meshes differ ({} vs {} triangles)", a.triangles.len(), b.triangles.len());
+    // The server's session log replays to the same mesh (the write-ahead log after a crash).
+    let relog = d.join("relog.ply");
+    let o = Command::new(bin()).args(["replay", log.to_str().unwrap(), "-o", relog.to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let c = read_mesh(&relog).unwrap();
+    assert!(a.positions == c.positions && a.triangles == c.triangles, "the session log does not reproduce the mesh");
 }
 
 #[test]

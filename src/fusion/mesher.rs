@@ -12,7 +12,7 @@ use super::mesh::Mesh;
 use super::tsdf::{BLOCK, BlockKey, Tsdf, VoxelBlock};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 /// A mesh vertex's identity: the grid edge it lies on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -116,7 +116,7 @@ impl IncrementalMesher {
         let mut keys: Vec<&BlockKey> = self.blocks.keys().collect();
         keys.sort_by_key(|k| (k.x, k.y, k.z));
         let mut mesh = Mesh::default();
-        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity(self.triangle_count());
+        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity_and_hasher(self.triangle_count(), Default::default());
         let mut edge_keys = Vec::new();
         for k in keys {
             let b = &self.blocks[k];

@@ -15,7 +15,7 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
-use std::collections::HashMap;
+use rustc_hash::FxHashMap as HashMap;
 
 /// Voxels per block edge.
 pub const BLOCK: i32 = 8;
@@ -147,7 +147,7 @@ impl Tsdf {
     /// An empty volume.
     pub fn new(config: TsdfConfig) -> Result<Self> {
         config.validate()?;
-        Ok(Tsdf { config, index: HashMap::new(), keys: vec![], blocks: vec![] })
+        Ok(Tsdf { config, index: HashMap::default(), keys: vec![], blocks: vec![] })
     }
 
     pub fn config(&self) -> &TsdfConfig {

@@ -131,6 +131,9 @@ fn progress_service(node: &Node<ipc::Service>, base: &str) -> Result<ProgressSer
         .map_err(|e| ipc_err("progress service")(&e))
 }
 
+// Payloads are little endian; on such hosts they are plain memory copies.
+const _: () = assert!(cfg!(target_endian = "little"), "the wire formats assume a little-endian host");
+
 fn f32s(v: impl IntoIterator<Item = f32>) -> Vec<u8> {
     v.into_iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -180,9 +183,10 @@ pub fn encode_view(v: &ViewFrame) -> (FrameHeader, Vec<u8>) {
 
 /// The header and payload of a mesh snapshot: positions f32x3, colours u8x3, indices u32x3.
 pub fn encode_mesh(m: &Mesh, sequence: u64) -> (FrameHeader, Vec<u8>) {
-    let mut p = f32s(m.positions.iter().flat_map(|v| v.to_array()));
+    let mut p = Vec::with_capacity(15 * m.positions.len() + 12 * m.triangles.len());
+    p.extend_from_slice(bytemuck::cast_slice::<glam::Vec3, u8>(&m.positions));
     p.extend(m.colors.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)));
-    p.extend(m.triangles.iter().flatten().flat_map(|i| i.to_le_bytes()));
+    p.extend_from_slice(bytemuck::cast_slice::<[u32; 3], u8>(&m.triangles));
     let h = FrameHeader {
         magic: MAGIC,
         version: VERSION,

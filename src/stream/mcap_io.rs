@@ -28,6 +28,8 @@ pub const TOPIC_RGB: &str = "/camera/rgb";
 pub const TOPIC_DEPTH: &str = "/camera/depth";
 pub const TOPIC_CALIBRATION: &str = "/camera/calibration";
 pub const TOPIC_MESH: &str = "/mesh";
+/// The exact camera (`anygs2mesh.ViewInfo`); replays prefer it to pose + calibration.
+pub const TOPIC_VIEW: &str = "/camera/view";
 
 /// Writes an MCAP recording.
 pub struct Recorder {
@@ -55,6 +57,7 @@ impl Recorder {
             (TOPIC_DEPTH, "foxglove.RawImage"),
             (TOPIC_CALIBRATION, "foxglove.CameraCalibration"),
             (TOPIC_MESH, "foxglove.SceneUpdate"),
+            (TOPIC_VIEW, "anygs2mesh.ViewInfo"),
         ] {
             let sid = w.add_schema(schema, "protobuf", &descriptor_set_for(schema)).map_err(mcap_err)?;
             let cid = w.add_channel(sid, topic, "protobuf", &BTreeMap::new()).map_err(mcap_err)?;
@@ -80,6 +83,7 @@ impl Recorder {
     /// Writes a view (pose, images if it carries priors, calibration) and ends the chunk.
     pub fn write_view(&mut self, v: &ViewFrame, t_ns: u64) -> Result<()> {
         let c = &v.camera;
+        self.put(TOPIC_VIEW, v.sequence, t_ns, &encode_view_info(c, v.sequence, t_ns))?;
         self.put(TOPIC_POSE, v.sequence, t_ns, &encode_pose(c, t_ns))?;
         if let Some(p) = &v.priors {
             self.put(TOPIC_RGB, v.sequence, t_ns, &encode_image(c.width, c.height, "rgb8", c.width * 3, &p.rgb_u8(), t_ns))?;
@@ -104,6 +108,7 @@ impl Recorder {
 
 #[derive(Default)]
 struct PendingView {
+    exact: Option<Camera>,
     pose: Option<(glam::Mat3, glam::Vec3)>,
     intr: Option<(u32, u32, [f32; 4])>,
     rgb: Option<Vec<u8>>,
@@ -195,6 +200,7 @@ pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<Replay
         }
         let pv = pending.entry(seq).or_default();
         let res: Result<(), String> = match topic {
+            TOPIC_VIEW => decode_view_info(&msg.data, format!("view_{seq:05}")).map(|c| pv.exact = Some(c)),
             TOPIC_POSE => decode_pose(&msg.data).map(|p| pv.pose = Some(p)),
             TOPIC_CALIBRATION => decode_calibration(&msg.data).map(|k| pv.intr = Some(k)),
             TOPIC_RGB => decode_image(&msg.data).and_then(|im| {
@@ -225,7 +231,11 @@ pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<Replay
         if complete {
             let p = pending.remove(&seq).unwrap();
             let ((rot, centre), (w, h, k)) = (p.pose.unwrap(), p.intr.unwrap());
-            let camera = Camera::from_cam_to_world(format!("view_{seq:05}"), w, h, k, rot, centre);
+            // The exact camera when the recording has it (ours do), else pose + calibration.
+            let camera = match p.exact {
+                Some(c) if c.width == w && c.height == h => c,
+                _ => Camera::from_cam_to_world(format!("view_{seq:05}"), w, h, k, rot, centre),
+            };
             if let Err(m) = camera.validate() {
                 st.rejected += 1;
                 if !emit(reject(format!("invalid camera: {m}"))) {

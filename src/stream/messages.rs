@@ -7,7 +7,7 @@
 //! invalid). A mesh is a `foxglove.SceneUpdate` with one entity holding a
 //! `TriangleListPrimitive` (indexed, per-vertex colours).
 
-use super::proto::{Decoder, Encoder, Value, doubles};
+use super::proto::{Decoder, Encoder, Value, doubles, floats};
 use crate::camera::Camera;
 use crate::fusion::Mesh;
 use crate::scene::{GaussianScene, InvalidPolicy, LoadReport, RawGaussians};
@@ -77,6 +77,44 @@ pub fn decode_scene(b: &[u8], source: &str) -> Result<GaussianScene, String> {
         field_names: ["means", "scales", "rotations", "opacities", "sh"],
     };
     raw.into_scene(Path::new(source), InvalidPolicy::Reject, &mut LoadReport::default()).map_err(|e| e.to_string())
+}
+
+/// `anygs2mesh.ViewInfo`: the camera exactly as anygs2mesh holds it (f32 intrinsics and
+/// world-to-camera `[R | t]`), so replays reproduce a session bit for bit.
+pub fn encode_view_info(cam: &Camera, sequence: u64, t_ns: u64) -> Vec<u8> {
+    let r = cam.rotation;
+    let t = cam.translation;
+    let mut w2c = [0f32; 12];
+    for i in 0..3 {
+        let row = r.row(i);
+        w2c[4 * i..4 * i + 4].copy_from_slice(&[row.x, row.y, row.z, t[i]]);
+    }
+    let mut e = Encoder::new();
+    e.message(1, &timestamp(t_ns)).uint(2, sequence).fixed32(3, cam.width).fixed32(4, cam.height);
+    e.packed_floats(5, &[cam.fx, cam.fy, cam.cx, cam.cy]).packed_floats(6, &w2c);
+    e.buf
+}
+
+/// Decodes an `anygs2mesh.ViewInfo` into a camera named `name`.
+pub fn decode_view_info(b: &[u8], name: String) -> Result<Camera, String> {
+    let mut d = Decoder::new(b);
+    let (mut w, mut h, mut k, mut m) = (0, 0, vec![], vec![]);
+    while let Some((f, v)) = d.next_field()? {
+        match f {
+            3 => w = v.as_u64().unwrap_or(0) as u32,
+            4 => h = v.as_u64().unwrap_or(0) as u32,
+            5 => k.extend(floats(&v)),
+            6 => m.extend(floats(&v)),
+            _ => {}
+        }
+    }
+    if k.len() != 4 || m.len() != 12 {
+        return Err(format!("ViewInfo has {} intrinsics and {} pose values, expected 4 and 12", k.len(), m.len()));
+    }
+    let rotation = Mat3::from_cols(Vec3::new(m[0], m[4], m[8]), Vec3::new(m[1], m[5], m[9]), Vec3::new(m[2], m[6], m[10]));
+    let cam = Camera { name, width: w, height: h, fx: k[0], fy: k[1], cx: k[2], cy: k[3], rotation, translation: Vec3::new(m[3], m[7], m[11]) };
+    cam.validate()?;
+    Ok(cam)
 }
 
 /// `foxglove.CameraCalibration` of a pinhole camera (frame `camera`).

@@ -81,6 +81,12 @@ impl Encoder {
         self.bytes(field, &b)
     }
 
+    /// A packed `repeated float` field.
+    pub fn packed_floats(&mut self, field: u32, v: &[f32]) -> &mut Self {
+        let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        self.bytes(field, &b)
+    }
+
     /// A packed `repeated fixed32` field.
     pub fn packed_fixed32(&mut self, field: u32, v: &[u32]) -> &mut Self {
         let b: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
@@ -183,10 +189,20 @@ pub fn doubles(v: &Value) -> Vec<f64> {
     }
 }
 
+/// Decodes a packed repeated float field (or a single unpacked element).
+pub fn floats(v: &Value) -> Vec<f32> {
+    match v {
+        Value::Bytes(b) => b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect(),
+        Value::Fixed32(x) => vec![f32::from_bits(*x)],
+        _ => vec![],
+    }
+}
+
 /// Protobuf field types used by the schemas.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum FieldType {
     Double,
+    Float,
     Int64,
     Uint64,
     Int32,
@@ -203,6 +219,7 @@ impl FieldType {
     fn code(self) -> u64 {
         match self {
             FieldType::Double => 1,
+            FieldType::Float => 2,
             FieldType::Int64 => 3,
             FieldType::Uint64 => 4,
             FieldType::Int32 => 5,
@@ -436,6 +453,25 @@ pub mod schema {
         )
     }
 
+    pub fn view_info() -> FileDef {
+        file(
+            "anygs2mesh/ViewInfo.proto",
+            "anygs2mesh",
+            vec!["google/protobuf/timestamp.proto"],
+            vec![msg(
+                "ViewInfo",
+                vec![
+                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
+                    f("sequence", 2, Uint64),
+                    f("width", 3, Fixed32),
+                    f("height", 4, Fixed32),
+                    r("intrinsics", 5, Float),
+                    r("world_to_camera", 6, Float),
+                ],
+            )],
+        )
+    }
+
     /// Every file, each after its dependencies.
     pub fn all() -> Vec<FileDef> {
         vec![
@@ -452,6 +488,7 @@ pub mod schema {
             scene_entity(),
             scene_update(),
             gaussian_scene(),
+            view_info(),
         ]
     }
 
