@@ -212,17 +212,38 @@ fn service_name(tag: &str) -> String {
     format!("a2m-test-{}-{tag}", std::process::id())
 }
 
+/// Runs `serve` on `name` inside a pipeline on this thread while `publish` runs on another
+/// thread once the server is starting; returns the final mesh and the report.
+fn serve_in_process(name: &str, publish: impl FnOnce(String) + Send + 'static) -> (Mesh, PipelineReport) {
+    let stop = AtomicBool::new(false);
+    let mut sinks: Vec<Box<dyn Sink>> = vec![];
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+    let n2 = name.to_string();
+    let publisher = std::thread::spawn(move || {
+        ready_rx.recv().unwrap();
+        publish(n2);
+    });
+    let n3 = name.to_string();
+    let res = pipeline::run(
+        move |tx, stop| {
+            ready_tx.send(()).unwrap();
+            ipc::serve(&n3, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
+        },
+        PipelineConfig::default(),
+        &mut sinks,
+        &stop,
+    )
+    .unwrap();
+    publisher.join().unwrap();
+    res
+}
+
 #[test]
 fn malformed_iceoryx2_samples_are_rejected_and_counted() {
     let name = service_name("malformed");
     let s = scene();
     let cs = cams(&s, 3);
-    let stop = AtomicBool::new(false);
-    let mut sinks: Vec<Box<dyn Sink>> = vec![];
-    let n2 = name.clone();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let publisher = std::thread::spawn(move || {
-        ready_rx.recv().unwrap();
+    let (mesh, report) = serve_in_process(&name, move |n2| {
         let p = TrainerPublisher::new(&n2).unwrap();
         assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(10)));
         p.publish_scene(&s, 0).unwrap();
@@ -240,18 +261,6 @@ fn malformed_iceoryx2_samples_are_rejected_and_counted() {
         }
         assert!(p.end(std::time::Duration::from_secs(20)).unwrap(), "serve acknowledges the end");
     });
-    let n3 = name.clone();
-    let (mesh, report) = pipeline::run(
-        move |tx, stop| {
-            ready_tx.send(()).unwrap();
-            ipc::serve(&n3, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
-        },
-        PipelineConfig::default(),
-        &mut sinks,
-        &stop,
-    )
-    .unwrap();
-    publisher.join().unwrap();
     assert_eq!(report.views_integrated, 3, "{:?}", report.rejected);
     assert_eq!(report.rejected.len(), 4, "{:?}", report.rejected);
     let reasons: String = report.rejected.iter().map(|r| r.1.clone()).collect::<Vec<_>>().join("\n");
@@ -346,12 +355,7 @@ fn serve_survives_a_restarting_publisher_and_holds_views_sent_before_the_scene()
     let name = service_name("restart");
     let s = scene();
     let cs = cams(&s, 6);
-    let stop = AtomicBool::new(false);
-    let mut sinks: Vec<Box<dyn Sink>> = vec![];
-    let n2 = name.clone();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-    let publisher = std::thread::spawn(move || {
-        ready_rx.recv().unwrap();
+    let (mesh, report) = serve_in_process(&name, move |n2| {
         // First trainer process: two views before any scene, then it dies (no end).
         {
             let p = TrainerPublisher::new(&n2).unwrap();
@@ -370,17 +374,6 @@ fn serve_survives_a_restarting_publisher_and_holds_views_sent_before_the_scene()
         }
         assert!(p.end(std::time::Duration::from_secs(20)).unwrap());
     });
-    let (mesh, report) = pipeline::run(
-        move |tx, stop| {
-            ready_tx.send(()).unwrap();
-            ipc::serve(&name, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
-        },
-        PipelineConfig::default(),
-        &mut sinks,
-        &stop,
-    )
-    .unwrap();
-    publisher.join().unwrap();
     assert_eq!(report.views_integrated, 6, "held views are integrated once the scene arrives: {:?}", report.rejected);
     assert!(report.rejected.is_empty());
     assert!(!mesh.triangles.is_empty());

@@ -157,6 +157,20 @@ impl GaussianScene {
 }
 
 impl RawGaussians {
+    /// From flat float arrays: means `N x 3`, scales `N x 3`, rotations `N x 4` (w, x, y,
+    /// z), opacities `N`, SH `N x K x 3` (callers check the lengths).
+    pub(crate) fn from_flat(m: &[f32], s: &[f32], r: &[f32], o: &[f32], sh: &[f32], sh_degree: u32, field_names: [&'static str; 5]) -> Self {
+        RawGaussians {
+            means: m.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            scales: s.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            quats: r.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+            opacities: o.to_vec(),
+            sh_degree,
+            sh: sh.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            field_names,
+        }
+    }
+
     /// Validates, optionally drops bad rows, normalises quaternions and builds the scene.
     pub(crate) fn into_scene(self, file: &Path, policy: InvalidPolicy, report: &mut LoadReport) -> Result<GaussianScene> {
         let n = self.means.len();

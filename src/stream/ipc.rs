@@ -240,15 +240,7 @@ pub fn decode_scene(h: &FrameHeader, payload: &[u8]) -> std::result::Result<Gaus
     let (s, rest) = rest.split_at(3 * n);
     let (r, rest) = rest.split_at(4 * n);
     let (o, shv) = rest.split_at(n);
-    let raw = crate::scene::RawGaussians {
-        means: m.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        scales: s.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        quats: r.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-        opacities: o.to_vec(),
-        sh_degree: h.aux,
-        sh: shv.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        field_names: ["means", "scales", "rotations", "opacities", "sh"],
-    };
+    let raw = crate::scene::RawGaussians::from_flat(m, s, r, o, shv, h.aux, ["means", "scales", "rotations", "opacities", "sh"]);
     raw.into_scene(std::path::Path::new("iceoryx2 scene"), crate::scene::InvalidPolicy::Reject, &mut Default::default())
         .map_err(|e| e.to_string())
 }

@@ -67,15 +67,7 @@ pub fn decode_scene(b: &[u8], source: &str) -> Result<GaussianScene, String> {
     let rots = read_f32s(fields[2], "rotations", 4 * n)?;
     let ops = read_f32s(fields[3], "opacities", n)?;
     let sh = read_f32s(fields[4], "sh", 3 * k * n)?;
-    let raw = RawGaussians {
-        means: means.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        scales: scales.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        quats: rots.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-        opacities: ops,
-        sh_degree: deg,
-        sh: sh.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        field_names: ["means", "scales", "rotations", "opacities", "sh"],
-    };
+    let raw = RawGaussians::from_flat(&means, &scales, &rots, &ops, &sh, deg, ["means", "scales", "rotations", "opacities", "sh"]);
     raw.into_scene(Path::new(source), InvalidPolicy::Reject, &mut LoadReport::default()).map_err(|e| e.to_string())
 }
 
