@@ -458,6 +458,9 @@ fn run_pipeline(
     if let Some(p) = &sinks_args.rrd {
         eprintln!("Rerun recording: {} (open it with `rerun {}`, from PyPI rerun-sdk==0.36.3)", p.display(), p.display());
     }
+    if let Some(e) = report.source_error {
+        bail!("the input stopped early: {e}\n(the {n} views before it were integrated and written to {})", sinks_args.out.display());
+    }
     Ok(mesh)
 }
 

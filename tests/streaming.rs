@@ -143,9 +143,17 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     let d = st.damaged.expect("truncation is reported");
     assert!(d.contains("trunc.mcap") && d.contains("views delivered"), "{d}");
     assert!(views >= 3 && views < 10, "{views} views before the cut");
-    let (mesh, _, outcome) = run_replay(&t);
-    assert!(outcome.is_err(), "the damage is reported as an error");
-    let _ = mesh;
+    let (mesh, report, outcome) = run_replay(&t);
+    outcome.unwrap();
+    assert!(report.source_error.as_deref().is_some_and(|e| e.contains("trunc.mcap")), "the damage is reported: {:?}", report.source_error);
+    assert_eq!(report.views_integrated as usize, views, "every view before the damage is integrated");
+    assert!(!mesh.triangles.is_empty());
+    // The command writes that mesh and still fails with the reason.
+    let out = dir.path().join("t.ply");
+    let o = Command::new(bin()).args(["replay", t.to_str().unwrap(), "-o", out.to_str().unwrap()]).output().unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("stopped early"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(read_mesh(&out).unwrap().triangles.len(), mesh.triangles.len());
     // Corrupted in the middle: an error or rejected views, never a panic.
     let mut c = bytes.clone();
     let mid = c.len() / 2;

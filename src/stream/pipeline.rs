@@ -45,6 +45,9 @@ pub struct PipelineReport {
     /// `(sequence, reason)` of every view or scene that was not integrated.
     pub rejected: Vec<(u64, String)>,
     pub steps: Vec<StepReport>,
+    /// Why the source stopped early (a damaged file, a lost connection), if it did.
+    /// Everything before it was integrated and handed to the sinks.
+    pub source_error: Option<String>,
 }
 
 /// Pipeline settings.
@@ -75,7 +78,9 @@ enum Fused {
 
 /// Runs `source` (which sends inputs until its stream ends or `stop` is set) through the
 /// pipeline into `sinks`. Returns the final mesh and the report. Rejected inputs are
-/// counted, logged with their sequence number and reason, and never stop the session.
+/// counted, logged with their sequence number and reason, and never stop the session; a
+/// source that fails ends the stream and is reported in `source_error`. `Err` means the
+/// session itself failed (a sink, the block budget, a panicked stage).
 pub fn run(
     source: impl FnOnce(Sender<Input>, &AtomicBool) -> Result<()> + Send,
     config: PipelineConfig,
@@ -125,10 +130,11 @@ pub fn run(
         }
         // A source error (e.g. a damaged file) is reported after everything before it was
         // integrated and the final mesh was handed to the sinks.
-        src_res.map(|_| (mesh, report.clone())).or_else(|e| {
+        if let Err(e) = src_res {
             tracing::error!("source stopped: {e}");
-            Err(e)
-        })
+            report.source_error = Some(e.to_string());
+        }
+        Ok((mesh, report))
     })
 }
 
