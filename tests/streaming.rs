@@ -264,15 +264,17 @@ fn malformed_iceoryx2_samples_are_rejected_and_counted() {
         nan.intrinsics[0] = f32::NAN;
         nan.sequence = 13;
         p.publish_raw_view(nan, &pl).unwrap();
+        // Oversized: a 16000 x 16000 view (no planes, so a tiny payload) would need GBs.
+        p.publish_raw_view(FrameHeader { width: 16000, height: 16000, sequence: 14, ..h }, &pl).unwrap();
         for (i, c) in cs.iter().enumerate().skip(1) {
             p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
         }
         assert!(p.end(std::time::Duration::from_secs(20)).unwrap(), "serve acknowledges the end");
     });
     assert_eq!(report.views_integrated, 3, "{:?}", report.rejected);
-    assert_eq!(report.rejected.len(), 4, "{:?}", report.rejected);
+    assert_eq!(report.rejected.len(), 5, "{:?}", report.rejected);
     let reasons: String = report.rejected.iter().map(|r| r.1.clone()).collect::<Vec<_>>().join("\n");
-    for want in ["magic", "version", "payload", "camera"] {
+    for want in ["magic", "version", "payload", "camera", "pixel limit"] {
         assert!(reasons.contains(want), "no '{want}' in {reasons}");
     }
     assert!(!mesh.triangles.is_empty());

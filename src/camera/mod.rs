@@ -16,6 +16,9 @@ use glam::{Mat3, Vec3};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+/// Largest image accepted (64 MP): every per-view buffer scales with it.
+pub const MAX_PIXELS: u64 = 64 << 20;
+
 /// A pinhole camera with its image size and world-to-camera pose.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
@@ -82,6 +85,9 @@ impl Camera {
     pub fn validate(&self) -> Result<(), String> {
         if self.width == 0 || self.height == 0 || self.width > 16384 || self.height > 16384 {
             return Err(format!("image size {}x{} is out of range (1..=16384)", self.width, self.height));
+        }
+        if self.width as u64 * self.height as u64 > MAX_PIXELS {
+            return Err(format!("image size {}x{} exceeds the {MAX_PIXELS}-pixel limit", self.width, self.height));
         }
         for (n, v) in [("fx", self.fx), ("fy", self.fy)] {
             if !(v.is_finite() && v > 0.0) {
