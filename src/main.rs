@@ -364,8 +364,8 @@ fn gaussian_depth(g: GaussianDepthArg) -> GaussianDepth {
     }
 }
 
-/// Builds the sinks the flags ask for.
-fn make_sinks(a: &SinkArgs) -> Result<Vec<Box<dyn Sink>>> {
+/// Builds the sinks the flags ask for (`total`: views expected, when known).
+fn make_sinks(a: &SinkArgs, total: Option<u64>) -> Result<Vec<Box<dyn Sink>>> {
     let mut sinks: Vec<Box<dyn Sink>> = vec![];
     if let Some(p) = &a.rrd {
         sinks.push(Box::new(RerunSink::new(&RerunTarget::File(p.clone()))?));
@@ -379,7 +379,7 @@ fn make_sinks(a: &SinkArgs) -> Result<Vec<Box<dyn Sink>>> {
     if let Some(name) = &a.publish_mesh {
         sinks.push(Box::new(anygs2mesh::stream::ipc::MeshPublisher::new(name)?));
     }
-    sinks.push(Box::new(Progress::new(a.report_json)));
+    sinks.push(Box::new(Progress::new(a.report_json, total)));
     Ok(sinks)
 }
 
@@ -391,9 +391,20 @@ struct Progress {
 }
 
 impl Progress {
-    fn new(json: bool) -> Self {
-        let bar = ProgressBar::new_spinner();
-        bar.set_style(ProgressStyle::with_template("{spinner} {pos} views {elapsed_precise} {msg}").unwrap());
+    /// A bar when the number of views is known (`mesh`), else a spinner (live streams).
+    fn new(json: bool, total: Option<u64>) -> Self {
+        let bar = match total {
+            Some(n) => {
+                let b = ProgressBar::new(n);
+                b.set_style(ProgressStyle::with_template("{bar:40} {pos}/{len} views {elapsed_precise} eta {eta} {msg}").unwrap());
+                b
+            }
+            None => {
+                let b = ProgressBar::new_spinner();
+                b.set_style(ProgressStyle::with_template("{spinner} {pos} views {elapsed_precise} {msg}").unwrap());
+                b
+            }
+        };
         Progress { bar, json, start: Instant::now() }
     }
 }
@@ -422,8 +433,9 @@ fn run_pipeline(
     source: impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send,
     config: PipelineConfig,
     sinks_args: &SinkArgs,
+    total: Option<u64>,
 ) -> Result<anygs2mesh::fusion::Mesh> {
-    let mut sinks = make_sinks(sinks_args)?;
+    let mut sinks = make_sinks(sinks_args, total)?;
     let mut config = config;
     if let Some(p) = &sinks_args.record {
         config.record = Some(Recorder::create(p)?);
@@ -534,7 +546,8 @@ fn main() -> Result<()> {
             eprintln!("{}", describe_settings(&scene, &cfg));
             let render = cfg.render;
             let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
-            run_pipeline(render_source(scene, cams), pc, &a.sinks)?;
+            let total = Some(cams.len() as u64);
+            run_pipeline(render_source(scene, cams), pc, &a.sinks, total)?;
         }
         Command::Render(a) => {
             let scene = load(&a.scene)?;
@@ -590,7 +603,7 @@ fn main() -> Result<()> {
                 }),
                 ..Default::default()
             };
-            let mesh = run_pipeline(replay_source(recording.clone()), pc, &sinks)?;
+            let mesh = run_pipeline(replay_source(recording.clone()), pc, &sinks, None)?;
             let gt = synth::sample_scene().ground_truth(192);
             let r = evaluate(&mesh, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
             print_eval(&r, false)?;
@@ -599,10 +612,10 @@ fn main() -> Result<()> {
         Command::Serve(a) => {
             let name = a.service.clone();
             let opts = ServeOptions { idle_timeout: a.idle_timeout.map(std::time::Duration::from_secs_f64) };
-            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts), streaming_config(&a.fusion), &a.sinks)?;
+            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts), streaming_config(&a.fusion), &a.sinks, None)?;
         }
         Command::Replay(a) => {
-            run_pipeline(replay_source(a.recording.clone()), streaming_config(&a.fusion), &a.sinks)?;
+            run_pipeline(replay_source(a.recording.clone()), streaming_config(&a.fusion), &a.sinks, None)?;
         }
         Command::Publish(a) => {
             let p = TrainerPublisher::new(&a.service)?;
