@@ -7,7 +7,13 @@ VENV=.venv-test
 # PyPI iceoryx2 + numpy: the trainer-publisher example; mcap + mcap-protobuf-support:
 # decoding our recordings with the standard MCAP tools (schemas embedded in the file).
 if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf" 2>/dev/null; then
-  python3 -m venv "$VENV"
+  rm -rf "$VENV"
+  if ! python3 -m venv "$VENV" 2>/dev/null; then
+    # Debian ships venv separately.
+    rm -rf "$VENV"
+    (apt-get install -y -q python3-venv || (apt-get update -q && apt-get install -y -q python3-venv)) >/dev/null
+    python3 -m venv "$VENV"
+  fi
   "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0"
 fi
 export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
