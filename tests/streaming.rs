@@ -454,3 +454,38 @@ fn recordings_decode_with_the_standard_python_mcap_tools() {
     assert_eq!(k.len(), 9);
     assert!(k[0] > 0.0 && k[8] == 1.0);
 }
+
+#[test]
+fn mesh_snapshots_are_published_after_every_view() {
+    let name = service_name("meshpub");
+    let s = scene();
+    let cs = cams(&s, 4);
+    let client = ipc::MeshSubscriber::new(&name).unwrap();
+    let stop = AtomicBool::new(false);
+    let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(ipc::MeshPublisher::new(&name).unwrap())];
+    let sc = s.clone();
+    let (mesh, report) = pipeline::run(
+        move |tx, _| {
+            tx.send(Input::Scene(sc)).ok();
+            for (i, c) in cs.into_iter().enumerate() {
+                tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
+            }
+            Ok(())
+        },
+        PipelineConfig::default(),
+        &mut sinks,
+        &stop,
+    )
+    .unwrap();
+    assert_eq!(report.views_integrated, 4);
+    let (seq, got) = client.latest().unwrap().expect("a snapshot arrived");
+    assert_eq!(seq, 3, "the newest snapshot follows the last view");
+    assert_eq!(got.positions, mesh.positions);
+    assert_eq!(got.triangles, mesh.triangles);
+    // Colours travel as 8-bit.
+    for (a, b) in got.colors.iter().zip(&mesh.colors) {
+        for k in 0..3 {
+            assert!((a[k] - b[k].clamp(0.0, 1.0)).abs() <= 0.5 / 255.0 + 1e-6);
+        }
+    }
+}
