@@ -207,7 +207,7 @@ struct FusionArgs {
     /// integrated: clamp(views / 8, 1, 3).
     #[arg(long)]
     min_weight: Option<f32>,
-    /// Block budget (each 8^3-voxel block takes 20 KiB).
+    /// Block budget (each 8^3-voxel block takes 12 KiB).
     #[arg(long)]
     max_blocks: Option<usize>,
     /// Read depth at the nearest pixel instead of bilinearly.
