@@ -13,6 +13,7 @@ use super::tsdf::{BLOCK, BlockKey, Tsdf, VoxelBlock};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap as HashMap;
+use std::sync::Arc;
 
 /// A mesh vertex's identity: the grid edge it lies on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -41,6 +42,36 @@ impl MeshSettings {
     }
 }
 
+/// The block meshes at one moment, in sorted block order.
+#[derive(Clone, Default)]
+pub struct MeshSnapshot {
+    blocks: Vec<(BlockKey, Arc<BlockMesh>)>,
+}
+
+impl MeshSnapshot {
+    /// Welds the block meshes by their global edge keys into one mesh with area-weighted
+    /// vertex normals.
+    pub fn assemble(&self) -> Mesh {
+        let tris: usize = self.blocks.iter().map(|(_, b)| b.triangles.len()).sum();
+        let mut mesh = Mesh { triangles: Vec::with_capacity(tris), ..Default::default() };
+        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity_and_hasher(tris / 2 + 16, Default::default());
+        for (_, b) in &self.blocks {
+            let map: Vec<u32> = (0..b.keys.len())
+                .map(|i| {
+                    *ids.entry(b.keys[i]).or_insert_with(|| {
+                        mesh.positions.push(b.positions[i]);
+                        mesh.colors.push(b.colors[i]);
+                        (mesh.positions.len() - 1) as u32
+                    })
+                })
+                .collect();
+            mesh.triangles.extend(b.triangles.iter().map(|t| t.map(|i| map[i as usize])));
+        }
+        mesh.compute_normals();
+        mesh
+    }
+}
+
 /// One block's triangles with globally keyed vertices.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct BlockMesh {
@@ -56,7 +87,8 @@ const P: i32 = BLOCK + 1; // padded edge: the block plus the +1 layer
 /// The per-block meshes, updated from dirty blocks.
 #[derive(Default, Clone)]
 pub struct IncrementalMesher {
-    blocks: HashMap<BlockKey, BlockMesh>,
+    /// Shared so that a snapshot for the sinks costs a reference count per block.
+    blocks: HashMap<BlockKey, Arc<BlockMesh>>,
 }
 
 impl IncrementalMesher {
@@ -75,7 +107,7 @@ impl IncrementalMesher {
             if m.triangles.is_empty() {
                 self.blocks.remove(&k);
             } else {
-                self.blocks.insert(k, m);
+                self.blocks.insert(k, Arc::new(m));
             }
         }
         tris
@@ -107,33 +139,21 @@ impl IncrementalMesher {
 
     /// The mesh of one block.
     pub fn block(&self, key: BlockKey) -> Option<&BlockMesh> {
-        self.blocks.get(&key)
+        self.blocks.get(&key).map(|b| &**b)
+    }
+
+    /// The current block meshes in sorted block order, cheap to take (shared, not
+    /// copied); welding them ([`MeshSnapshot::assemble`]) can then run on another thread.
+    pub fn snapshot(&self) -> MeshSnapshot {
+        let mut blocks: Vec<(BlockKey, Arc<BlockMesh>)> = self.blocks.iter().map(|(k, b)| (*k, b.clone())).collect();
+        blocks.sort_by_key(|(k, _)| (k.x, k.y, k.z));
+        MeshSnapshot { blocks }
     }
 
     /// Welds all block meshes into one mesh (blocks in sorted order, so the result is
     /// deterministic), with area-weighted vertex normals.
     pub fn assemble(&self) -> Mesh {
-        let mut keys: Vec<&BlockKey> = self.blocks.keys().collect();
-        keys.sort_by_key(|k| (k.x, k.y, k.z));
-        let mut mesh = Mesh::default();
-        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity_and_hasher(self.triangle_count(), Default::default());
-        let mut edge_keys = Vec::new();
-        for k in keys {
-            let b = &self.blocks[k];
-            let map: Vec<u32> = (0..b.keys.len())
-                .map(|i| {
-                    *ids.entry(b.keys[i]).or_insert_with(|| {
-                        mesh.positions.push(b.positions[i]);
-                        mesh.colors.push(b.colors[i]);
-                        edge_keys.push(b.keys[i]);
-                        (mesh.positions.len() - 1) as u32
-                    })
-                })
-                .collect();
-            mesh.triangles.extend(b.triangles.iter().map(|t| t.map(|i| map[i as usize])));
-        }
-        mesh.compute_normals();
-        mesh
+        self.snapshot().assemble()
     }
 
     /// Every triangle as its three edge keys, rotated so the smallest comes first, sorted:

@@ -8,5 +8,5 @@ mod tsdf;
 
 pub use mc_table::{CORNERS, EDGES, case_triangles};
 pub use mesh::{Mesh, read_mesh, write_mesh};
-pub use mesher::{BlockMesh, EdgeKey, IncrementalMesher, MeshSettings};
+pub use mesher::{BlockMesh, EdgeKey, IncrementalMesher, MeshSettings, MeshSnapshot};
 pub use tsdf::{BLOCK, BlockKey, DepthSampling, IntegrationReport, Tsdf, TsdfConfig, VoxelBlock};

@@ -26,6 +26,16 @@ pub struct Step {
     pub mesh: Option<Arc<Mesh>>,
 }
 
+/// What the fusion stage hands to the sink stage: the mesh still as block meshes, welded
+/// on the sink thread while the next view fuses.
+struct FusedStep {
+    report: StepReport,
+    camera: Camera,
+    priors: RenderOutput,
+    fused_depth: Vec<f32>,
+    snapshot: Option<crate::fusion::MeshSnapshot>,
+}
+
 /// A consumer of steps (iceoryx2 mesh publisher, Rerun, MCAP mesh log, ...).
 pub trait Sink {
     /// Whether `on_step` needs the assembled mesh.
@@ -89,7 +99,7 @@ pub fn run(
 ) -> Result<(Mesh, PipelineReport)> {
     let (tx_in, rx_in) = bounded::<Input>(4);
     let (tx_fuse, rx_fuse) = bounded::<Fused>(2);
-    let (tx_out, rx_out) = bounded::<std::result::Result<Step, (u64, String)>>(2);
+    let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.needs_mesh());
     let PipelineConfig { session, adjust, render: rs, hold_views, record } = config;
     std::thread::scope(|sc| {
@@ -101,7 +111,9 @@ pub fn run(
         let mut sink_err = None;
         for item in rx_out.iter() {
             match item {
-                Ok(step) => {
+                Ok(f) => {
+                    let mesh = f.snapshot.map(|s| Arc::new(s.assemble()));
+                    let step = Step { report: f.report, camera: f.camera, priors: f.priors, fused_depth: f.fused_depth, mesh };
                     report.views_integrated += 1;
                     for s in sinks.iter_mut() {
                         if let Err(e) = s.on_step(&step) {
@@ -207,7 +219,7 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
 
 fn fusion_stage(
     rx: Receiver<Fused>,
-    tx: Sender<std::result::Result<Step, (u64, String)>>,
+    tx: Sender<std::result::Result<FusedStep, (u64, String)>>,
     mut config: Option<SessionConfig>,
     adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
     want_mesh: bool,
@@ -268,7 +280,7 @@ fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
     }
 }
 
-fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<Step, (u64, String)>>, want_mesh: bool) -> bool {
+fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>, want_mesh: bool) -> bool {
     let camera = v.camera.clone();
     let seq = v.sequence;
     let priors = v.priors.clone().expect("priors stage fills priors");
@@ -277,8 +289,8 @@ fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std:
             // The priors were rendered by the priors stage, not inside push_view.
             report.timings.priors_ms += render_ms;
             let fused_depth = sess.config().depth.select(&priors);
-            let mesh = want_mesh.then(|| Arc::new(sess.mesh()));
-            tx.send(Ok(Step { report, camera, priors, fused_depth, mesh })).is_ok()
+            let snapshot = want_mesh.then(|| sess.mesher().snapshot());
+            tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot })).is_ok()
         }
         Err(e) => tx.send(Err((seq, e.to_string()))).is_ok(),
     }
