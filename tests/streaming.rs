@@ -59,6 +59,25 @@ fn run_replay(path: &Path) -> (Mesh, PipelineReport, anygs2mesh::Result<()>) {
     (mesh, report, outcome)
 }
 
+/// Runs the scene and one view per camera (internal renderer) through the pipeline into `sinks`.
+fn run_views(s: &GaussianScene, cams: Vec<Camera>, sinks: &mut [Box<dyn Sink + '_>]) -> (Mesh, PipelineReport) {
+    let stop = AtomicBool::new(false);
+    let sc = s.clone();
+    pipeline::run(
+        move |tx, _| {
+            tx.send(Input::Scene(sc)).ok();
+            for (i, c) in cams.into_iter().enumerate() {
+                tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
+            }
+            Ok(())
+        },
+        PipelineConfig::default(),
+        sinks,
+        &stop,
+    )
+    .unwrap()
+}
+
 #[test]
 fn mcap_round_trip_preserves_scene_cameras_and_priors() {
     let dir = tempfile::tempdir().unwrap();
@@ -187,21 +206,7 @@ fn rrd_holds_one_mesh_per_view() {
     let cs = cams(&s, 4);
     {
         let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap())];
-        let stop = AtomicBool::new(false);
-        let sc = s.clone();
-        pipeline::run(
-            move |tx, _| {
-                tx.send(Input::Scene(sc)).ok();
-                for (i, c) in cs.into_iter().enumerate() {
-                    tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
-                }
-                Ok(())
-            },
-            PipelineConfig::default(),
-            &mut sinks,
-            &stop,
-        )
-        .unwrap();
+        run_views(&s, cs, &mut sinks);
     }
     let mut rows = std::collections::BTreeMap::<String, usize>::new();
     for msg in DecoderApp::decode_lazy(std::io::BufReader::new(std::fs::File::open(&rrd).unwrap())) {
@@ -461,22 +466,8 @@ fn mesh_snapshots_are_published_after_every_view() {
     let s = scene();
     let cs = cams(&s, 4);
     let client = ipc::MeshSubscriber::new(&name).unwrap();
-    let stop = AtomicBool::new(false);
     let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(ipc::MeshPublisher::new(&name).unwrap())];
-    let sc = s.clone();
-    let (mesh, report) = pipeline::run(
-        move |tx, _| {
-            tx.send(Input::Scene(sc)).ok();
-            for (i, c) in cs.into_iter().enumerate() {
-                tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
-            }
-            Ok(())
-        },
-        PipelineConfig::default(),
-        &mut sinks,
-        &stop,
-    )
-    .unwrap();
+    let (mesh, report) = run_views(&s, cs, &mut sinks);
     assert_eq!(report.views_integrated, 4);
     let (seq, got) = client.latest().unwrap().expect("a snapshot arrived");
     assert_eq!(seq, 3, "the newest snapshot follows the last view");
