@@ -68,6 +68,23 @@ impl Camera {
         self.rotation * p + self.translation
     }
 
+    /// The world-to-camera `[R | t]` as 12 floats, row-major 3x4 (the wire layout).
+    pub fn world_to_camera_3x4(&self) -> [f32; 12] {
+        let mut m = [0f32; 12];
+        for i in 0..3 {
+            let row = self.rotation.row(i);
+            m[4 * i..4 * i + 4].copy_from_slice(&[row.x, row.y, row.z, self.translation[i]]);
+        }
+        m
+    }
+
+    /// A camera from intrinsics `[fx, fy, cx, cy]` and a row-major 3x4 world-to-camera
+    /// `[R | t]` (not validated).
+    pub fn from_world_to_camera_3x4(name: String, width: u32, height: u32, k: [f32; 4], m: &[f32; 12]) -> Self {
+        let rotation = Mat3::from_cols(Vec3::new(m[0], m[4], m[8]), Vec3::new(m[1], m[5], m[9]), Vec3::new(m[2], m[6], m[10]));
+        Camera { name, width, height, fx: k[0], fy: k[1], cx: k[2], cy: k[3], rotation, translation: Vec3::new(m[3], m[7], m[11]) }
+    }
+
     /// Camera frame to world.
     #[inline]
     pub fn to_world(&self, p_cam: Vec3) -> Vec3 {
@@ -183,5 +200,7 @@ mod tests {
         assert!(cam.to_world(cam.to_camera(p)).abs_diff_eq(p, 1e-5));
         assert!(cam.centre().abs_diff_eq(Vec3::new(1.0, 2.0, 3.0), 1e-5));
         assert!(cam.to_camera(cam.centre()).length() < 1e-5);
+        let back = Camera::from_world_to_camera_3x4("c".into(), 64, 48, [50.0, 50.0, 32.0, 24.0], &cam.world_to_camera_3x4());
+        assert_eq!(back, cam);
     }
 }

@@ -152,13 +152,6 @@ pub fn encode_scene(s: &GaussianScene, sequence: u64) -> (FrameHeader, Vec<u8>) 
 /// The header and payload of a view (with its priors' RGB and depth when present).
 pub fn encode_view(v: &ViewFrame) -> (FrameHeader, Vec<u8>) {
     let c = &v.camera;
-    let r = c.rotation;
-    let t = c.translation;
-    let mut w2c = [0f32; 12];
-    for i in 0..3 {
-        let row = r.row(i);
-        w2c[4 * i..4 * i + 4].copy_from_slice(&[row.x, row.y, row.z, t[i]]);
-    }
     let (mut planes, mut p) = (0, vec![]);
     if let Some(pr) = &v.priors {
         planes = PLANE_RGB8 | PLANE_DEPTH_F32;
@@ -174,7 +167,7 @@ pub fn encode_view(v: &ViewFrame) -> (FrameHeader, Vec<u8>) {
         width: c.width,
         height: c.height,
         intrinsics: [c.fx, c.fy, c.cx, c.cy],
-        world_to_camera: w2c,
+        world_to_camera: c.world_to_camera_3x4(),
         planes,
         ..Default::default()
     };
@@ -249,19 +242,7 @@ pub fn decode_scene(h: &FrameHeader, payload: &[u8]) -> std::result::Result<Gaus
 pub fn decode_view(h: &FrameHeader, payload: &[u8]) -> std::result::Result<ViewFrame, String> {
     check_header(h, payload, KIND_VIEW)?;
     let (w, hh) = (h.width, h.height);
-    let m = &h.world_to_camera;
-    let rot = glam::Mat3::from_cols(glam::Vec3::new(m[0], m[4], m[8]), glam::Vec3::new(m[1], m[5], m[9]), glam::Vec3::new(m[2], m[6], m[10]));
-    let camera = Camera {
-        name: format!("view_{:05}", h.sequence),
-        width: w,
-        height: hh,
-        fx: h.intrinsics[0],
-        fy: h.intrinsics[1],
-        cx: h.intrinsics[2],
-        cy: h.intrinsics[3],
-        rotation: rot,
-        translation: glam::Vec3::new(m[3], m[7], m[11]),
-    };
+    let camera = Camera::from_world_to_camera_3x4(format!("view_{:05}", h.sequence), w, hh, h.intrinsics, &h.world_to_camera);
     camera.validate().map_err(|e| format!("invalid camera: {e}"))?;
     if h.planes & !(PLANE_RGB8 | PLANE_DEPTH_F32) != 0 {
         return Err(format!("unknown plane bits 0x{:x}", h.planes));

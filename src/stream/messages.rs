@@ -74,13 +74,7 @@ pub fn decode_scene(b: &[u8], source: &str) -> Result<GaussianScene, String> {
 /// `anygs2mesh.ViewInfo`: the camera exactly as anygs2mesh holds it (f32 intrinsics and
 /// world-to-camera `[R | t]`), so replays reproduce a session bit for bit.
 pub fn encode_view_info(cam: &Camera, sequence: u64, t_ns: u64) -> Vec<u8> {
-    let r = cam.rotation;
-    let t = cam.translation;
-    let mut w2c = [0f32; 12];
-    for i in 0..3 {
-        let row = r.row(i);
-        w2c[4 * i..4 * i + 4].copy_from_slice(&[row.x, row.y, row.z, t[i]]);
-    }
+    let w2c = cam.world_to_camera_3x4();
     let mut e = Encoder::new();
     e.message(1, &timestamp(t_ns)).uint(2, sequence).fixed32(3, cam.width).fixed32(4, cam.height);
     e.packed_floats(5, &[cam.fx, cam.fy, cam.cx, cam.cy]).packed_floats(6, &w2c);
@@ -103,8 +97,8 @@ pub fn decode_view_info(b: &[u8], name: String) -> Result<Camera, String> {
     if k.len() != 4 || m.len() != 12 {
         return Err(format!("ViewInfo has {} intrinsics and {} pose values, expected 4 and 12", k.len(), m.len()));
     }
-    let rotation = Mat3::from_cols(Vec3::new(m[0], m[4], m[8]), Vec3::new(m[1], m[5], m[9]), Vec3::new(m[2], m[6], m[10]));
-    let cam = Camera { name, width: w, height: h, fx: k[0], fy: k[1], cx: k[2], cy: k[3], rotation, translation: Vec3::new(m[3], m[7], m[11]) };
+    let m: [f32; 12] = m.try_into().expect("checked length");
+    let cam = Camera::from_world_to_camera_3x4(name, w, h, [k[0], k[1], k[2], k[3]], &m);
     cam.validate()?;
     Ok(cam)
 }
