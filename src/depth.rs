@@ -1,14 +1,25 @@
-//! The choice of depth per view: which prior the session fuses.
+//! The choice of depth per view: which depth the session fuses.
 
+use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};
 use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 
 /// Where a view's depth for fusion comes from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub enum DepthMode {
     /// A depth rendered from the Gaussians (median or expected), masked by the render's
     /// validity mask.
     Prior(DepthChoice),
+    /// The AnyGS2Mesh network's refined depth `D*` (median depth as its prior `D0`).
+    Model(ModelSpec),
+}
+
+/// Which weights the network loads and where it runs.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelSpec {
+    pub weights: PathBuf,
+    pub device: ModelDevice,
 }
 
 impl Default for DepthMode {
@@ -18,10 +29,12 @@ impl Default for DepthMode {
 }
 
 impl DepthMode {
-    /// The depth map to fuse for `priors` (`H x W`, 0 where invalid).
-    pub fn select(&self, priors: &RenderOutput) -> Vec<f32> {
+    /// The prior depth map to fuse (`H x W`, 0 where invalid); `None` for the model, whose
+    /// depth the session computes with its stateful network.
+    pub fn select_prior(&self, priors: &RenderOutput) -> Option<Vec<f32>> {
         match self {
-            DepthMode::Prior(choice) => priors.masked_depth(*choice),
+            DepthMode::Prior(choice) => Some(priors.masked_depth(*choice)),
+            DepthMode::Model(_) => None,
         }
     }
 }

@@ -16,6 +16,7 @@ pub mod depth;
 pub mod error;
 pub mod eval;
 pub mod fusion;
+pub mod model;
 pub mod ply;
 pub mod render;
 pub mod scene;

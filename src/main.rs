@@ -171,8 +171,12 @@ struct CameraArgs {
 
 #[derive(Copy, Clone, ValueEnum)]
 enum DepthArg {
+    /// The Gaussians' median depth.
     Median,
+    /// The Gaussians' expected (alpha-blended) depth.
     Expected,
+    /// The AnyGS2Mesh network's refined depth (see --weights).
+    Model,
 }
 
 #[derive(Copy, Clone, ValueEnum)]
@@ -185,9 +189,15 @@ enum GaussianDepthArg {
 
 #[derive(Args, Clone)]
 struct FusionArgs {
-    /// Which rendered depth to fuse.
+    /// Which depth to fuse: a rendered prior, or the network's refined depth.
     #[arg(long, value_enum, default_value = "median")]
     depth: DepthArg,
+    /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// Device of the network.
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: anygs2mesh::model::ModelDevice,
     /// Per-Gaussian depth model of the rasterizer.
     #[arg(long, value_enum, default_value = "plane")]
     gaussian_depth: GaussianDepthArg,
@@ -350,10 +360,14 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     if f.nearest_depth {
         cfg.tsdf.sampling = DepthSampling::Nearest;
     }
-    cfg.depth = anygs2mesh::depth::DepthMode::Prior(match f.depth {
-        DepthArg::Median => DepthChoice::Median,
-        DepthArg::Expected => DepthChoice::Expected,
-    });
+    cfg.depth = match f.depth {
+        DepthArg::Median => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Median),
+        DepthArg::Expected => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Expected),
+        DepthArg::Model => anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
+            weights: f.weights.clone().unwrap_or_else(anygs2mesh::model::default_weights),
+            device: f.device,
+        }),
+    };
     cfg.render.depth = gaussian_depth(f.gaussian_depth);
 }
 

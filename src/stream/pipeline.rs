@@ -288,7 +288,7 @@ fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std:
         Ok(mut report) => {
             // The priors were rendered by the priors stage, not inside push_view.
             report.timings.priors_ms += render_ms;
-            let fused_depth = sess.config().depth.select(&priors);
+            let fused_depth = sess.last_fused_depth().to_vec();
             let snapshot = want_mesh.then(|| sess.mesher().snapshot());
             tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot })).is_ok()
         }

@@ -109,6 +109,10 @@ pub struct Reconstructor {
     tsdf: Tsdf,
     mesher: IncrementalMesher,
     views: u64,
+    /// The network, for `DepthMode::Model`; its 3-D tokens follow `scene`.
+    model: Option<crate::model::DepthModel>,
+    model_scene_stale: bool,
+    last_depth: Vec<f32>,
 }
 
 impl Reconstructor {
@@ -116,7 +120,13 @@ impl Reconstructor {
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         let tsdf = Tsdf::new(config.tsdf)?;
         config.mesh.min_weight = config.min_weight.after(0);
-        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0 })
+        let model = match &config.depth {
+            DepthMode::Model(spec) => Some(
+                crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?,
+            ),
+            DepthMode::Prior(_) => None,
+        };
+        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0, model, model_scene_stale: true, last_depth: vec![] })
     }
 
     pub fn config(&self) -> &SessionConfig {
@@ -127,6 +137,17 @@ impl Reconstructor {
     /// trainer may publish refined Gaussians mid-stream.
     pub fn set_scene(&mut self, scene: GaussianScene) {
         self.scene = Some(scene);
+        self.model_scene_stale = true;
+    }
+
+    /// The depth map fused by the last successful `push_view` (`W x H`, 0 = invalid).
+    pub fn last_fused_depth(&self) -> &[f32] {
+        &self.last_depth
+    }
+
+    /// KV-cache memory of the network (model depth only).
+    pub fn kv_stats(&self) -> Option<crate::model::KvCacheStats> {
+        self.model.as_ref().map(|m| m.kv_stats())
     }
 
     pub fn scene(&self) -> Option<&GaussianScene> {
@@ -169,11 +190,15 @@ impl Reconstructor {
             }
         };
         let t1 = Instant::now();
-        let depth = self.config.depth.select(&priors);
+        let depth = match self.config.depth.select_prior(&priors) {
+            Some(d) => d,
+            None => self.model_depth(frame.sequence, &frame.camera, &priors)?,
+        };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();
         let ir = self.tsdf.integrate(&frame.camera, &depth, Some(&priors.rgb))?;
         let t3 = Instant::now();
+        self.last_depth = depth;
         self.views += 1;
         let w = self.config.min_weight.after(self.views);
         if w != self.config.mesh.min_weight {
@@ -197,6 +222,20 @@ impl Reconstructor {
             mesh_triangles: self.mesher.triangle_count(),
             depth_pixels,
         })
+    }
+
+    /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
+    /// changed. Errors leave the TSDF untouched.
+    fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>> {
+        let model = self.model.as_mut().expect("model depth mode has a model");
+        if self.model_scene_stale {
+            let scene = self.scene.as_ref().ok_or_else(|| {
+                Error::Config(format!("view {sequence}: --depth model needs the Gaussian scene (its 3-D tokens), none has been set"))
+            })?;
+            model.set_scene(scene).map_err(|e| Error::Config(format!("view {sequence}: {e}")))?;
+            self.model_scene_stale = false;
+        }
+        model.refine(camera, priors).map_err(|e| Error::Config(format!("view {sequence} ('{}'): {e}", camera.name)))
     }
 
     /// The current (partial) mesh, welded, with normals and colours.

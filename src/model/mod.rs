@@ -1,0 +1,124 @@
+//! The AnyGS2Mesh network in burn 0.22 (`../shared/paper/AnyGS2Mesh.tex`): SPGE with a live
+//! causal KV cache, GSRT (2-D stream + PTv3 3-D stream + view-aligned fusion), DPT and
+//! Gaussian heads, SHDR. [`DepthModel`] is what the session uses: it holds the network,
+//! the scene's 3-D tokens and the streaming state, and turns a view's priors into `D*`.
+
+pub mod association;
+pub mod attention;
+pub mod config;
+pub mod dpt;
+pub mod gauss_head;
+pub mod gsrt;
+pub mod kv_cache;
+pub mod network;
+pub mod ptv3;
+pub mod rope;
+pub mod shdr;
+pub mod spge;
+pub mod util;
+pub mod voxel;
+pub mod weights;
+
+pub use config::{KvPolicy, ModelConfig};
+pub use kv_cache::KvCacheStats;
+pub use network::{Network, SceneContext, StreamState, ViewInput, ViewPrediction};
+
+use crate::camera::Camera;
+use crate::render::RenderOutput;
+use crate::scene::GaussianScene;
+use burn::prelude::*;
+use std::path::{Path, PathBuf};
+
+/// Errors of the model layer; every message names the field, file or limit.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("model config: {0}")]
+    Config(String),
+    #[error("model input: {0}")]
+    Input(String),
+    #[error("KV cache budget: view {view} needs {needed} bytes, budget {budget} (policy reject)")]
+    KvBudget { view: u64, needed: u64, budget: u64 },
+    #[error("weights {path}: {msg}")]
+    Weights { path: String, msg: String },
+    #[error("the model has no scene: call set_scene first")]
+    NoScene,
+    #[error("device {0} is not compiled in (build with --features gpu)")]
+    Device(String),
+}
+
+/// Which compute device runs the network.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum ModelDevice {
+    /// burn's `flex` CPU backend (default).
+    #[default]
+    Cpu,
+    /// burn's wgpu backend (Vulkan/Metal/DX12); needs `--features gpu`.
+    Wgpu,
+}
+
+impl ModelDevice {
+    pub fn device(self) -> Result<Device, ModelError> {
+        match self {
+            ModelDevice::Cpu => Ok(Device::flex()),
+            #[cfg(feature = "gpu")]
+            ModelDevice::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[cfg(not(feature = "gpu"))]
+            ModelDevice::Wgpu => Err(ModelError::Device("wgpu".into())),
+        }
+    }
+}
+
+/// The weights shipped with the repository (issue 5), the default for `--depth model`.
+pub fn default_weights() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("tiny.safetensors")
+}
+
+/// The network inside a reconstruction session.
+pub struct DepthModel {
+    pub network: Network,
+    scene: Option<SceneContext>,
+    state: StreamState,
+}
+
+impl DepthModel {
+    pub fn new(network: Network) -> Self {
+        let state = StreamState::new(&network.config);
+        DepthModel { network, scene: None, state }
+    }
+
+    /// Loads an own weight file.
+    pub fn load(path: &Path, device: ModelDevice) -> Result<Self, ModelError> {
+        Ok(Self::new(weights::load(path, device.device()?)?))
+    }
+
+    /// Encodes the scene's 3-D tokens and starts a new stream (empty KV cache).
+    pub fn set_scene(&mut self, scene: &GaussianScene) -> Result<(), ModelError> {
+        let ctx = self.network.encode_scene(scene, 0)?;
+        self.scene = Some(ctx);
+        self.state = StreamState::new(&self.network.config);
+        Ok(())
+    }
+
+    pub fn has_scene(&self) -> bool {
+        self.scene.is_some()
+    }
+
+    /// `D*` for one view from its rendered priors (median depth as `D0`), `W x H` metric
+    /// z-depth, 0 where invalid. The view joins the KV cache.
+    pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>, ModelError> {
+        let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
+        if (priors.width, priors.height) != (camera.width, camera.height) {
+            return Err(ModelError::Input(format!("priors are {}x{}, camera '{}' is {}x{}", priors.width, priors.height, camera.name, camera.width, camera.height)));
+        }
+        let depth = priors.masked_depth(crate::render::DepthChoice::Median);
+        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, normal: &priors.normal, mask: &priors.mask };
+        let pred = self.network.forward_view(&view, scene, &mut self.state)?;
+        let d = util::to_vec(pred.depth);
+        Ok(d.into_iter().map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 }).collect())
+    }
+
+    /// KV-cache memory, per layer.
+    pub fn kv_stats(&self) -> KvCacheStats {
+        self.state.cache.stats()
+    }
+}

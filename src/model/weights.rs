@@ -1,0 +1,147 @@
+//! Weight files.
+//!
+//! * **Own weights**: safetensors with burn's parameter names and the [`ModelConfig`] as JSON
+//!   in the header metadata (`anygs2mesh.config`), so a file rebuilds its network exactly.
+//! * **Imports**: VGGT (`model.safetensors` of facebook/VGGT-1B, or StreamVGGT/STream3R,
+//!   which share its names) and DINOv2 (`dinov2_vit*14*` converted to safetensors) with key
+//!   remapping and PyTorch layout conversion (Linear weights transposed, LayerNorm
+//!   `weight/bias` -> `gamma/beta`). A shape mismatch is an error listing every offending key
+//!   with both shapes.
+
+use super::ModelError;
+use super::config::ModelConfig;
+use super::network::Network;
+use burn::prelude::*;
+use burn::store::{ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use std::path::Path;
+
+/// Metadata key holding the config JSON.
+pub const CONFIG_KEY: &str = "anygs2mesh.config";
+/// Metadata key holding the format version.
+pub const FORMAT_KEY: &str = "anygs2mesh.format";
+/// Current weight-file format version.
+pub const FORMAT_VERSION: &str = "1";
+
+fn werr(path: &Path, msg: impl Into<String>) -> ModelError {
+    ModelError::Weights { path: path.display().to_string(), msg: msg.into() }
+}
+
+/// Saves `net`'s parameters and config.
+pub fn save(net: &Network, path: &Path) -> Result<(), ModelError> {
+    let json = serde_json::to_string(&net.config).map_err(|e| werr(path, e.to_string()))?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| werr(path, e.to_string()))?;
+    }
+    let mut store = SafetensorsStore::from_file(path).metadata(CONFIG_KEY, json).metadata(FORMAT_KEY, FORMAT_VERSION).overwrite(true);
+    net.net.clone().valid().save_into(&mut store).map_err(|e| werr(path, format!("{e:?}")))
+}
+
+/// The `__metadata__` map of a safetensors file (the header is parsed here, so a bad file
+/// fails with the offending offset before any tensor is touched).
+pub fn read_metadata(path: &Path) -> Result<serde_json::Map<String, serde_json::Value>, ModelError> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path).map_err(|e| werr(path, format!("cannot open: {e}")))?;
+    let size = f.metadata().map_err(|e| werr(path, e.to_string()))?.len();
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|_| werr(path, format!("truncated: {size} bytes, a safetensors file starts with an 8-byte header length")))?;
+    let n = u64::from_le_bytes(len);
+    if n > 100 << 20 || n + 8 > size {
+        return Err(werr(path, format!("header length {n} at offset 0 does not fit the file ({size} bytes): not a safetensors file or truncated")));
+    }
+    let mut hdr = vec![0u8; n as usize];
+    f.read_exact(&mut hdr).map_err(|e| werr(path, format!("header at offset 8: {e}")))?;
+    let v: serde_json::Value = serde_json::from_slice(&hdr).map_err(|e| werr(path, format!("header JSON at offset 8: {e}")))?;
+    Ok(v.get("__metadata__").and_then(|m| m.as_object()).cloned().unwrap_or_default())
+}
+
+/// The config stored in an own weight file.
+pub fn read_config(path: &Path) -> Result<ModelConfig, ModelError> {
+    let meta = read_metadata(path)?;
+    match meta.get(FORMAT_KEY).and_then(|v| v.as_str()) {
+        Some(FORMAT_VERSION) => {}
+        Some(other) => return Err(werr(path, format!("unknown {FORMAT_KEY} '{other}' (this build reads '{FORMAT_VERSION}')"))),
+        None => return Err(werr(path, format!("no '{FORMAT_KEY}' metadata: not an anygs2mesh weight file (import VGGT/DINOv2 checkpoints with `import-weights`)"))),
+    }
+    let json = meta.get(CONFIG_KEY).and_then(|v| v.as_str()).ok_or_else(|| werr(path, format!("missing '{CONFIG_KEY}' metadata")))?;
+    let c: ModelConfig = serde_json::from_str(json).map_err(|e| werr(path, format!("field '{CONFIG_KEY}': {e}")))?;
+    c.validate().map_err(|e| werr(path, format!("config: {e}")))?;
+    Ok(c)
+}
+
+fn describe(r: &ApplyResult) -> String {
+    let mut s = String::new();
+    for e in &r.errors {
+        s.push_str(&format!("\n  {e:?}"));
+    }
+    s
+}
+
+/// Loads an own weight file onto `device`.
+pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
+    let config = read_config(path)?;
+    let mut net = Network::new(config, device)?;
+    let mut store = SafetensorsStore::from_file(path).allow_partial(true).map_indices_contiguous(false);
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e:?}")))?;
+    if !r.errors.is_empty() || !r.missing.is_empty() {
+        let missing: Vec<&str> = r.missing.iter().map(|(k, _)| k.as_str()).collect();
+        return Err(werr(path, format!("does not match its own config: missing {missing:?}{}", describe(&r))));
+    }
+    Ok(net)
+}
+
+/// Which public checkpoint layout to import.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Checkpoint {
+    /// VGGT / StreamVGGT / STream3R (`aggregator.*`, `depth_head.*`, ...).
+    Vggt,
+    /// DINOv2 ViT (`patch_embed.*`, `blocks.*`, `norm.*`, ...).
+    Dinov2,
+}
+
+/// What an import applied and ignored.
+#[derive(Debug, Clone)]
+pub struct ImportReport {
+    pub applied: usize,
+    /// Our parameters the checkpoint does not provide (they keep their init).
+    pub not_in_checkpoint: Vec<String>,
+    /// Checkpoint tensors with no counterpart here (e.g. VGGT's camera/point/track heads).
+    pub unused: Vec<String>,
+}
+
+/// The key remapping (PyTorch name regex -> burn path) of a checkpoint layout.
+pub fn remapping(kind: Checkpoint) -> Vec<(&'static str, &'static str)> {
+    match kind {
+        Checkpoint::Vggt => vec![
+            (r"^aggregator\.patch_embed\.", "spge.rgb."),
+            (r"^aggregator\.camera_token$", "spge.camera_token"),
+            (r"^aggregator\.register_token$", "spge.register_token"),
+            (r"^aggregator\.frame_blocks\.", "gsrt.frame_blocks."),
+            (r"^aggregator\.global_blocks\.", "gsrt.global_blocks."),
+            (r"^depth_head\.resize_layers\.0\.", "depth_head.resize0."),
+            (r"^depth_head\.resize_layers\.1\.", "depth_head.resize1."),
+            (r"^depth_head\.resize_layers\.3\.", "depth_head.resize3."),
+            (r"\.resConfUnit1\.", ".res_unit1."),
+            (r"\.resConfUnit2\.", ".res_unit2."),
+            (r"\.output_conv2\.0\.", ".output_conv2a."),
+            (r"\.output_conv2\.2\.", ".output_conv2b."),
+        ],
+        Checkpoint::Dinov2 => vec![(r"^", "spge.rgb.")],
+    }
+}
+
+/// Imports a PyTorch-layout safetensors checkpoint into `net`.
+pub fn import(net: &mut Network, path: &Path, kind: Checkpoint) -> Result<ImportReport, ModelError> {
+    read_metadata(path)?; // clear error for non-safetensors input
+    let mut store = SafetensorsStore::from_file(path).with_from_adapter(PyTorchToBurnAdapter).allow_partial(true).map_indices_contiguous(false);
+    for (from, to) in remapping(kind) {
+        store = store.with_key_remapping(from, to);
+    }
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e:?}")))?;
+    if !r.errors.is_empty() {
+        return Err(werr(path, format!("{} tensor(s) do not fit this config (check `--config`):{}", r.errors.len(), describe(&r))));
+    }
+    if r.applied.is_empty() {
+        return Err(werr(path, format!("no tensor matched the {kind:?} layout ({} unused keys, e.g. {:?})", r.unused.len(), r.unused.iter().take(5).collect::<Vec<_>>())));
+    }
+    Ok(ImportReport { applied: r.applied.len(), not_in_checkpoint: r.missing.into_iter().map(|(k, _)| k).collect(), unused: r.unused })
+}
