@@ -55,6 +55,41 @@ enum Command {
     Publish(PublishArgs),
     /// Render views of a scene into an MCAP recording.
     Record(RecordArgs),
+    /// Network weights: create, import, inspect.
+    #[command(subcommand)]
+    Weights(WeightsCommand),
+}
+
+#[derive(Subcommand)]
+enum WeightsCommand {
+    /// Write freshly initialised weights of a preset (with its config) to a file.
+    Init {
+        /// Preset: tiny or paper.
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        /// Seed of the initialisation.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// Import a public checkpoint (safetensors, PyTorch layout) into a preset and save it.
+    Import {
+        /// The checkpoint (VGGT / StreamVGGT / STream3R model.safetensors, or DINOv2).
+        checkpoint: PathBuf,
+        #[arg(long, value_enum)]
+        kind: anygs2mesh::model::weights::Checkpoint,
+        /// Preset whose widths match the checkpoint (paper for VGGT-1B / DINOv2 ViT-L).
+        #[arg(long, default_value = "paper")]
+        config: String,
+        /// Start from these weights instead of a fresh init (e.g. to add DINOv2 to a VGGT import).
+        #[arg(long)]
+        base: Option<PathBuf>,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
+    /// Print a weight file's config, parameter count and KV-cache cost.
+    Info { weights: PathBuf },
 }
 
 #[derive(Args, Clone)]
@@ -681,6 +716,7 @@ fn main() -> Result<()> {
             let acked = p.end(std::time::Duration::from_secs(60))?;
             eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
         }
+        Command::Weights(w) => weights_command(w)?,
         Command::Record(a) => {
             let scene = load(&a.scene)?;
             let cams = cameras(&a.cameras, &scene)?;
@@ -695,6 +731,56 @@ fn main() -> Result<()> {
             r.finish()?;
             let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
             eprintln!("wrote {} ({:.2} MB)", a.out.display(), size as f64 / 1e6);
+        }
+    }
+    Ok(())
+}
+
+fn preset(name: &str) -> Result<anygs2mesh::model::ModelConfig> {
+    anygs2mesh::model::ModelConfig::preset(name).ok_or_else(|| anyhow::anyhow!("unknown --config '{name}' (presets: tiny, paper)"))
+}
+
+fn weights_command(w: WeightsCommand) -> Result<()> {
+    use anygs2mesh::model::{Network, weights};
+    use burn::module::Module;
+    let dev = burn::prelude::Device::flex();
+    match w {
+        WeightsCommand::Init { config, seed, out } => {
+            dev.seed(seed);
+            let net = Network::new(preset(&config)?, dev)?;
+            weights::save(&net, &out)?;
+            println!("{}: {} parameters ({} preset)", out.display(), net.net.num_params(), config);
+        }
+        WeightsCommand::Import { checkpoint, kind, config, base, out } => {
+            let mut net = match base {
+                Some(b) => weights::load(&b, dev)?,
+                None => Network::new(preset(&config)?, dev)?,
+            };
+            let r = weights::import(&mut net, &checkpoint, kind)?;
+            println!(
+                "{}: applied {} tensors; {} checkpoint tensors unused (e.g. {:?}); {} parameters keep their init (e.g. {:?})",
+                checkpoint.display(),
+                r.applied,
+                r.unused.len(),
+                r.unused.iter().take(3).collect::<Vec<_>>(),
+                r.not_in_checkpoint.len(),
+                r.not_in_checkpoint.iter().take(3).collect::<Vec<_>>()
+            );
+            weights::save(&net, &out)?;
+            println!("wrote {}", out.display());
+        }
+        WeightsCommand::Info { weights: path } => {
+            let c = weights::read_config(&path)?;
+            let net = weights::load(&path, dev)?;
+            println!("{}", serde_json::to_string_pretty(&c)?);
+            println!(
+                "parameters: {}\ncausal layers: {}\nKV cache: {} bytes per token, {} bytes per 640x480 view, {} per 1600x1200 view",
+                net.net.num_params(),
+                c.causal_layers(),
+                c.kv_bytes_per_token(),
+                c.kv_bytes_per_token() * c.tokens_per_view(640, 480) as u64,
+                c.kv_bytes_per_token() * c.tokens_per_view(1600, 1200) as u64
+            );
         }
     }
     Ok(())

@@ -90,6 +90,10 @@ impl DptHead {
         let f = c.features;
         let convt = |ch: usize, k: usize| ConvTranspose2dConfig::new([ch, ch], [k, k]).with_stride([k, k]).init(device);
         let half = (f / 2).max(1);
+        // The depth logit is a log-residual on the prior: start near 0 so D2D starts at D0.
+        let mut last = conv(c.head_features, 2, 1, 1, true, device);
+        last.weight = last.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
+        last.bias = last.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
         DptHead {
             norm: LayerNormConfig::new(dim_in).init(device),
             projects: oc.iter().map(|&o| conv(dim_in, o, 1, 1, true, device)).collect(),
@@ -107,7 +111,7 @@ impl DptHead {
                 refinenet4: FusionBlock::new(f, false, device),
                 output_conv1: conv(f, half, 3, 1, true, device),
                 output_conv2a: conv(half, c.head_features, 3, 1, true, device),
-                output_conv2b: conv(c.head_features, 2, 1, 1, true, device),
+                output_conv2b: last,
             },
         }
     }

@@ -240,6 +240,13 @@ fn fusion_stage(
                     tracing::info!("{}", super::describe_settings(&s, &cfg));
                     session = Some(Reconstructor::new(cfg)?);
                 }
+                // The priors stage renders from the scene; the network also needs it (its
+                // 3-D tokens), so only then does the session keep a copy.
+                if let Some(sess) = session.as_mut() {
+                    if matches!(sess.config().depth, crate::depth::DepthMode::Model(_)) {
+                        sess.set_scene((*s).clone());
+                    }
+                }
             }
             Fused::View(v, render_ms) => {
                 let Some(sess) = session.as_mut() else {
