@@ -22,6 +22,7 @@ pub mod render;
 pub mod scene;
 pub mod stream;
 pub mod synth;
+pub mod train;
 pub mod viz;
 
 pub use error::{Error, Result};

@@ -55,9 +55,65 @@ enum Command {
     Publish(PublishArgs),
     /// Render views of a scene into an MCAP recording.
     Record(RecordArgs),
+    /// Train the network on generated scenes with known geometry (resumes from --out).
+    Train(TrainArgs),
+    /// Write a generated scene (scene.ply, cameras.json, gt.obj) from the training
+    /// generator; `--split eval` gives held-out scenes never used by `train`.
+    GenScene {
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 0)]
+        index: u64,
+        #[arg(long, value_enum, default_value = "eval")]
+        split: SplitArg,
+        /// Orbit cameras written to cameras.json.
+        #[arg(long, default_value_t = 24)]
+        views: usize,
+        #[arg(long, default_value = "320x240")]
+        resolution: String,
+        #[arg(long, default_value_t = 40000)]
+        gaussians: usize,
+        #[arg(short, long)]
+        out: PathBuf,
+    },
     /// Network weights: create, import, inspect.
     #[command(subcommand)]
     Weights(WeightsCommand),
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+enum SplitArg {
+    Train,
+    Eval,
+}
+
+#[derive(Args)]
+struct TrainArgs {
+    /// Model preset (tiny, paper).
+    #[arg(long, default_value = "tiny")]
+    config: String,
+    /// Output folder: train.json, metrics.csv, checkpoint/, weights.safetensors.
+    #[arg(short, long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 3000)]
+    steps: u64,
+    #[arg(long, default_value_t = 100)]
+    warmup: u64,
+    #[arg(long, default_value_t = 2e-4)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 50)]
+    checkpoint_every: u64,
+    /// Start from pretrained weights (e.g. a VGGT import); their layers get 0.1x the LR.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Extra meshes (OBJ/PLY) the scene generator may use.
+    #[arg(long)]
+    mesh: Vec<PathBuf>,
+    /// Log the losses to this Rerun recording.
+    #[arg(long)]
+    rrd: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -717,6 +773,38 @@ fn main() -> Result<()> {
             eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
         }
         Command::Weights(w) => weights_command(w)?,
+        Command::Train(a) => {
+            let mut cfg = anygs2mesh::train::TrainConfig::new(preset(&a.config)?);
+            cfg.steps = a.steps;
+            cfg.warmup = a.warmup;
+            cfg.lr = a.lr;
+            cfg.seed = a.seed;
+            cfg.checkpoint_every = a.checkpoint_every.max(1);
+            cfg.init = a.init;
+            cfg.meshes = a.mesh;
+            let stop = install_ctrlc();
+            let s = anygs2mesh::train::train(&cfg, &a.out, a.rrd.as_deref(), true, &stop)?;
+            println!("ran {} steps; last {:?}; weights {}", s.steps_run, s.last, s.weights.display());
+        }
+        Command::GenScene { seed, index, split, views, resolution, gaussians, out } => {
+            use anygs2mesh::train::data;
+            let split = match split {
+                SplitArg::Train => data::Split::Train,
+                SplitArg::Eval => data::Split::Eval,
+            };
+            let (w, h) = parse_resolution(&resolution)?;
+            let cfg = data::DataConfig { gaussians: (gaussians, gaussians), ..Default::default() };
+            let mut rng = data::sample_rng(split, seed, index);
+            let mesh = data::random_mesh(&mut rng, &cfg.meshes);
+            let scene = data::splat_mesh(&mesh, gaussians, &mut rng);
+            let (lo, hi) = mesh.bounds();
+            let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, fov_y_deg: 50.0, margin: 1.05 });
+            std::fs::create_dir_all(&out)?;
+            write_inria_ply(&scene, &out.join("scene.ply"))?;
+            write_cameras_json(&cams, &out.join("cameras.json"))?;
+            write_mesh(&mesh, &out.join("gt.obj"))?;
+            println!("wrote {} Gaussians, ground truth and {} cameras to {}", scene.len(), cams.len(), out.display());
+        }
         Command::Record(a) => {
             let scene = load(&a.scene)?;
             let cams = cameras(&a.cameras, &scene)?;

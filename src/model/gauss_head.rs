@@ -59,7 +59,7 @@ impl GaussianHead {
         let mean = mean0 + raw.clone().narrow(1, 0, 3).tanh().mul_scalar(voxels.voxel_size);
         let log_scale = (ls0 + raw.clone().narrow(1, 3, 3)).clamp(-20.0, 5.0);
         let q = q0 + raw.clone().narrow(1, 6, 4);
-        let norm = q.clone().square().sum_dim(1).sqrt().clamp_min(1e-8);
+        let norm = (q.clone().square().sum_dim(1) + 1e-12).sqrt();
         let rotation = q / norm;
         let opacity = burn::tensor::activation::sigmoid(o0 + raw.narrow(1, 10, 1).reshape([g]));
         PredictedGaussians { mean, log_scale, rotation, opacity }
@@ -263,7 +263,7 @@ fn gaussian_params(g: &PredictedGaussians, vis: &Tensor<1, Int>, cam: &Camera) -
     let sa = m1.clone().square().sum_dim(1) + 0.3;
     let sb = (m1.clone() * m2.clone()).sum_dim(1);
     let sc = m2.square().sum_dim(1) + 0.3;
-    let det = (sa.clone() * sc.clone() - sb.clone().square()).clamp_min(1e-12);
+    let det = (sa.clone() * sc.clone() - sb.clone().square()).clamp_min(0.01);
     let u = cx.clone() * iz.clone() * cam.fx as f64 + cam.cx as f64;
     let vv = cy.clone() * iz * cam.fy as f64 + cam.cy as f64;
     // plane normal n = A diag(1/s^2) A^T mu_c

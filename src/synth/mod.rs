@@ -31,7 +31,7 @@ pub struct Checker {
 }
 
 impl Checker {
-    fn at(&self, p: Vec3) -> [f32; 3] {
+    pub fn at(&self, p: Vec3) -> [f32; 3] {
         let q = (p * self.frequency).floor();
         if (q.x + q.y + q.z).rem_euclid(2.0) < 1.0 { self.a } else { self.b }
     }

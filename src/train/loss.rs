@@ -1,0 +1,271 @@
+//! The paper's training losses on the refined depth `D*`:
+//! `L = 1.0 L_depth + 0.1 L_normal + 0.05 L_cons` with
+//! * `L_depth`: L1 between `D*` and ground truth on pixels where both exist, in units of
+//!   the view's scale `s` (mean prior depth) so scenes of any size weigh the same;
+//! * `L_normal`: `1 - cos` between normals derived from `D*` (unprojected central
+//!   differences) and the ground-truth normals;
+//! * `L_cons`: PGSR's multi-view geometric consistency, the forward-backward reprojection
+//!   error (pixels) through the neighbour's `D*`, occlusion-aware (errors >= 1 px ignored,
+//!   weights `exp(-err)` detached), between consecutive views in both directions.
+
+use crate::camera::Camera;
+use crate::model::util::float;
+use burn::prelude::*;
+use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
+
+/// Loss weights (paper: 1, 0.1, 0.05).
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+pub struct LossWeights {
+    pub depth: f32,
+    pub normal: f32,
+    pub consistency: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        LossWeights { depth: 1.0, normal: 0.1, consistency: 0.05 }
+    }
+}
+
+/// One view's tensors for the losses.
+pub struct LossView<'a> {
+    pub camera: &'a Camera,
+    /// `[H, W]` predicted metric depth.
+    pub depth: Tensor<2>,
+    /// `[H, W]` 1 where the prediction is valid.
+    pub valid: Tensor<2>,
+    /// `[H, W]` ground-truth depth (0 = none) and `[3, H, W]` camera-frame normals.
+    pub gt_depth: Tensor<2>,
+    pub gt_normal: Tensor<3>,
+    pub scale: f32,
+}
+
+/// Loss terms (scalars, `[1]`).
+pub struct Losses {
+    pub total: Tensor<1>,
+    pub depth: Tensor<1>,
+    pub normal: Tensor<1>,
+    pub consistency: Tensor<1>,
+}
+
+fn rays(cam: &Camera, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let mut rx = Vec::with_capacity(w * h);
+    let mut ry = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            rx.push((x as f32 + 0.5 - cam.cx) / cam.fx);
+            ry.push((y as f32 + 0.5 - cam.cy) / cam.fy);
+        }
+    }
+    (float(rx, [h, w], device), float(ry, [h, w], device))
+}
+
+/// L1 depth in units of the view scale over pixels with prediction and ground truth.
+pub fn depth_l1(v: &LossView) -> Tensor<1> {
+    let m = v.valid.clone() * v.gt_depth.clone().greater_elem(0.0).float();
+    let err = (v.depth.clone() - v.gt_depth.clone()).abs() * m.clone() / v.scale;
+    err.sum() / m.sum().clamp_min(1.0)
+}
+
+/// Camera-frame normals from a depth map by unprojected central differences, interior
+/// pixels only: `[3, H-2, W-2]`, facing the camera.
+pub fn normals_from_depth(depth: Tensor<2>, cam: &Camera) -> Tensor<3> {
+    let device = depth.device();
+    let [h, w] = depth.dims();
+    let (rx, ry) = rays(cam, &device);
+    let px = depth.clone() * rx.clone();
+    let py = depth.clone() * ry.clone();
+    let pz = depth;
+    let hd = |t: &Tensor<2>| t.clone().narrow(0, 1, h - 2).narrow(1, 2, w - 2) - t.clone().narrow(0, 1, h - 2).narrow(1, 0, w - 2);
+    let vd = |t: &Tensor<2>| t.clone().narrow(0, 2, h - 2).narrow(1, 1, w - 2) - t.clone().narrow(0, 0, h - 2).narrow(1, 1, w - 2);
+    let (ax, ay, az) = (hd(&px), hd(&py), hd(&pz));
+    let (bx, by, bz) = (vd(&px), vd(&py), vd(&pz));
+    let nx = ay.clone() * bz.clone() - az.clone() * by.clone();
+    let ny = az * bx.clone() - ax.clone() * bz;
+    let nz = ax * by - ay * bx;
+    let len = (nx.clone().square() + ny.clone().square() + nz.clone().square() + 1e-20).sqrt();
+    let n = Tensor::stack::<3>(vec![nx / len.clone(), ny / len.clone(), nz / len], 0);
+    // face the camera: n . p < 0
+    let centre = Tensor::stack::<3>(
+        vec![px.narrow(0, 1, h - 2).narrow(1, 1, w - 2), py.narrow(0, 1, h - 2).narrow(1, 1, w - 2), pz.narrow(0, 1, h - 2).narrow(1, 1, w - 2)],
+        0,
+    );
+    let facing = (n.clone() * centre).sum_dim(0).sign().neg().detach(); // [1, h-2, w-2]
+    n * facing
+}
+
+/// `1 - cos(n(D*), n_gt)` over interior pixels whose 3x3 neighbourhood is valid and
+/// continuous in the ground truth.
+pub fn normal_loss(v: &LossView) -> Tensor<1> {
+    let [h, w] = v.depth.dims();
+    if h < 3 || w < 3 {
+        return Tensor::zeros([1], &v.depth.device());
+    }
+    let n = normals_from_depth(v.depth.clone(), v.camera);
+    let gt = v.gt_normal.clone().narrow(1, 1, h - 2).narrow(2, 1, w - 2);
+    let ok = v.valid.clone() * v.gt_depth.clone().greater_elem(0.0).float();
+    let g = v.gt_depth.clone();
+    let c = g.clone().narrow(0, 1, h - 2).narrow(1, 1, w - 2);
+    let mut m = ok.clone().narrow(0, 1, h - 2).narrow(1, 1, w - 2);
+    for (dy, dx) in [(0usize, 1usize), (2, 1), (1, 0), (1, 2)] {
+        let nb = g.clone().narrow(0, dy, h - 2).narrow(1, dx, w - 2);
+        let okn = ok.clone().narrow(0, dy, h - 2).narrow(1, dx, w - 2);
+        let cont = (nb - c.clone()).abs().lower_equal(c.clone().mul_scalar(0.05)).float();
+        m = m * okn * cont;
+    }
+    let cos = (n * gt).sum_dim(0).reshape([h - 2, w - 2]);
+    ((cos.neg() + 1.0) * m.clone()).sum() / m.sum().clamp_min(1.0)
+}
+
+/// PGSR forward-backward reprojection error from view `r` through view `n`.
+pub fn consistency(r: &LossView, n: &LossView) -> Tensor<1> {
+    let device = r.depth.device();
+    let (cr, cn) = (r.camera, n.camera);
+    let [h, w] = r.depth.dims();
+    let [hn, wn] = n.depth.dims();
+    let (rx, ry) = rays(cr, &device);
+    let d = r.depth.clone();
+    // world points of r
+    let pc = [d.clone() * rx, d.clone() * ry, d.clone()];
+    let m3 = |m: glam::Mat3| m.to_cols_array(); // column-major
+    let rrt = m3(cr.rotation.transpose());
+    let tr = cr.translation;
+    let apply = |m: &[f32; 9], p: &[Tensor<2>; 3], t: [f32; 3]| -> [Tensor<2>; 3] {
+        // out_i = sum_j m[j*3+i] p_j + t_i
+        [0, 1, 2].map(|i| p[0].clone().mul_scalar(m[i]) + p[1].clone().mul_scalar(m[3 + i]) + p[2].clone().mul_scalar(m[6 + i]) + t[i])
+    };
+    let rt_t = cr.rotation.transpose() * tr;
+    let world = apply(&rrt, &pc, (-rt_t).to_array());
+    let rn = m3(cn.rotation);
+    let xn = apply(&rn, &world, cn.translation.to_array());
+    let zn = xn[2].clone();
+    let zsafe = zn.clone().clamp_min(1e-4);
+    let un = xn[0].clone() / zsafe.clone() * cn.fx + cn.cx;
+    let vn = xn[1].clone() / zsafe * cn.fy + cn.cy;
+    // sample n's depth and validity at (un, vn); grid in [-1, 1] (align_corners = false)
+    let gx = un.clone().mul_scalar(2.0 / wn as f32) - 1.0;
+    let gy = vn.clone().mul_scalar(2.0 / hn as f32) - 1.0;
+    let grid = Tensor::stack::<3>(vec![gx, gy], 2).reshape([1, h, w, 2]);
+    let opts = || GridSampleOptions::new(InterpolateMode::Bilinear).with_padding_mode(GridSamplePaddingMode::Border).with_align_corners(false);
+    let dn = n.depth.clone().reshape([1, 1, hn, wn]).grid_sample_2d(grid.clone(), opts()).reshape([h, w]);
+    let vn_ok = n.valid.clone().reshape([1, 1, hn, wn]).grid_sample_2d(grid, opts()).reshape([h, w]).detach();
+    // back along n's ray at the sampled depth, to world, into r
+    let rxn = (un.clone() - cn.cx) / cn.fx;
+    let ryn = (vn.clone() - cn.cy) / cn.fy;
+    let pn = [dn.clone() * rxn, dn.clone() * ryn, dn];
+    let rnt = m3(cn.rotation.transpose());
+    let wt = apply(&rnt, &pn, (-(cn.rotation.transpose() * cn.translation)).to_array());
+    let back = apply(&m3(cr.rotation), &wt, tr.to_array());
+    let zb = back[2].clone().clamp_min(1e-4);
+    let ub = back[0].clone() / zb.clone() * cr.fx + cr.cx;
+    let vb = back[1].clone() / zb * cr.fy + cr.cy;
+    let (ux, vy) = pixel_grid(w, h, &device);
+    let err = ((ub - ux).square() + (vb - vy).square() + 1e-12).sqrt();
+    let inside = un.clone().greater_equal_elem(0.0).float()
+        * un.lower_elem(wn as f32).float()
+        * vn.clone().greater_equal_elem(0.0).float()
+        * vn.lower_elem(hn as f32).float()
+        * zn.greater_elem(0.1 * r.scale).float();
+    let m = (r.valid.clone() * inside * vn_ok.greater_elem(0.99).float() * err.clone().lower_elem(1.0).float()).detach();
+    let wgt = err.clone().neg().exp().detach();
+    (wgt * err * m.clone()).sum() / m.sum().clamp_min(1.0)
+}
+
+fn pixel_grid(w: usize, h: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
+    let mut u = Vec::with_capacity(w * h);
+    let mut v = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            u.push(x as f32 + 0.5);
+            v.push(y as f32 + 0.5);
+        }
+    }
+    (float(u, [h, w], device), float(v, [h, w], device))
+}
+
+/// The weighted sum over all views (consecutive pairs for the consistency term).
+pub fn total_loss(views: &[LossView], wts: LossWeights) -> Losses {
+    let device = views[0].depth.device();
+    let n = views.len() as f32;
+    let mut ld = Tensor::<1>::zeros([1], &device);
+    let mut ln = Tensor::<1>::zeros([1], &device);
+    let mut lc = Tensor::<1>::zeros([1], &device);
+    for v in views {
+        ld = ld + depth_l1(v) / n;
+        ln = ln + normal_loss(v) / n;
+    }
+    let mut pairs = 0.0;
+    let mut cons = vec![];
+    for i in 0..views.len().saturating_sub(1) {
+        cons.push(consistency(&views[i], &views[i + 1]));
+        cons.push(consistency(&views[i + 1], &views[i]));
+        pairs += 2.0;
+    }
+    for c in cons {
+        lc = lc + c / pairs;
+    }
+    let total = ld.clone() * wts.depth + ln.clone() * wts.normal + lc.clone() * wts.consistency;
+    Losses { total, depth: ld, normal: ln, consistency: lc }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{Mat3, Vec3};
+
+    fn cam(centre: Vec3) -> Camera {
+        Camera::from_cam_to_world("c".into(), 32, 24, [30.0, 30.0, 16.0, 12.0], Mat3::IDENTITY, centre)
+    }
+
+    /// Depth of the plane z = 2 + 0.2 x (world) seen from `c`.
+    fn plane_depth(c: &Camera) -> Vec<f32> {
+        let mut d = vec![];
+        for y in 0..c.height {
+            for x in 0..c.width {
+                let r = c.ray_cam(x as f32 + 0.5, y as f32 + 0.5);
+                let o = c.centre();
+                // o + t r on z = 2 + 0.2 x
+                let t = (2.0 + 0.2 * o.x - o.z) / (r.z - 0.2 * r.x);
+                d.push(t * r.z);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn normal_from_depth_of_a_plane_is_the_plane_normal() {
+        let dev = Device::flex();
+        let c = cam(Vec3::ZERO);
+        let d = float(plane_depth(&c), [24, 32], &dev);
+        let n = crate::model::util::to_vec(normals_from_depth(d, &c));
+        let want = Vec3::new(0.2, 0.0, -1.0).normalize();
+        let m = 22 * 30;
+        for i in 0..m {
+            let got = Vec3::new(n[i], n[m + i], n[2 * m + i]);
+            assert!((got - want).length() < 1e-3, "{got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn consistency_is_zero_for_exact_depths_and_positive_for_wrong_ones() {
+        let dev = Device::flex();
+        let (ca, cb) = (cam(Vec3::ZERO), cam(Vec3::new(0.15, 0.0, 0.0)));
+        let mk = |c: &Camera, bias: f32| LossView {
+            camera: c,
+            depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], &dev),
+            valid: Tensor::ones([24, 32], &dev),
+            gt_depth: float(plane_depth(c), [24, 32], &dev),
+            gt_normal: Tensor::zeros([3, 24, 32], &dev),
+            scale: 2.0,
+        };
+        let (a, b) = (mk(&ca, 1.0), mk(&cb, 1.0));
+        let e: f32 = consistency(&a, &b).into_scalar();
+        assert!(e < 1e-3, "{e}");
+        let b2 = mk(&cb, 1.03);
+        let e2: f32 = consistency(&a, &b2).into_scalar();
+        assert!(e2 > 0.05, "{e2}");
+        let l: f32 = depth_l1(&b2).into_scalar();
+        assert!((l - 0.03 * 2.2 / 2.0).abs() < 0.02, "{l}");
+    }
+}

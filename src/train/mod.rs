@@ -1,0 +1,367 @@
+//! Training the network on scenes with known geometry (`anygs2mesh train`).
+//!
+//! The loop: a fresh generated sample per step ([`data`]), priors rendered from its
+//! Gaussians with the product's own rasteriser (median depth as `D0`, exactly what the
+//! session feeds the network), one batched block-causal pass, the paper's losses
+//! ([`loss`]), AdamW (weight decay 1e-2, eps 1e-8) with linear warm-up then cosine decay,
+//! and a 0.1 learning-rate multiplier for layers initialised from pretrained weights
+//! (`--init`). Checkpoints (model + optimiser state + step) every `checkpoint_every` steps
+//! resume bit for bit; fixed seeds give the same run. `metrics.csv` logs every step,
+//! including the same-pixel L1 of the prior itself, so progress against the baseline is
+//! visible while training.
+
+pub mod data;
+pub mod loss;
+pub mod raster;
+
+use crate::model::network::ViewInput;
+use crate::model::util::{float, to_vec};
+use crate::model::{ModelConfig, Network, weights};
+use crate::render::{DepthChoice, RenderSettings, render};
+use anyhow::{Context, Result, bail};
+use burn::module::{Module, ModuleVisitor, ParamId};
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::prelude::*;
+use burn::store::ModuleRecord;
+use data::{DataConfig, Split};
+use loss::{LossView, LossWeights, total_loss};
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Everything that defines a run (saved as `train.json` in the output folder).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub model: ModelConfig,
+    pub steps: u64,
+    pub warmup: u64,
+    pub lr: f64,
+    pub min_lr: f64,
+    pub weight_decay: f32,
+    pub epsilon: f32,
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    pub losses: LossWeights,
+    /// Views per sample (inclusive) and image side range (pixels).
+    pub views: (usize, usize),
+    pub side: (u32, u32),
+    pub gaussians: (usize, usize),
+    /// Extra meshes (OBJ/PLY) the generator may place in scenes.
+    pub meshes: Vec<PathBuf>,
+    /// Pretrained weights to start from (their layers train at 0.1x the learning rate).
+    pub init: Option<PathBuf>,
+}
+
+impl TrainConfig {
+    pub fn new(model: ModelConfig) -> Self {
+        TrainConfig {
+            model,
+            steps: 3000,
+            warmup: 100,
+            lr: 2e-4,
+            min_lr: 2e-6,
+            weight_decay: 1e-2,
+            epsilon: 1e-8,
+            seed: 0,
+            checkpoint_every: 50,
+            losses: LossWeights::default(),
+            views: (2, 4),
+            side: (84, 168),
+            gaussians: (6_000, 14_000),
+            meshes: vec![],
+            init: None,
+        }
+    }
+
+    /// Learning rate at `step`: linear warm-up to `lr`, then cosine to `min_lr`.
+    pub fn lr_at(&self, step: u64) -> f64 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f64 / self.warmup as f64;
+        }
+        let t = (step - self.warmup) as f64 / (self.steps.saturating_sub(self.warmup)).max(1) as f64;
+        self.min_lr + 0.5 * (self.lr - self.min_lr) * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+    }
+
+    fn data(&self) -> Result<DataConfig> {
+        let meshes = self
+            .meshes
+            .iter()
+            .map(|p| crate::fusion::read_mesh(p).with_context(|| format!("training mesh {}", p.display())))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(DataConfig { views: self.views, side: self.side, gaussians: self.gaussians, meshes })
+    }
+}
+
+/// Module paths initialised from VGGT/DINOv2 (the 0.1x learning-rate group).
+pub const PRETRAINED_PREFIXES: &[&str] =
+    &["spge.rgb", "spge.camera_token", "spge.register_token", "gsrt.frame_blocks", "gsrt.global_blocks", "depth_head"];
+
+struct Ids {
+    path: Vec<String>,
+    pretrained: Vec<(ParamId, usize)>,
+}
+
+impl ModuleVisitor for Ids {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.push(name.to_string());
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+        let path = self.path.join(".");
+        if PRETRAINED_PREFIXES.iter().any(|pre| path.starts_with(pre)) {
+            self.pretrained.push((p.id, D));
+        }
+    }
+}
+
+/// Per-step metrics (one CSV row).
+#[derive(Debug, Clone, Serialize)]
+pub struct StepMetrics {
+    pub step: u64,
+    pub lr: f64,
+    pub loss: f32,
+    pub depth: f32,
+    pub normal: f32,
+    pub consistency: f32,
+    /// L1 (view-scale units) of the median prior on the same pixels: the baseline.
+    pub prior_depth: f32,
+    pub views: usize,
+    pub pixels: usize,
+    pub ms: f64,
+}
+
+const CSV_HEADER: &str = "step,lr,loss,depth,normal,consistency,prior_depth,views,pixels,ms";
+
+/// Checkpoint state beside the model and optimiser records.
+#[derive(Debug, Serialize, Deserialize)]
+struct State {
+    /// Next step to run.
+    step: u64,
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct TrainSummary {
+    pub steps_run: u64,
+    pub last: Option<StepMetrics>,
+    pub weights: PathBuf,
+}
+
+/// Runs (or resumes) training into `out`; stops after `cfg.steps` or when `stop` is set.
+pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, stop: &std::sync::atomic::AtomicBool) -> Result<TrainSummary> {
+    std::fs::create_dir_all(out.join("checkpoint")).with_context(|| format!("creating {}", out.display()))?;
+    let cfg_path = out.join("train.json");
+    if cfg_path.exists() {
+        let old: TrainConfig = serde_json::from_str(&std::fs::read_to_string(&cfg_path)?).with_context(|| format!("reading {}", cfg_path.display()))?;
+        if serde_json::to_value(&old.model)? != serde_json::to_value(&cfg.model)? || old.seed != cfg.seed {
+            bail!("{} holds a run with another model config or seed; use a new --out", out.display());
+        }
+    }
+    std::fs::write(&cfg_path, serde_json::to_string_pretty(cfg)?)?;
+    let data_cfg = cfg.data()?;
+    let device = Device::flex().autodiff();
+    device.seed(cfg.seed);
+    let mut net = Network::new(cfg.model.clone(), device.clone())?;
+    let mut pretrained = vec![];
+    if let Some(init) = &cfg.init {
+        let src = weights::load(init, device.clone()).with_context(|| format!("--init {}", init.display()))?;
+        if src.config != cfg.model {
+            bail!("--init {}: its config differs from the training config", init.display());
+        }
+        net.net = src.net;
+        let mut ids = Ids { path: vec![], pretrained: vec![] };
+        net.net.visit(&mut ids);
+        pretrained = ids.pretrained;
+    }
+    let mut optim = AdamWConfig::new()
+        .with_weight_decay(cfg.weight_decay)
+        .with_epsilon(cfg.epsilon)
+        .with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Norm(1.0)))
+        .init();
+    let ck = out.join("checkpoint");
+    let mut start = 0;
+    if ck.join("state.json").exists() {
+        let st: State = serde_json::from_str(&std::fs::read_to_string(ck.join("state.json"))?)?;
+        let rec = ModuleRecord::load(ck.join("model.bpk")).map_err(|e| anyhow::anyhow!("checkpoint model: {e:?}"))?;
+        net.net = net.net.load_record(rec);
+        optim = optim.load(ck.join("optim.bpk")).map_err(|e| anyhow::anyhow!("checkpoint optimiser: {e:?}"))?;
+        start = st.step;
+        tracing::info!("resuming {} at step {start}", out.display());
+    }
+    let csv_path = out.join("metrics.csv");
+    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
+    if csv.metadata()?.len() == 0 {
+        writeln!(csv, "{CSV_HEADER}")?;
+    }
+    let rec = match rrd {
+        Some(p) => Some(rerun::RecordingStreamBuilder::new("anygs2mesh-train").save(p).map_err(|e| anyhow::anyhow!("rerun: {e}"))?),
+        None => None,
+    };
+    let bar = if progress { indicatif::ProgressBar::new(cfg.steps) } else { indicatif::ProgressBar::hidden() };
+    bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}").unwrap());
+    bar.set_position(start);
+    let mut last = None;
+    let mut ran = 0;
+    let mut step = start;
+    while step < cfg.steps && !stop.load(std::sync::atomic::Ordering::SeqCst) {
+        let t0 = Instant::now();
+        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, step, &pretrained) {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!("step {step}: skipped ({e})");
+                step += 1;
+                continue;
+            }
+        };
+        let m = StepMetrics { ms: t0.elapsed().as_secs_f64() * 1e3, ..m };
+        writeln!(
+            csv,
+            "{},{:.3e},{:.6},{:.6},{:.6},{:.6},{:.6},{},{},{:.0}",
+            m.step, m.lr, m.loss, m.depth, m.normal, m.consistency, m.prior_depth, m.views, m.pixels, m.ms
+        )?;
+        if let Some(r) = &rec {
+            r.set_time_sequence("step", m.step as i64);
+            for (k, v) in [("loss", m.loss), ("depth", m.depth), ("normal", m.normal), ("consistency", m.consistency), ("prior_depth", m.prior_depth)] {
+                let _ = r.log(format!("train/{k}"), &rerun::Scalars::single(v as f64));
+            }
+        }
+        bar.set_message(format!("loss {:.4} depth {:.4} (prior {:.4}) normal {:.3} cons {:.3}", m.loss, m.depth, m.prior_depth, m.normal, m.consistency));
+        bar.inc(1);
+        step += 1;
+        ran += 1;
+        last = Some(m);
+        if step % cfg.checkpoint_every == 0 || step == cfg.steps {
+            save_checkpoint(&net, &optim, &ck, step, out)?;
+        }
+    }
+    if ran > 0 && step % cfg.checkpoint_every != 0 && step != cfg.steps {
+        save_checkpoint(&net, &optim, &ck, step, out)?;
+    }
+    bar.finish();
+    Ok(TrainSummary { steps_run: ran, last, weights: out.join("weights.safetensors") })
+}
+
+fn save_checkpoint(net: &Network, optim: &burn::optim::ModuleOptimizer, ck: &Path, step: u64, out: &Path) -> Result<()> {
+    // write-then-rename so an interrupted save never leaves a broken checkpoint
+    let tmp = ck.with_extension("tmp");
+    std::fs::create_dir_all(&tmp)?;
+    net.net.clone().into_record().save(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("saving checkpoint: {e:?}"))?;
+    optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimiser: {e:?}"))?;
+    std::fs::write(tmp.join("state.json"), serde_json::to_string(&State { step })?)?;
+    let _ = std::fs::remove_dir_all(ck);
+    std::fs::rename(&tmp, ck)?;
+    let plain = Network { net: net.net.clone().valid(), config: net.config.clone(), device: Device::flex() };
+    weights::save(&plain, &out.join("weights.safetensors"))?;
+    Ok(())
+}
+
+/// One optimisation step on sample `step`.
+fn train_step(
+    net: &mut Network,
+    optim: &mut burn::optim::ModuleOptimizer,
+    cfg: &TrainConfig,
+    data_cfg: &DataConfig,
+    step: u64,
+    pretrained: &[(ParamId, usize)],
+) -> Result<StepMetrics> {
+    let s = data::sample(Split::Train, cfg.seed, step, data_cfg);
+    let settings = RenderSettings::default();
+    let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
+    let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
+    let views: Vec<ViewInput> = s
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], normal: &priors[i].normal, mask: &priors[i].mask })
+        .collect();
+    let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;
+    let preds = net.forward_batch(&views, &ctx)?;
+    let dev = net.device.clone();
+    let mut lviews = vec![];
+    let mut prior_l1 = 0.0f64;
+    let mut pixels = 0usize;
+    for (i, p) in preds.iter().enumerate() {
+        let c = &s.cameras[i];
+        let (w, h) = (c.width as usize, c.height as usize);
+        let gt = &s.truth[i];
+        let mut normal = vec![0.0f32; 3 * w * h];
+        for k in 0..w * h {
+            for j in 0..3 {
+                normal[j * w * h + k] = gt.normal[3 * k + j];
+            }
+        }
+        let (mut e, mut n) = (0.0f64, 0usize);
+        for k in 0..w * h {
+            if depths[i][k] > 0.0 && gt.depth[k] > 0.0 {
+                e += ((depths[i][k] - gt.depth[k]).abs() / p.scale) as f64;
+                n += 1;
+            }
+        }
+        prior_l1 += e / n.max(1) as f64 / preds.len() as f64;
+        pixels += n;
+        lviews.push(LossView {
+            camera: c,
+            depth: p.depth.clone(),
+            valid: p.valid.clone(),
+            gt_depth: float(gt.depth.clone(), [h, w], &dev),
+            gt_normal: float(normal, [3, h, w], &dev),
+            scale: p.scale,
+        });
+    }
+    let l = total_loss(&lviews, cfg.losses);
+    let vals = [l.total.clone(), l.depth.clone(), l.normal.clone(), l.consistency.clone()].map(|t| to_vec(t.detach())[0]);
+    if !vals[0].is_finite() {
+        bail!("non-finite loss {vals:?}");
+    }
+    let mut grads = GradientsParams::from_grads(l.total.backward(), &net.net);
+    let lr = cfg.lr_at(step);
+    let mut pre = GradientsParams::new();
+    for &(id, rank) in pretrained {
+        move_grad(&mut grads, &mut pre, id, rank);
+    }
+    net.net = optim.step(lr, net.net.clone(), grads);
+    if !pre.is_empty() {
+        net.net = optim.step(lr * 0.1, net.net.clone(), pre);
+    }
+    Ok(StepMetrics {
+        step,
+        lr,
+        loss: vals[0],
+        depth: vals[1],
+        normal: vals[2],
+        consistency: vals[3],
+        prior_depth: prior_l1 as f32,
+        views: views.len(),
+        pixels,
+        ms: 0.0,
+    })
+}
+
+/// Moves one parameter's gradient (of rank `rank`) between gradient sets.
+fn move_grad(from: &mut GradientsParams, to: &mut GradientsParams, id: ParamId, rank: usize) {
+    match rank {
+        1 => {
+            if let Some(g) = from.remove::<1>(id) {
+                to.register::<1>(id, g)
+            }
+        }
+        2 => {
+            if let Some(g) = from.remove::<2>(id) {
+                to.register::<2>(id, g)
+            }
+        }
+        3 => {
+            if let Some(g) = from.remove::<3>(id) {
+                to.register::<3>(id, g)
+            }
+        }
+        _ => {
+            if let Some(g) = from.remove::<4>(id) {
+                to.register::<4>(id, g)
+            }
+        }
+    }
+}
