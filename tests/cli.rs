@@ -79,3 +79,31 @@ fn errors_are_clear_and_fail_the_command() {
     let o = run(&["eval", missing.to_str().unwrap(), "--gt", missing.to_str().unwrap()]);
     assert!(!o.status.success());
 }
+
+#[test]
+fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let sample = d.join("sample");
+    ok(&["sample", "-o", &s(&sample)]);
+    let w = d.join("tiny.safetensors");
+    let o = ok(&["weights", "init", "--config", "tiny", "-o", &s(&w)]);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("3509581 parameters"));
+    let info = String::from_utf8_lossy(&ok(&["weights", "info", &s(&w)]).stdout).to_string();
+    assert!(info.contains("\"preset\": \"tiny\"") && info.contains("KV cache"), "{info}");
+    let mesh = d.join("m.ply");
+    let scene = s(&sample.join("scene.ply"));
+    let o = ok(&["mesh", &scene, "--orbit", "3", "--resolution", "96x72", "--depth", "model", "--weights", &s(&w), "-o", &s(&mesh)]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("3 views in"), "{err}");
+    let m = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
+    assert!(m.triangles.len() > 1000, "{} triangles", m.triangles.len());
+    // a missing or foreign weight file is a clear error before any view
+    let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &s(&d.join("none.safetensors")), "-o", &s(&mesh)]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("none.safetensors"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &scene, "-o", &s(&mesh)]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("scene.ply"), "{}", String::from_utf8_lossy(&o.stderr));
+}

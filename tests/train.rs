@@ -1,6 +1,5 @@
-//! Training: fixed seeds give the same run, a resumed run equals an uninterrupted one, the
-//! generator is reproducible with disjoint train/eval splits, and a short run lowers the loss
-//! on a repeated sample.
+//! Training: fixed seeds give the same run, a resumed run equals an uninterrupted one, and
+//! the generator is reproducible with disjoint train/eval splits.
 
 use anygs2mesh::model::config::Ptv3Config;
 use anygs2mesh::model::{ModelConfig, weights};

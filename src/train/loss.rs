@@ -251,18 +251,20 @@ mod tests {
     fn consistency_is_zero_for_exact_depths_and_positive_for_wrong_ones() {
         let dev = Device::flex();
         let (ca, cb) = (cam(Vec3::ZERO), cam(Vec3::new(0.15, 0.0, 0.0)));
-        let mk = |c: &Camera, bias: f32| LossView {
+        fn mk<'a>(c: &'a Camera, bias: f32, dev: &Device) -> LossView<'a> {
+            LossView {
             camera: c,
-            depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], &dev),
-            valid: Tensor::ones([24, 32], &dev),
-            gt_depth: float(plane_depth(c), [24, 32], &dev),
-            gt_normal: Tensor::zeros([3, 24, 32], &dev),
+            depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], dev),
+            valid: Tensor::ones([24, 32], dev),
+            gt_depth: float(plane_depth(c), [24, 32], dev),
+            gt_normal: Tensor::zeros([3, 24, 32], dev),
             scale: 2.0,
-        };
-        let (a, b) = (mk(&ca, 1.0), mk(&cb, 1.0));
+            }
+        }
+        let (a, b) = (mk(&ca, 1.0, &dev), mk(&cb, 1.0, &dev));
         let e: f32 = consistency(&a, &b).into_scalar();
         assert!(e < 1e-3, "{e}");
-        let b2 = mk(&cb, 1.03);
+        let b2 = mk(&cb, 1.03, &dev);
         let e2: f32 = consistency(&a, &b2).into_scalar();
         assert!(e2 > 0.05, "{e2}");
         let l: f32 = depth_l1(&b2).into_scalar();
