@@ -79,7 +79,11 @@ fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn streaming_equals_batched_block_causal_pass_with_mixed_resolutions() {
     let s = scene();
-    let net = Network::new(micro(), Device::flex()).unwrap();
+    let mut net = Network::new(micro(), Device::flex()).unwrap();
+    // the shipped init keeps the depth logit near 0 (D2D starts at the prior); make it
+    // large so the views' tokens visibly drive D*
+    let w = net.net.depth_head.scratch.output_conv2b.weight.val();
+    net.net.depth_head.scratch.output_conv2b.weight = Param::from_tensor(Tensor::random(w.shape(), burn::tensor::Distribution::Normal(0.0, 0.5), &w.device()));
     let ctx = net.encode_scene(&s, 0).unwrap();
     // three resolutions, none a multiple of the patch size
     let p = priors(&s, &cameras(&s, &[(75, 61), (98, 70), (50, 44)]));
