@@ -99,6 +99,9 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     assert!(err.contains("3 views in"), "{err}");
     let m = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
     assert!(m.triangles.len() > 1000, "{} triangles", m.triangles.len());
+    // without --weights: the shipped models/tiny.safetensors
+    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "model", "-o", &s(&mesh)]);
+    assert!(anygs2mesh::fusion::read_mesh(&mesh).unwrap().triangles.len() > 500);
     // a missing or foreign weight file is a clear error before any view
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &s(&d.join("none.safetensors")), "-o", &s(&mesh)]);
     assert!(!o.status.success());

@@ -331,3 +331,13 @@ fn bad_view_inputs_are_errors() {
     assert!(e.contains("no valid prior depth"), "{e}");
     let _ = ParamId::new();
 }
+
+#[test]
+fn shipped_tiny_weights_load_and_fit_the_size_limit() {
+    let p = anygs2mesh::model::default_weights();
+    let size = std::fs::metadata(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display())).len();
+    assert!(size <= 25 << 20, "{size} bytes");
+    let net = weights::load(&p, Device::flex()).unwrap();
+    assert_eq!(net.config.preset, "tiny");
+    assert_eq!(net.config, { let mut c = ModelConfig::tiny(); c.kv = net.config.kv; c });
+}
