@@ -2,8 +2,10 @@
 //! resolutions, the KV-cache budget and policies, gradients to every parameter, weight files
 //! and imports with real checkpoint key names.
 
+mod common;
+
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
-use anygs2mesh::model::config::{KvCacheConfig, KvPolicy, ModelConfig, Ptv3Config};
+use anygs2mesh::model::config::{KvCacheConfig, KvPolicy, ModelConfig};
 use anygs2mesh::model::network::Network;
 use anygs2mesh::model::util::to_vec;
 use anygs2mesh::model::weights::{self, Checkpoint};
@@ -16,23 +18,7 @@ use burn::prelude::*;
 
 /// A config small enough for debug-speed tests but with every module present.
 fn micro() -> ModelConfig {
-    let mut c = ModelConfig::tiny();
-    c.preset = "micro".into();
-    c.dim = 32;
-    c.heads = 2;
-    c.window = 3;
-    c.stem_blocks = 1;
-    c.stem_pos_grid = 4;
-    c.gsrt_depth = 2;
-    c.dpt.layers = [0, 0, 1, 1];
-    c.dpt.out_channels = [8, 8, 16, 16];
-    c.dpt.features = 8;
-    c.dpt.head_features = 8;
-    c.ptv3 = Ptv3Config { grid: 20, channels: vec![8, 16], depths: vec![1, 1], heads: vec![2, 2], dec_depth: 1, patch: 32, out_dim: 8 };
-    c.gauss_head.hidden = 16;
-    c.shdr.align_channels = vec![8, 8];
-    c.shdr.fusion_channels = vec![8, 8];
-    c
+    common::micro_config()
 }
 
 fn scene() -> GaussianScene {

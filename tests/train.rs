@@ -1,7 +1,8 @@
 //! Training: fixed seeds give the same run, a resumed run equals an uninterrupted one, and
 //! the generator is reproducible with disjoint train/eval splits.
 
-use anygs2mesh::model::config::Ptv3Config;
+mod common;
+
 use anygs2mesh::model::{ModelConfig, weights};
 use anygs2mesh::train::data::{DataConfig, Split, sample};
 use anygs2mesh::train::{TrainConfig, train};
@@ -9,21 +10,7 @@ use burn::prelude::*;
 use std::sync::atomic::AtomicBool;
 
 fn micro() -> ModelConfig {
-    let mut c = ModelConfig::tiny();
-    c.preset = "micro".into();
-    c.dim = 32;
-    c.heads = 2;
-    c.window = 4;
-    c.gsrt_depth = 2;
-    c.dpt.layers = [0, 0, 1, 1];
-    c.dpt.out_channels = [8, 8, 16, 16];
-    c.dpt.features = 8;
-    c.dpt.head_features = 8;
-    c.ptv3 = Ptv3Config { grid: 24, channels: vec![8, 16], depths: vec![1, 1], heads: vec![2, 2], dec_depth: 1, patch: 32, out_dim: 8 };
-    c.gauss_head.hidden = 16;
-    c.shdr.align_channels = vec![8, 8];
-    c.shdr.fusion_channels = vec![8, 8];
-    c
+    common::micro_config()
 }
 
 fn cfg(steps: u64) -> TrainConfig {

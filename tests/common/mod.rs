@@ -38,3 +38,26 @@ pub fn read_safetensors(path: &std::path::Path) -> HashMap<String, Tensor> {
     }
     out
 }
+
+/// A network config small enough for fast tests with every module present (a 1-block
+/// DINOv2 stem, 2 GSRT pairs, 2 PTv3 stages).
+pub fn micro_config() -> anygs2mesh::model::ModelConfig {
+    use anygs2mesh::model::config::Ptv3Config;
+    let mut c = anygs2mesh::model::ModelConfig::tiny();
+    c.preset = "micro".into();
+    c.dim = 32;
+    c.heads = 2;
+    c.window = 3;
+    c.stem_blocks = 1;
+    c.stem_pos_grid = 4;
+    c.gsrt_depth = 2;
+    c.dpt.layers = [0, 0, 1, 1];
+    c.dpt.out_channels = [8, 8, 16, 16];
+    c.dpt.features = 8;
+    c.dpt.head_features = 8;
+    c.ptv3 = Ptv3Config { grid: 20, channels: vec![8, 16], depths: vec![1, 1], heads: vec![2, 2], dec_depth: 1, patch: 32, out_dim: 8 };
+    c.gauss_head.hidden = 16;
+    c.shdr.align_channels = vec![8, 8];
+    c.shdr.fusion_channels = vec![8, 8];
+    c
+}
