@@ -152,17 +152,4 @@ impl KvCache {
     pub fn commit(&mut self, view: u64, tokens: usize) {
         self.views.push(CachedView { view, tokens });
     }
-
-    /// Drops the keys/values appended for a view that failed half way (restores the state
-    /// before `reserve`'s successor steps): truncates every layer to the committed tokens.
-    pub fn rollback(&mut self) {
-        let n = self.tokens();
-        for l in &mut self.layers {
-            if let Some((k, v)) = l.kv.take() {
-                if n > 0 {
-                    l.kv = Some((k.narrow(2, 0, n), v.narrow(2, 0, n)));
-                }
-            }
-        }
-    }
 }

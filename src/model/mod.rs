@@ -136,12 +136,18 @@ impl DepthModel {
         Ok(Self::new(weights::load(path, device.device()?)?))
     }
 
-    /// Encodes the scene's 3-D tokens and starts a new stream (empty KV cache).
+    /// Encodes the scene's 3-D tokens. The stream (KV cache, anchor view) is kept: a trainer
+    /// may publish refined Gaussians mid-stream, and the cached 2-D tokens do not depend on
+    /// the 3-D tokens (the fusion with them follows the last causal layer).
     pub fn set_scene(&mut self, scene: &GaussianScene) -> Result<(), ModelError> {
         let ctx = self.network.encode_scene(scene, 0)?;
         self.scene = Some(ctx);
-        self.state = StreamState::new(&self.network.config);
         Ok(())
+    }
+
+    /// Starts a new stream: empty KV cache, the next view becomes the anchor.
+    pub fn reset_stream(&mut self) {
+        self.state = StreamState::new(&self.network.config);
     }
 
     pub fn has_scene(&self) -> bool {
