@@ -197,7 +197,9 @@ pub struct Network {
 /// Where causal layers get their past from.
 enum Causal<'a> {
     Stream(&'a mut KvCache),
-    Batch { lens: Vec<usize> },
+    /// All views at once: token counts, their concatenated RoPE tables and the
+    /// block-causal mask, built once per pass and shared by every causal layer.
+    Batch { lens: Vec<usize>, rope: RopeTables, mask: Tensor<4, Bool> },
 }
 
 impl Network {
@@ -303,10 +305,8 @@ impl Network {
                 cache.append(layer, k, v);
                 vec![o]
             }
-            Causal::Batch { lens } => {
-                let rope = RopeTables::cat(views.iter().map(|p| p.rope.clone()).collect());
-                let mask = block_causal_mask(lens, &self.device);
-                let out = block.forward(Tensor::cat(xs, 1), Some(&rope), Some(mask));
+            Causal::Batch { lens, rope, mask } => {
+                let out = block.forward(Tensor::cat(xs, 1), Some(rope), Some(mask.clone()));
                 let mut off = 0;
                 lens.iter()
                     .map(|&l| {
@@ -420,8 +420,10 @@ impl Network {
         let anchor = Anchor { rotation: views[0].camera.rotation, translation: views[0].camera.translation, scale: prepared[0].scale };
         let poses: Vec<[f32; 9]> = views.iter().map(|v| pose_encoding(v.camera, &anchor)).collect();
         let first: Vec<bool> = (0..views.len()).map(|i| i == 0).collect();
-        let lens = prepared.iter().map(|p| p.tokens).collect();
-        Ok(self.run(&prepared, &poses, &first, scene, &mut Causal::Batch { lens }))
+        let lens: Vec<usize> = prepared.iter().map(|p| p.tokens).collect();
+        let rope = RopeTables::cat(prepared.iter().map(|p| p.rope.clone()).collect());
+        let mask = block_causal_mask(&lens, &self.device);
+        Ok(self.run(&prepared, &poses, &first, scene, &mut Causal::Batch { lens, rope, mask }))
     }
 }
 
