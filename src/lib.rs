@@ -15,6 +15,7 @@ pub mod camera;
 pub mod depth;
 pub mod error;
 pub mod eval;
+pub mod fit;
 pub mod fusion;
 pub mod model;
 pub mod ply;

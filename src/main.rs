@@ -1,6 +1,8 @@
 //! The `anygs2mesh` command line: parses arguments, builds a session, attaches a source
 //! and sinks. No reconstruction logic lives here.
 
+mod cli;
+
 use anyhow::{Context, Result, bail};
 use anygs2mesh::camera::{Camera, OrbitSpec, load_cameras, orbit_cameras, write_cameras_json};
 use anygs2mesh::eval::{EvalSettings, MeshTransform, evaluate};
@@ -55,6 +57,11 @@ enum Command {
     Publish(PublishArgs),
     /// Render views of a scene into an MCAP recording.
     Record(RecordArgs),
+    /// Fit a 3DGS scene to images with known cameras (a CPU 3DGS trainer; resumes from its checkpoint).
+    Fit(cli::fit::FitArgs),
+    /// Make a photometric scene with known geometry: a textured mesh in a room, rendered
+    /// into images, cameras, GT depth and gt.obj, then fitted with `fit`.
+    PhotoScene(cli::fit::PhotoSceneArgs),
     /// Train the network on generated scenes with known geometry (resumes from --out).
     Train(TrainArgs),
     /// Write a generated scene (scene.ply, cameras.json, gt.obj) from the training
@@ -361,6 +368,10 @@ struct EvalArgs {
     /// Samples per mesh.
     #[arg(long, default_value_t = 200_000)]
     samples: usize,
+    /// Score only the prediction inside the ground truth's bounding box grown by MARGIN x
+    /// its longest side (DTU-style object mask; drops the backdrop of photometric scenes).
+    #[arg(long, value_name = "MARGIN")]
+    crop_to_gt: Option<f32>,
     /// Print only the JSON line.
     #[arg(long)]
     json: bool,
@@ -675,10 +686,19 @@ fn main() -> Result<()> {
             eprintln!("wrote rgb.png, depth_median.npy, depth_expected.npy, normal.npy, alpha.npy, mask.npy to {}", a.out.display());
         }
         Command::Eval(a) => {
-            let pred = read_mesh(&a.pred)?;
+            let mut pred = read_mesh(&a.pred)?;
             let mut gt = read_mesh(&a.gt)?;
             for t in &a.gt_transform {
                 t.apply(&mut gt);
+            }
+            if let Some(m) = a.crop_to_gt {
+                if !(m >= 0.0 && m.is_finite()) {
+                    bail!("--crop-to-gt {m}: the margin must be a finite fraction >= 0");
+                }
+                let (lo, hi) = anygs2mesh::eval::padded_bounds(&gt, m);
+                let before = pred.triangles.len();
+                pred = anygs2mesh::eval::crop_to_box(&pred, lo, hi);
+                eprintln!("cropped the prediction to the ground truth's box + {m}: {} of {before} triangles kept", pred.triangles.len());
             }
             let r = evaluate(&pred, &gt, &EvalSettings { samples: a.samples, threshold: a.threshold, seed: 7 });
             print_eval(&r, a.json)?;
@@ -773,6 +793,8 @@ fn main() -> Result<()> {
             eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
         }
         Command::Weights(w) => weights_command(w)?,
+        Command::Fit(a) => cli::fit::run_fit(&a)?,
+        Command::PhotoScene(a) => cli::fit::run_photo_scene(&a)?,
         Command::Train(a) => {
             let mut cfg = anygs2mesh::train::TrainConfig::new(preset(&a.config)?);
             cfg.steps = a.steps;

@@ -184,7 +184,7 @@ pub fn write_cameras_json(cams: &[Camera], path: &Path) -> Result<()> {
         })
         .collect();
     let s = serde_json::to_string_pretty(&arr).expect("serialisable");
-    std::fs::write(path, s).map_err(|e| Error::io(path, e))
+    crate::error::write_atomic(path, s.as_bytes())
 }
 
 #[cfg(test)]

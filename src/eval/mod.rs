@@ -276,3 +276,74 @@ mod tests {
         assert!((point_triangle_distance(Vec3::new(1.0, 1.0, 0.0), a, b, c) - 0.5f32.sqrt()).abs() < 1e-6);
     }
 }
+
+/// The axis-aligned bounds of `mesh` grown by `margin x` its longest side on every side
+/// (DTU-style evaluation masks: score only the region around the object).
+pub fn padded_bounds(mesh: &Mesh, margin: f32) -> (glam::Vec3, glam::Vec3) {
+    let (mut lo, mut hi) = (glam::Vec3::splat(f32::INFINITY), glam::Vec3::splat(f32::NEG_INFINITY));
+    for p in &mesh.positions {
+        lo = lo.min(*p);
+        hi = hi.max(*p);
+    }
+    let pad = (hi - lo).max_element().max(0.0) * margin;
+    (lo - glam::Vec3::splat(pad), hi + glam::Vec3::splat(pad))
+}
+
+/// The triangles of `mesh` whose centroid lies in `[lo, hi]` (vertices re-indexed,
+/// unused ones dropped).
+pub fn crop_to_box(mesh: &Mesh, lo: glam::Vec3, hi: glam::Vec3) -> Mesh {
+    let mut remap = vec![u32::MAX; mesh.positions.len()];
+    let mut out = Mesh::default();
+    for t in &mesh.triangles {
+        let c = (mesh.positions[t[0] as usize] + mesh.positions[t[1] as usize] + mesh.positions[t[2] as usize]) / 3.0;
+        if !(c.cmpge(lo).all() && c.cmple(hi).all()) {
+            continue;
+        }
+        let tri = t.map(|i| {
+            let i = i as usize;
+            if remap[i] == u32::MAX {
+                remap[i] = out.positions.len() as u32;
+                out.positions.push(mesh.positions[i]);
+                if let Some(n) = mesh.normals.get(i) {
+                    out.normals.push(*n);
+                }
+                if let Some(c) = mesh.colors.get(i) {
+                    out.colors.push(*c);
+                }
+            }
+            remap[i]
+        });
+        out.triangles.push(tri);
+    }
+    if out.normals.len() != out.positions.len() {
+        out.normals.clear();
+    }
+    if out.colors.len() != out.positions.len() {
+        out.colors.clear();
+    }
+    out
+}
+
+#[cfg(test)]
+mod crop_tests {
+    use super::*;
+
+    #[test]
+    fn cropping_keeps_triangles_inside_the_padded_box() {
+        let mut m = Mesh::default();
+        for x in 0..4 {
+            let b = m.positions.len() as u32;
+            let o = glam::Vec3::new(x as f32, 0.0, 0.0);
+            m.positions.extend([o, o + glam::Vec3::new(0.5, 0.0, 0.0), o + glam::Vec3::new(0.0, 0.5, 0.0)]);
+            m.triangles.push([b, b + 1, b + 2]);
+        }
+        let mut gt = Mesh::default();
+        gt.positions = vec![glam::Vec3::ZERO, glam::Vec3::new(1.0, 0.5, 0.0)];
+        let (lo, hi) = padded_bounds(&gt, 0.1);
+        let c = crop_to_box(&m, lo, hi);
+        assert_eq!(c.triangles.len(), 1);
+        assert_eq!(c.positions.len(), 3);
+        let (lo, hi) = padded_bounds(&gt, 1.5);
+        assert_eq!(crop_to_box(&m, lo, hi).triangles.len(), 3);
+    }
+}

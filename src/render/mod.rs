@@ -5,6 +5,7 @@
 //! depth is camera z in scene units, 0 where invalid; planes are row-major, `H x W`
 //! (`H x W x 3` interleaved for RGB and normals).
 
+pub mod grad;
 mod npy;
 mod project;
 mod rasterize;

@@ -135,7 +135,7 @@ pub fn raw_opacity(o: f32) -> f32 {
 /// writes, normals zero), readable by every 3DGS viewer.
 pub fn write_inria_ply(scene: &GaussianScene, path: &Path) -> Result<()> {
     let bytes = encode_inria_ply(scene);
-    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+    crate::error::write_atomic(path, &bytes)
 }
 
 /// Encodes `scene` as INRIA PLY bytes (see [`write_inria_ply`]).

@@ -5,6 +5,8 @@
 //! The shipped sample (`anygs2mesh sample`, used by the README's main job and the tests)
 //! is [`sample_scene`]: a sphere, a box and a torus with checker textures.
 
+pub mod photo;
+
 use crate::fusion::Mesh;
 use crate::scene::{GaussianScene, sh};
 use glam::{Quat, Vec3};

@@ -1,0 +1,86 @@
+//! Fitting speed: iterations per second at 256x256 for 20k / 50k / 100k Gaussians on this
+//! machine, with the share of each part (forward render, L1 + SSIM with its gradient,
+//! backward render, Adam + density bookkeeping).
+//!
+//! Scene: a photometric scene generated in-process (the sample's shapes in the textured
+//! room, 16 views), initialised as `fit` does (random points in the cameras' frusta with
+//! nearest-neighbour scales) at each count, densification off so the count stays fixed.
+//! `benches/fit_peer.py` times gsplat's pure-PyTorch CPU path on the same scenes (run both
+//! through `scripts/bench-fit.sh`, which prints the ratios).
+//!
+//! Output: one JSON line per count (also written to `$FIT_BENCH_OUT/ours.json` when set,
+//! with the scenes and cameras for the peer).
+
+use anygs2mesh::fit::dataset::FitView;
+use anygs2mesh::fit::{FitConfig, Fitter, init};
+use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
+use std::time::Instant;
+
+fn views() -> Vec<FitView> {
+    let mut object = anygs2mesh::synth::sample_scene().ground_truth(64);
+    photo::normalize_mesh(&mut object);
+    let room = photo::room_mesh();
+    let (to, tr) = photo::scene_textures(3);
+    let surfaces = [Surface { mesh: &object, texture: to, specular: 0.35, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
+    photo::photo_cameras(&PhotoSpec { views: 16, width: 256, height: 256, ..Default::default() })
+        .into_iter()
+        .map(|camera| {
+            let v = photo::render_view(&surfaces, &camera);
+            FitView { camera, image: v.rgb, path: Default::default() }
+        })
+        .collect()
+}
+
+fn main() {
+    // `cargo bench` passes --bench; ignore arguments.
+    let views = views();
+    let out_dir = std::env::var_os("FIT_BENCH_OUT").map(std::path::PathBuf::from);
+    let iters: u32 = std::env::var("FIT_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
+    let mut rows = vec![];
+    for &n in &[20_000usize, 50_000, 100_000] {
+        let points = init::random_frustum_points(&views, n, 1);
+        let params = init::gaussians_from_points(&points);
+        // A long nominal run: no densification within the timed steps; SH degree 3 from
+        // the start is forced by the schedule of a 1000-iteration run being past it.
+        let config = FitConfig { iterations: 1_000_000, test_every: 0, max_sh_degree: 3, ..Default::default() };
+        let mut fitter = Fitter::new(config, &views, params).unwrap();
+        fitter.schedule.sh_every = 1;
+        fitter.schedule.densify_from = u32::MAX;
+        // Warm-up (allocations, page faults), then the timed steps.
+        for _ in 0..3 {
+            fitter.step(&views).unwrap();
+        }
+        let mut parts = [0f64; 4];
+        let t = Instant::now();
+        for _ in 0..iters {
+            let r = fitter.step(&views).unwrap();
+            for k in 0..4 {
+                parts[k] += r.times[k];
+            }
+        }
+        let total = t.elapsed().as_secs_f64();
+        let row = serde_json::json!({
+            "gaussians": n,
+            "resolution": "256x256",
+            "threads": rayon::current_num_threads(),
+            "iterations": iters,
+            "iterations_per_second": iters as f64 / total,
+            "ms_per_iteration": 1e3 * total / iters as f64,
+            "ms": {"forward": 1e3 * parts[0] / iters as f64, "loss_ssim": 1e3 * parts[1] / iters as f64, "backward": 1e3 * parts[2] / iters as f64, "optimizer": 1e3 * parts[3] / iters as f64},
+        });
+        println!("{row}");
+        rows.push(row);
+        if let Some(d) = &out_dir {
+            std::fs::create_dir_all(d).unwrap();
+            anygs2mesh::scene::write_inria_ply(&fitter.scene(), &d.join(format!("scene_{n}.ply"))).unwrap();
+        }
+    }
+    if let Some(d) = &out_dir {
+        let cams: Vec<_> = views.iter().map(|v| v.camera.clone()).collect();
+        anygs2mesh::camera::write_cameras_json(&cams, &d.join("cameras.json")).unwrap();
+        for (i, v) in views.iter().enumerate() {
+            anygs2mesh::render::write_npy_f32(&d.join(format!("image_{i:03}.npy")), &[256, 256, 3], &v.image).unwrap();
+        }
+        std::fs::write(d.join("ours.json"), serde_json::to_string_pretty(&rows).unwrap()).unwrap();
+    }
+}

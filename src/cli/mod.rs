@@ -1,0 +1,3 @@
+//! Subcommands that live outside main.rs.
+
+pub mod fit;
