@@ -244,6 +244,6 @@ fn backward_is_deterministic_across_thread_counts() {
         })
     };
     let (a, b) = (run(1), run(2));
-    assert_eq!(a.params, b.params);
+    assert!(a.params == b.params && a.mean2d == b.mean2d, "gradients differ between 1 and 2 threads");
     assert!(a.params.means.iter().flatten().any(|&v| v != 0.0));
 }

@@ -36,6 +36,9 @@ pub struct TrainOptions {
     pub test_every: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Highest spherical-harmonics degree (0..=3), raised one step at a time.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(0..=3))]
+    pub sh_degree: u32,
     /// Random initial points when there is neither --init nor COLMAP points3D.
     #[arg(long, default_value_t = 20_000)]
     pub init_points: usize,
@@ -112,7 +115,7 @@ fn fit_config(t: &TrainOptions) -> Result<FitConfig> {
     if t.max_gaussians == Some(0) {
         bail!("--max-gaussians must be at least 1");
     }
-    Ok(FitConfig { iterations: t.iterations, max_gaussians: t.max_gaussians, background: parse_rgb(&t.background)?, test_every: t.test_every, seed: t.seed, ..Default::default() })
+    Ok(FitConfig { iterations: t.iterations, max_gaussians: t.max_gaussians, background: parse_rgb(&t.background)?, test_every: t.test_every, seed: t.seed, max_sh_degree: t.sh_degree, ..Default::default() })
 }
 
 /// The COLMAP model folder of a cameras path, if it is one.

@@ -78,7 +78,8 @@ pub fn camera_focus(views: &[FitView]) -> (Vec3, f32) {
 }
 
 /// `count` random points on random pixel rays of the training views, at depths uniform
-/// in `[0.05, 1.5] x` the camera's distance to the focus point, coloured by that pixel.
+/// in `[0.3, 3] x` the camera's distance to the focus point (never right at a camera,
+/// where a point would block neighbouring views unseen), coloured by that pixel.
 pub fn random_frustum_points(views: &[FitView], count: usize, seed: u64) -> Vec<InitPoint> {
     let (focus, _) = camera_focus(views);
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
@@ -89,7 +90,7 @@ pub fn random_frustum_points(views: &[FitView], count: usize, seed: u64) -> Vec<
             let u = rng.random_range(0..cam.width);
             let w = rng.random_range(0..cam.height);
             let dist = (cam.centre() - focus).length().max(1e-3);
-            let z = rng.random_range(0.05..1.5) * dist;
+            let z = rng.random_range(0.3..3.0) * dist;
             let ray = cam.ray_cam(u as f32 + 0.5, w as f32 + 0.5);
             let p_cam = ray * (z / ray.z);
             let i = 3 * (w * cam.width + u) as usize;

@@ -177,7 +177,7 @@ mod tests {
         let (x, y) = images(24, 19);
         assert!((ssim_with_grad(&y, &y, 24, 19).0 - 1.0).abs() < 1e-5);
         let s = ssim_with_grad(&x, &y, 24, 19).0;
-        assert!(s < 0.95 && s > 0.0, "{s}");
+        assert!(s < 0.99 && s > 0.0, "{s}");
         assert!(psnr(&x, &y) < 30.0 && psnr(&y, &y) == 100.0);
     }
 

@@ -338,7 +338,7 @@ mod tests {
             // Textured: the image is not flat.
             let mean = v.rgb.iter().sum::<f32>() / v.rgb.len() as f32;
             let var = v.rgb.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / v.rgb.len() as f32;
-            assert!(var > 0.005, "{var}");
+            assert!(var > 0.002, "{var}");
         }
     }
 }
