@@ -3,8 +3,11 @@
 //! backward render, Adam + density bookkeeping).
 //!
 //! Scene: a photometric scene generated in-process (the sample's shapes in the textured
-//! room, 16 views), initialised as `fit` does (random points in the cameras' frusta with
-//! nearest-neighbour scales) at each count, densification off so the count stays fixed.
+//! room, 16 views). Two kinds of Gaussians at each count, densification off so the count
+//! stays fixed: `converged` (splats on the object's and room's surfaces, as a fitted
+//! scene ends up: small, mostly opaque) and `random_init` (`fit`'s initialisation: random
+//! points in the cameras' frusta with nearest-neighbour scales, opacity 0.1: large and
+//! translucent, so every pixel composites hundreds of them; the slowest case).
 //! `benches/fit_peer.py` times gsplat's pure-PyTorch CPU path on the same scenes (run both
 //! through `scripts/bench-fit.sh`, which prints the ratios).
 //!
@@ -13,6 +16,8 @@
 
 use anygs2mesh::fit::dataset::FitView;
 use anygs2mesh::fit::{FitConfig, Fitter, init};
+use anygs2mesh::render::grad::GaussianParams;
+use rand::SeedableRng;
 use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
 use std::time::Instant;
 
@@ -37,9 +42,25 @@ fn main() {
     let out_dir = std::env::var_os("FIT_BENCH_OUT").map(std::path::PathBuf::from);
     let iters: u32 = std::env::var("FIT_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
     let mut rows = vec![];
-    for &n in &[20_000usize, 50_000, 100_000] {
-        let points = init::random_frustum_points(&views, n, 1);
-        let params = init::gaussians_from_points(&points);
+    let mut object = anygs2mesh::synth::sample_scene().ground_truth(64);
+    photo::normalize_mesh(&mut object);
+    let (to, tr) = photo::scene_textures(3);
+    let mut world = object.clone();
+    world.colors = object.positions.iter().map(|p| to.at(*p)).collect();
+    let room = photo::room_mesh();
+    let base = world.positions.len() as u32;
+    world.colors.extend(room.positions.iter().map(|p| tr.at(*p)));
+    world.positions.extend(&room.positions);
+    world.triangles.extend(room.triangles.iter().map(|t| t.map(|i| i + base)));
+    for (kind, &n) in [("converged", 20_000usize), ("converged", 50_000), ("converged", 100_000), ("random_init", 20_000), ("random_init", 50_000), ("random_init", 100_000)].iter().map(|(k, n)| (*k, n)) {
+        let params = if kind == "converged" {
+            // Splats on the surfaces (object and room), as a fitted scene ends up.
+            let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(n as u64);
+            GaussianParams::from_scene(&anygs2mesh::train::data::splat_mesh(&world, n, &mut rng))
+        } else {
+            // `fit`'s initialisation: large, translucent, everywhere (the slowest case).
+            init::gaussians_from_points(&init::random_frustum_points(&views, n, 1))
+        };
         // A long nominal run: no densification within the timed steps; SH degree 3 from
         // the start is forced by the schedule of a 1000-iteration run being past it.
         let config = FitConfig { iterations: 1_000_000, test_every: 0, max_sh_degree: 3, ..Default::default() };
@@ -59,20 +80,34 @@ fn main() {
             }
         }
         let total = t.elapsed().as_secs_f64();
+        // The product forward pass (RGB, alpha, depths, normals) on the same Gaussians and
+        // view, for scale, and the work per pixel.
+        let scene = fitter.scene();
+        let cam = &views[1].camera;
+        let tr = Instant::now();
+        let reps = 5;
+        let mut inter = 0;
+        for _ in 0..reps {
+            inter = anygs2mesh::render::render(&scene, cam, &Default::default()).intersections;
+        }
+        let product_ms = 1e3 * tr.elapsed().as_secs_f64() / reps as f64;
         let row = serde_json::json!({
-            "gaussians": n,
+            "scene": kind,
+            "gaussians": fitter.params.len(),
             "resolution": "256x256",
             "threads": rayon::current_num_threads(),
             "iterations": iters,
             "iterations_per_second": iters as f64 / total,
             "ms_per_iteration": 1e3 * total / iters as f64,
+            "product_render_ms": product_ms,
+            "tile_intersections": inter,
             "ms": {"forward": 1e3 * parts[0] / iters as f64, "loss_ssim": 1e3 * parts[1] / iters as f64, "backward": 1e3 * parts[2] / iters as f64, "optimizer": 1e3 * parts[3] / iters as f64},
         });
         println!("{row}");
         rows.push(row);
         if let Some(d) = &out_dir {
             std::fs::create_dir_all(d).unwrap();
-            anygs2mesh::scene::write_inria_ply(&fitter.scene(), &d.join(format!("scene_{n}.ply"))).unwrap();
+            anygs2mesh::scene::write_inria_ply(&fitter.scene(), &d.join(format!("scene_{kind}_{n}.ply"))).unwrap();
         }
     }
     if let Some(d) = &out_dir {

@@ -82,7 +82,8 @@ pub struct PhotoSceneArgs {
     /// for the shipped sphere/box/torus.
     #[arg(long)]
     pub mesh: String,
-    /// Output folder: images/, depth/, cameras.json, gt.obj, scene.ply, scene.fit.json.
+    /// Output folder: images/, depth/, cameras.json, gt.obj, mesh2splat.ply (the object as
+    /// 100k surface disks, for comparison), scene.ply, scene.fit.json.
     #[arg(short, long)]
     pub out: PathBuf,
     #[arg(long, default_value_t = 64)]
@@ -363,6 +364,8 @@ pub fn run_photo_scene(a: &PhotoSceneArgs) -> Result<()> {
         bar.finish_and_clear();
         write_cameras_json(&cams, &out.join("cameras.json"))?;
         write_mesh(&object, &out.join("gt.obj"))?;
+        // The same object as mesh-to-splat disks, for comparison with the fitted scene.
+        write_inria_ply(&photo::mesh_to_splat(&object, &tex_obj, 100_000, a.train.seed), &out.join("mesh2splat.ply"))?;
         anygs2mesh::error::write_atomic(&stamp_path, stamp.as_bytes())?;
         eprintln!("rendered {} views of {}x{} in {:.1} s into {}", cams.len(), width, height, t.elapsed().as_secs_f64(), out.display());
     } else {
