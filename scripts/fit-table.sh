@@ -9,6 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
 OUT=${OUT:-$HOME/.cache/anygs2mesh-fit-table}
+mkdir -p "$OUT"
 ITERS=${1:-3000}
 shift || true
 OBJECTS=("$@")

@@ -321,6 +321,18 @@ struct FusionArgs {
     /// Read depth at the nearest pixel instead of bilinearly.
     #[arg(long)]
     nearest_depth: bool,
+    /// When a new scene version arrives mid-stream (a live trainer): keep what was
+    /// integrated, or reset the volume and mesh.
+    #[arg(long, value_enum, default_value = "keep")]
+    scene_update: SceneUpdateArg,
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+enum SceneUpdateArg {
+    /// Keep the volume; later views of the new scene average in.
+    Keep,
+    /// Start a fresh volume and mesh for every new scene version.
+    Reset,
 }
 
 #[derive(Args)]
@@ -462,6 +474,10 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     if f.nearest_depth {
         cfg.tsdf.sampling = DepthSampling::Nearest;
     }
+    cfg.scene_update = match f.scene_update {
+        SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
+        SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
+    };
     cfg.depth = match f.depth {
         DepthArg::Median => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Median),
         DepthArg::Expected => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Expected),

@@ -209,3 +209,58 @@ fn fit_input_errors_are_clear() {
     fails_with(&["fit", imgs.to_str().unwrap(), "--cameras", one.to_str().unwrap(), "-o", out.to_str().unwrap()], "at least two views");
     assert!(!out.exists(), "no output on failure");
 }
+
+/// `fit --publish` streams into `serve` while it trains; with `--scene-update reset` the
+/// live mesh at the end is the mesh of the final scene (within 5 % Chamfer of meshing it
+/// offline; measured: identical).
+#[test]
+fn live_fit_streams_into_serve_and_ends_with_the_final_scene_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("p");
+    ok(&["photo-scene", "--mesh", "sample", "-o", d.to_str().unwrap(), "--views", "8", "--resolution", "48x48", "--render-only"]);
+    let name = format!("ags2m-test-live-{}", std::process::id());
+    let live = dir.path().join("live.ply");
+    let mesh_opts = ["--voxel-size", "0.01", "--depth-max", "2.7"];
+    let mut serve_args = vec!["serve", "--service", &name, "--idle-timeout", "60", "--scene-update", "reset", "-o", live.to_str().unwrap()];
+    serve_args.extend(mesh_opts);
+    let mut server = Command::new(env!("CARGO_BIN_EXE_anygs2mesh")).args(&serve_args).spawn().unwrap();
+    let scene = dir.path().join("scene.ply");
+    let o = run(&[
+        "fit",
+        d.join("images").to_str().unwrap(),
+        "--cameras",
+        d.join("cameras.json").to_str().unwrap(),
+        "-o",
+        scene.to_str().unwrap(),
+        "--iterations",
+        "150",
+        "--publish",
+        &name,
+        "--publish-every",
+        "50",
+        "--publish-views",
+        "3",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr).to_string();
+    if !o.status.success() {
+        let _ = server.kill();
+        panic!("fit --publish failed:\n{err}");
+    }
+    // 2 scenes x 3 views during training, then the final scene and all 8 cameras.
+    assert!(err.contains("published 14 live views"), "{err}");
+    assert!(server.wait().unwrap().success());
+    let offline = dir.path().join("offline.ply");
+    let cams = d.join("cameras.json");
+    let mut mesh_args = vec!["mesh", scene.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "-o", offline.to_str().unwrap()];
+    mesh_args.extend(mesh_opts);
+    ok(&mesh_args);
+    let chamfer = |m: &std::path::Path| -> f64 {
+        let o = ok(&["eval", m.to_str().unwrap(), "--gt", d.join("gt.obj").to_str().unwrap(), "--crop-to-gt", "0.05", "--samples", "20000", "--json"]);
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["chamfer"].as_f64().unwrap()
+    };
+    let (a, b) = (chamfer(&live), chamfer(&offline));
+    eprintln!("live Chamfer {a:.5}, offline {b:.5}");
+    assert!(a.is_finite() && b.is_finite());
+    assert!((a - b).abs() <= 0.05 * b, "live {a} vs offline {b}");
+}

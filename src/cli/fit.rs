@@ -54,6 +54,11 @@ pub struct TrainOptions {
     pub publish: Option<String>,
     #[arg(long, default_value_t = 100)]
     pub publish_every: u32,
+    /// Views sent after each published scene (cycling through the training cameras). The
+    /// final scene is followed by every camera, so a reconstructor run with
+    /// `--scene-update reset` ends with exactly the mesh of the final scene.
+    #[arg(long, default_value_t = 8)]
+    pub publish_views: usize,
     /// Print one JSON line per 100 iterations instead of a progress bar.
     #[arg(long)]
     pub json: bool,
@@ -161,18 +166,30 @@ fn report_path(out: &Path) -> PathBuf {
 struct LivePublisher {
     publisher: TrainerPublisher,
     every: u32,
+    views_per_scene: usize,
     next_view: usize,
     sent: u64,
 }
 
 impl LivePublisher {
-    fn publish(&mut self, fitter: &Fitter, views: &[FitView]) -> Result<()> {
+    /// The current scene (its sequence number is the iteration), then `count` cameras:
+    /// the next training cameras in turn, or every camera (`None`).
+    fn publish(&mut self, fitter: &Fitter, views: &[FitView], count: Option<usize>) -> Result<()> {
         let scene = fitter.scene();
         self.publisher.publish_scene(&scene, fitter.iteration as u64)?;
-        let v = &views[fitter.train[self.next_view % fitter.train.len()]];
-        self.next_view += 1;
-        self.publisher.publish_view(&ViewFrame { sequence: self.sent, camera: v.camera.clone(), priors: None })?;
-        self.sent += 1;
+        let cams: Vec<usize> = match count {
+            Some(k) => (0..k)
+                .map(|_| {
+                    self.next_view += 1;
+                    fitter.train[(self.next_view - 1) % fitter.train.len()]
+                })
+                .collect(),
+            None => (0..views.len()).collect(),
+        };
+        for i in cams {
+            self.publisher.publish_view(&ViewFrame { sequence: self.sent, camera: views[i].camera.clone(), priors: None })?;
+            self.sent += 1;
+        }
         Ok(())
     }
 }
@@ -206,7 +223,7 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
             if !p.waiting_for_subscriber(std::time::Duration::from_secs(30)) {
                 bail!("no subscriber on '{name}/views' after 30 s: start `anygs2mesh serve --service {name}` first");
             }
-            Some(LivePublisher { publisher: p, every: t.publish_every.max(1), next_view: 0, sent: 0 })
+            Some(LivePublisher { publisher: p, every: t.publish_every.max(1), views_per_scene: t.publish_views.max(1), next_view: 0, sent: 0 })
         }
         None => None,
     };
@@ -250,9 +267,11 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
             );
         }
         if let Some(l) = live.as_mut()
-            && (r.iteration % l.every == 0 || fitter.done())
+            && r.iteration % l.every == 0
+            && !fitter.done()
         {
-            l.publish(&fitter, views)?;
+            let k = l.views_per_scene;
+            l.publish(&fitter, views, Some(k))?;
         }
         if t.checkpoint_every > 0 && r.iteration % t.checkpoint_every == 0 && !fitter.done() {
             fitter.save_checkpoint(&ck, views.len())?;
@@ -285,7 +304,9 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
         "init": init_desc,
     });
     anygs2mesh::error::write_atomic(&report_path(out), serde_json::to_string_pretty(&report)?.as_bytes())?;
-    if let Some(l) = &live {
+    if let Some(l) = live.as_mut() {
+        // The final scene (after pruning) and a sweep over every camera.
+        l.publish(&fitter, views, None)?;
         let acked = l.publisher.end(std::time::Duration::from_secs(120))?;
         eprintln!("published {} live views{}", l.sent, if acked { "" } else { " (the reconstructor did not acknowledge the end)" });
     }

@@ -9,7 +9,7 @@ pub mod pipeline;
 pub mod proto;
 mod session;
 
-pub use session::{MinWeight, Reconstructor, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
+pub use session::{MinWeight, Reconstructor, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
 
 use crate::scene::GaussianScene;
 

@@ -239,6 +239,11 @@ fn fusion_stage(
                     };
                     tracing::info!("{}", super::describe_settings(&s, &cfg));
                     session = Some(Reconstructor::new(cfg)?);
+                } else if let Some(sess) = session.as_mut()
+                    && sess.config().scene_update == super::SceneUpdate::Reset
+                    && sess.views() > 0
+                {
+                    sess.reset_volume()?;
                 }
                 // The priors stage renders from the scene; the network also needs it (its
                 // 3-D tokens), so only then does the session keep a copy.
@@ -284,6 +289,7 @@ fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
         min_weight: super::MinWeight::Auto,
         render: RenderSettings::default(),
         depth: Default::default(),
+        scene_update: Default::default(),
     }
 }
 

@@ -34,6 +34,20 @@ impl MinWeight {
     }
 }
 
+/// What a session does with the volume when a new scene version arrives mid-stream
+/// (a live trainer publishing refined Gaussians).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SceneUpdate {
+    /// Keep everything integrated; later views are rendered from the new scene and
+    /// averaged in (the TSDF's running mean): old evidence fades only as new views add up.
+    #[default]
+    Keep,
+    /// Start a fresh volume and mesh (same settings): the mesh shows only views of the
+    /// newest scene, so a trainer that ends with a sweep of views gets exactly the mesh
+    /// of its final scene.
+    Reset,
+}
+
 /// Everything that configures a session.
 #[derive(Debug, Clone)]
 pub struct SessionConfig {
@@ -43,6 +57,7 @@ pub struct SessionConfig {
     pub min_weight: MinWeight,
     pub render: RenderSettings,
     pub depth: DepthMode,
+    pub scene_update: SceneUpdate,
 }
 
 impl SessionConfig {
@@ -62,6 +77,7 @@ impl SessionConfig {
             tsdf,
             render: RenderSettings::default(),
             depth: DepthMode::default(),
+            scene_update: SceneUpdate::default(),
         }
     }
 }
@@ -138,6 +154,20 @@ impl Reconstructor {
     pub fn set_scene(&mut self, scene: GaussianScene) {
         self.scene = Some(scene);
         self.model_scene_stale = true;
+    }
+
+    /// Drops everything integrated (volume, mesh, the network's view cache) and starts
+    /// over with the same settings. Used for [`SceneUpdate::Reset`].
+    pub fn reset_volume(&mut self) -> Result<()> {
+        self.tsdf = Tsdf::new(self.config.tsdf)?;
+        self.mesher = IncrementalMesher::new();
+        self.views = 0;
+        self.config.mesh.min_weight = self.config.min_weight.after(0);
+        self.last_depth.clear();
+        if let Some(m) = self.model.as_mut() {
+            m.reset_stream();
+        }
+        Ok(())
     }
 
     /// The depth map fused by the last successful `push_view` (`W x H`, 0 = invalid).
