@@ -27,8 +27,16 @@ pub struct Adam {
     pub eps: f32,
 }
 
-#[inline]
+/// Element-wise Adam over one group, in parallel chunks (each element is independent, so
+/// the result does not depend on the thread count).
 fn update<const N: usize>(p: &mut [[f32; N]], m: &mut [[f32; N]], v: &mut [[f32; N]], g: &[[f32; N]], lr: f32, c: &Coeffs) {
+    use rayon::prelude::*;
+    const CHUNK: usize = 8192;
+    p.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(g.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| update_serial(p, m, v, g, lr, c));
+}
+
+#[inline]
+fn update_serial<const N: usize>(p: &mut [[f32; N]], m: &mut [[f32; N]], v: &mut [[f32; N]], g: &[[f32; N]], lr: f32, c: &Coeffs) {
     for i in 0..p.len() {
         for k in 0..N {
             let gk = g[i][k];
@@ -69,13 +77,18 @@ impl Adam {
             let v: &mut [[f32; 1]] = bytemuck::cast_slice_mut(self.v.opacity_logits.as_mut_slice());
             update(p, m, v, g1, lr.opacity_logits, &c);
         }
-        // SH: DC rows at k == 0, the rest at the reduced rate.
-        let n = params.len();
-        for i in 0..n {
-            let r = i * SH_STORED..(i + 1) * SH_STORED;
-            let (p, m, v, g) = (&mut params.sh[r.clone()], &mut self.m.sh[r.clone()], &mut self.v.sh[r.clone()], &grads.sh[r]);
-            update(&mut p[..1], &mut m[..1], &mut v[..1], &g[..1], lr.sh_dc, &c);
-            update(&mut p[1..], &mut m[1..], &mut v[1..], &g[1..], lr.sh_rest, &c);
+        // SH: DC rows at k == 0, the rest at the reduced rate; parallel over Gaussians.
+        {
+            use rayon::prelude::*;
+            const G: usize = 512 * SH_STORED;
+            params.sh.par_chunks_mut(G).zip(self.m.sh.par_chunks_mut(G)).zip(self.v.sh.par_chunks_mut(G)).zip(grads.sh.par_chunks(G)).for_each(|(((p, m), v), g)| {
+                for i in 0..p.len() / SH_STORED {
+                    let r = i * SH_STORED..(i + 1) * SH_STORED;
+                    let (p, m, v, g) = (&mut p[r.clone()], &mut m[r.clone()], &mut v[r.clone()], &g[r]);
+                    update_serial(&mut p[..1], &mut m[..1], &mut v[..1], &g[..1], lr.sh_dc, &c);
+                    update_serial(&mut p[1..], &mut m[1..], &mut v[1..], &g[1..], lr.sh_rest, &c);
+                }
+            });
         }
     }
 

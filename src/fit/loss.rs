@@ -30,15 +30,24 @@ fn window() -> [f32; 2 * HALF + 1] {
 fn blur(planes: &[f32], w: usize, h: usize) -> Vec<f32> {
     let k = window();
     let mut tmp = vec![0f32; planes.len()];
-    tmp.par_chunks_mut(w).zip(planes.par_chunks(w)).for_each(|(out, row)| {
-        for x in 0..w {
-            let lo = x.saturating_sub(HALF);
-            let hi = (x + HALF).min(w - 1);
-            let mut acc = 0f32;
-            for xx in lo..=hi {
-                acc += k[xx + HALF - x] * row[xx];
+    tmp.par_chunks_mut(w * 16).zip(planes.par_chunks(w * 16)).for_each(|(outs, rows)| {
+        for (out, row) in outs.chunks_exact_mut(w).zip(rows.chunks_exact(w)) {
+            for x in 0..w {
+                let acc = if x >= HALF && x + HALF < w {
+                    // Interior: a fixed 11-tap window (unrolled).
+                    let win: &[f32; 2 * HALF + 1] = row[x - HALF..=x + HALF].try_into().unwrap();
+                    let mut a = 0f32;
+                    for t in 0..2 * HALF + 1 {
+                        a += k[t] * win[t];
+                    }
+                    a
+                } else {
+                    let lo = x.saturating_sub(HALF);
+                    let hi = (x + HALF).min(w - 1);
+                    (lo..=hi).map(|xx| k[xx + HALF - x] * row[xx]).sum()
+                };
+                out[x] = acc;
             }
-            out[x] = acc;
         }
     });
     let mut out = vec![0f32; planes.len()];

@@ -81,7 +81,7 @@ impl Default for FitConfig {
 
 /// The default iteration count: about ten minutes on 2 cores for 64 views of 256x256
 /// (measured in the README's fit benchmark).
-pub const DEFAULT_ITERATIONS: u32 = 7000;
+pub const DEFAULT_ITERATIONS: u32 = 3000;
 
 /// Hard cap on the Gaussian count during training when no `max_gaussians` is set.
 const HARD_MAX_GAUSSIANS: usize = 3_000_000;

@@ -8,7 +8,7 @@
 pub mod grad;
 mod npy;
 mod project;
-mod rasterize;
+pub(crate) mod rasterize;
 
 pub use npy::write_npy_f32;
 pub use project::{ProjectedSplat, project_scene};

@@ -5,24 +5,25 @@ use super::{ProjectedSplat, RenderOutput, RenderSettings, TILE};
 use crate::camera::Camera;
 use rayon::prelude::*;
 
-/// Per-tile lists of splat indices (into `splats`), front to back, as a CSR structure.
-struct TileBins {
-    offsets: Vec<u32>,
-    items: Vec<u32>,
+/// Per-tile lists of splat indices, front to back, as a CSR structure: tile `t` holds
+/// `items[offsets[t]..offsets[t + 1]]`.
+pub(crate) struct TileBins {
+    pub offsets: Vec<u32>,
+    pub items: Vec<u32>,
 }
 
-fn bin(splats: &[ProjectedSplat], tiles_x: u32, tiles_y: u32) -> TileBins {
+/// Bins `n` splats into `tiles_x x tiles_y` tiles. `key(i)` orders them front to back
+/// (ties must be broken inside the key: the order is then deterministic); `rect(i)` is
+/// splat `i`'s tile rectangle `[x0, x1) x [y0, y1)`.
+pub(crate) fn bin_by_depth(n: usize, tiles_x: u32, tiles_y: u32, key: impl Fn(usize) -> u64 + Sync, rect: impl Fn(usize) -> [u32; 4]) -> TileBins {
     let n_tiles = (tiles_x * tiles_y) as usize;
-    // Depth order once over visible splats (ties broken by scene index: deterministic).
-    let mut order: Vec<u32> = (0..splats.len() as u32).collect();
-    order.par_sort_unstable_by_key(|&i| {
-        let s = &splats[i as usize];
-        ((s.z.to_bits() as u64) << 32) | s.index as u64
-    });
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    order.par_sort_unstable_by_key(|&i| key(i as usize));
     let mut counts = vec![0u32; n_tiles + 1];
-    for s in splats {
-        for ty in s.tiles[2]..s.tiles[3] {
-            for tx in s.tiles[0]..s.tiles[1] {
+    for i in 0..n {
+        let r = rect(i);
+        for ty in r[2]..r[3] {
+            for tx in r[0]..r[1] {
                 counts[(ty * tiles_x + tx) as usize + 1] += 1;
             }
         }
@@ -30,20 +31,29 @@ fn bin(splats: &[ProjectedSplat], tiles_x: u32, tiles_y: u32) -> TileBins {
     for i in 0..n_tiles {
         counts[i + 1] += counts[i];
     }
-    let offsets = counts;
-    let mut cursor: Vec<u32> = offsets[..n_tiles].to_vec();
-    let mut items = vec![0u32; offsets[n_tiles] as usize];
+    let mut cursor: Vec<u32> = counts[..n_tiles].to_vec();
+    let mut items = vec![0u32; counts[n_tiles] as usize];
     for &i in &order {
-        let s = &splats[i as usize];
-        for ty in s.tiles[2]..s.tiles[3] {
-            for tx in s.tiles[0]..s.tiles[1] {
+        let r = rect(i as usize);
+        for ty in r[2]..r[3] {
+            for tx in r[0]..r[1] {
                 let t = (ty * tiles_x + tx) as usize;
                 items[cursor[t] as usize] = i;
                 cursor[t] += 1;
             }
         }
     }
-    TileBins { offsets, items }
+    TileBins { offsets: counts, items }
+}
+
+/// Depth order key: camera z (positive, so its bits sort like the value), then the
+/// scene index.
+pub(crate) fn depth_key(z: f32, index: u32) -> u64 {
+    ((z.to_bits() as u64) << 32) | index as u64
+}
+
+fn bin(splats: &[ProjectedSplat], tiles_x: u32, tiles_y: u32) -> TileBins {
+    bin_by_depth(splats.len(), tiles_x, tiles_y, |i| depth_key(splats[i].z, splats[i].index), |i| splats[i].tiles)
 }
 
 /// Per-tile accumulation state, reused across the tiles of a row.

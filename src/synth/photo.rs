@@ -349,33 +349,12 @@ mod tests {
 pub fn mesh_to_splat(mesh: &Mesh, texture: &SolidTexture, count: usize, seed: u64) -> crate::scene::GaussianScene {
     use glam::Quat;
     let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-    let areas: Vec<f32> = mesh
-        .triangles
-        .iter()
-        .map(|t| {
-            let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-            0.5 * (b - a).cross(c - a).length()
-        })
-        .collect();
-    let total: f32 = areas.iter().sum::<f32>().max(1e-12);
-    let mut cdf = Vec::with_capacity(areas.len());
-    let mut acc = 0.0;
-    for a in &areas {
-        acc += a / total;
-        cdf.push(acc);
-    }
-    let sigma = 0.7 * (total / count.max(1) as f32).sqrt();
+    let sampler = super::surface::SurfaceSampler::new(mesh);
+    let sigma = 0.7 * (sampler.total_area / count.max(1) as f32).sqrt();
     let mut s = crate::scene::GaussianScene { sh_degree: 0, ..Default::default() };
     for _ in 0..count {
-        let u: f32 = rng.random();
-        let ti = cdf.partition_point(|&c| c < u).min(mesh.triangles.len() - 1);
-        let [a, b, c] = mesh.triangles[ti].map(|i| mesh.positions[i as usize]);
-        let (mut r1, mut r2): (f32, f32) = (rng.random(), rng.random());
-        if r1 + r2 > 1.0 {
-            (r1, r2) = (1.0 - r1, 1.0 - r2);
-        }
-        let p = a + (b - a) * r1 + (c - a) * r2;
-        let n = (b - a).cross(c - a).normalize_or_zero();
+        let smp = sampler.sample(&mut rng);
+        let (p, n) = (smp.position, smp.normal);
         let q = (Quat::from_rotation_arc(Vec3::Z, if n == Vec3::ZERO { Vec3::Z } else { n }) * Quat::from_rotation_z(rng.random_range(0.0..std::f32::consts::TAU))).normalize();
         s.means.push(p);
         s.scales.push(Vec3::new(sigma, sigma, sigma * 0.05));

@@ -117,22 +117,8 @@ pub fn random_mesh(rng: &mut impl Rng, meshes: &[Mesh]) -> Mesh {
 
 /// Rendering-oriented 3DGS of `mesh`.
 pub fn splat_mesh(mesh: &Mesh, count: usize, rng: &mut impl Rng) -> GaussianScene {
-    let areas: Vec<f32> = mesh
-        .triangles
-        .iter()
-        .map(|t| {
-            let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-            0.5 * (b - a).cross(c - a).length()
-        })
-        .collect();
-    let total: f32 = areas.iter().sum::<f32>().max(1e-12);
-    let mut cdf = Vec::with_capacity(areas.len());
-    let mut acc = 0.0;
-    for a in &areas {
-        acc += a / total;
-        cdf.push(acc);
-    }
-    let spacing = (total / count as f32).sqrt();
+    let sampler = crate::synth::surface::SurfaceSampler::new(mesh);
+    let spacing = (sampler.total_area / count as f32).sqrt();
     // per-scene noise levels
     let thickness = spacing * rng.random_range(0.0..1.2);
     let scale_noise = rng.random_range(0.05..0.5f32);
@@ -159,19 +145,12 @@ pub fn splat_mesh(mesh: &Mesh, count: usize, rng: &mut impl Rng) -> GaussianScen
         }
     };
     for _ in 0..count {
-        let u: f32 = rng.random();
-        let ti = cdf.partition_point(|&c| c < u).min(mesh.triangles.len() - 1);
-        let t = mesh.triangles[ti];
-        let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
-        let (mut r1, mut r2): (f32, f32) = (rng.random(), rng.random());
-        if r1 + r2 > 1.0 {
-            (r1, r2) = (1.0 - r1, 1.0 - r2);
-        }
-        let p = a + (b - a) * r1 + (c - a) * r2;
+        let smp = sampler.sample(rng);
+        let (p, n, (r1, r2)) = (smp.position, smp.normal, smp.bary);
+        let t = mesh.triangles[smp.triangle];
         if holes.iter().any(|(h, r)| (p - *h).length() < *r) {
             continue;
         }
-        let n = (b - a).cross(c - a).normalize_or_zero();
         let off: f32 = rng.sample::<f32, _>(rand_distr_normal()) * thickness;
         let axis = n.any_orthonormal_vector();
         let q = Quat::from_axis_angle(axis, rng.random_range(-tilt..tilt)) * Quat::from_rotation_arc(Vec3::Z, n) * Quat::from_rotation_z(rng.random_range(0.0..TAU));

@@ -10,44 +10,18 @@ use rayon::prelude::*;
 
 const PX: usize = (TILE * TILE) as usize;
 
-/// Per-tile lists of splat indices (into the projected list), front to back, as CSR.
+/// Per-tile lists (front to back) and the tile-grid width.
 pub(super) struct TileBins {
     pub offsets: Vec<u32>,
     pub items: Vec<u32>,
     pub tiles_x: u32,
 }
 
+/// The product rasterizer's binning: same depth order (z rounded to f32, then index).
 fn bin<F: Real>(splats: &[Projected<F>], tiles_x: u32, tiles_y: u32) -> TileBins {
-    let n_tiles = (tiles_x * tiles_y) as usize;
-    let mut order: Vec<u32> = (0..splats.len() as u32).collect();
-    order.par_sort_unstable_by(|&a, &b| {
-        let (sa, sb) = (&splats[a as usize], &splats[b as usize]);
-        sa.z.partial_cmp(&sb.z).unwrap_or(std::cmp::Ordering::Equal).then(sa.index.cmp(&sb.index))
-    });
-    let mut counts = vec![0u32; n_tiles + 1];
-    for s in splats {
-        for ty in s.tiles[2]..s.tiles[3] {
-            for tx in s.tiles[0]..s.tiles[1] {
-                counts[(ty * tiles_x + tx) as usize + 1] += 1;
-            }
-        }
-    }
-    for i in 0..n_tiles {
-        counts[i + 1] += counts[i];
-    }
-    let mut cursor: Vec<u32> = counts[..n_tiles].to_vec();
-    let mut items = vec![0u32; counts[n_tiles] as usize];
-    for &i in &order {
-        let s = &splats[i as usize];
-        for ty in s.tiles[2]..s.tiles[3] {
-            for tx in s.tiles[0]..s.tiles[1] {
-                let t = (ty * tiles_x + tx) as usize;
-                items[cursor[t] as usize] = i;
-                cursor[t] += 1;
-            }
-        }
-    }
-    TileBins { offsets: counts, items, tiles_x }
+    use crate::render::rasterize::{bin_by_depth, depth_key};
+    let b = bin_by_depth(splats.len(), tiles_x, tiles_y, |i| depth_key(splats[i].z.f64() as f32, splats[i].index), |i| splats[i].tiles);
+    TileBins { offsets: b.offsets, items: b.items, tiles_x }
 }
 
 /// Calls `f(l, dx, dy, vis)` for every pixel of the tile `[x0, x1) x [y0, y1)` whose
