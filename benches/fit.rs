@@ -8,11 +8,11 @@
 //! scene ends up: small, mostly opaque) and `random_init` (`fit`'s initialisation: random
 //! points in the cameras' frusta with nearest-neighbour scales, opacity 0.1: large and
 //! translucent, so every pixel composites hundreds of them; the slowest case).
-//! `benches/fit_peer.py` times gsplat's pure-PyTorch CPU path on the same scenes (run both
-//! through `scripts/bench-fit.sh`, which prints the ratios).
+//! No peer runs beside it: gsplat's PyTorch path rasterizes through a CUDA kernel, so there
+//! is no CPU gsplat trainer to time (see the README).
 //!
-//! Output: one JSON line per count (also written to `$FIT_BENCH_OUT/ours.json` when set,
-//! with the scenes and cameras for the peer).
+//! Output: one JSON line per case (also written to `$FIT_BENCH_OUT/ours.json` when set,
+//! with the scenes, cameras and images).
 
 use anygs2mesh::fit::dataset::FitView;
 use anygs2mesh::fit::{FitConfig, Fitter, init};
@@ -37,10 +37,12 @@ fn views() -> Vec<FitView> {
 }
 
 fn main() {
-    // `cargo bench` passes --bench; ignore arguments.
+    // `cargo bench` passes --bench; `cargo test --all-targets` does not: then a smoke run
+    // (two iterations of the smallest case) checks the benchmark still works.
+    let full = std::env::args().any(|a| a == "--bench");
     let views = views();
     let out_dir = std::env::var_os("FIT_BENCH_OUT").map(std::path::PathBuf::from);
-    let iters: u32 = std::env::var("FIT_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
+    let iters: u32 = if full { std::env::var("FIT_BENCH_ITERS").ok().and_then(|s| s.parse().ok()).unwrap_or(40) } else { 2 };
     let mut rows = vec![];
     let mut object = anygs2mesh::synth::sample_scene().ground_truth(64);
     photo::normalize_mesh(&mut object);
@@ -52,7 +54,12 @@ fn main() {
     world.colors.extend(room.positions.iter().map(|p| tr.at(*p)));
     world.positions.extend(&room.positions);
     world.triangles.extend(room.triangles.iter().map(|t| t.map(|i| i + base)));
-    for (kind, &n) in [("converged", 20_000usize), ("converged", 50_000), ("converged", 100_000), ("random_init", 20_000), ("random_init", 50_000), ("random_init", 100_000)].iter().map(|(k, n)| (*k, n)) {
+    let cases: &[(&str, usize)] = if full {
+        &[("converged", 20_000), ("converged", 50_000), ("converged", 100_000), ("random_init", 20_000), ("random_init", 50_000), ("random_init", 100_000)]
+    } else {
+        &[("converged", 20_000)]
+    };
+    for &(kind, n) in cases {
         let params = if kind == "converged" {
             // Splats on the surfaces (object and room), as a fitted scene ends up.
             let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(n as u64);
