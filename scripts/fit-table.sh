@@ -17,7 +17,7 @@ OBJECTS=("$@")
 cargo build --release -q
 BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
-printf '| object | Gaussians | held-out PSNR | SSIM | fit time | median (plane) Chamfer | F@0.01 | median (centre) Chamfer | F@0.01 | expected Chamfer | F@0.01 | mesh2splat median Chamfer | F@0.01 |\n'
+printf '| object | Gaussians | held-out PSNR | SSIM | fit time | median (plane) Chamfer | F@0.01 | median (centre) Chamfer | F@0.01 | expected Chamfer | F@0.01 | consistent (plane) Chamfer | F@0.01 | consistent (centre) Chamfer | F@0.01 | mesh2splat median Chamfer | F@0.01 |\n'
 for obj in "${OBJECTS[@]}"; do
   name=$(basename "$obj" .obj)
   d="$OUT/$name-$ITERS"
@@ -26,7 +26,7 @@ for obj in "${OBJECTS[@]}"; do
   fi
   row="| $name |"
   row+=$(python3 -c "import json; r=json.load(open('$d/scene.fit.json')); print(f\" {r['gaussians']} | {r['test_views']['mean_psnr']:.2f} dB | {r['test_views']['mean_ssim']:.3f} | {r['seconds']/60:.1f} min |\", end='')")
-  for run in scene:median:plane scene:median:center scene:expected:plane mesh2splat:median:plane; do
+  for run in scene:median:plane scene:median:center scene:expected:plane scene:consistent:plane scene:consistent:center mesh2splat:median:plane; do
       IFS=: read -r scene depth gdepth <<< "$run"
       m="$d/mesh_${scene}_${depth}_$gdepth.ply"
       [ -f "$m" ] || "$BIN" mesh "$d/$scene.ply" --cameras "$d/cameras.json" --depth "$depth" --gaussian-depth "$gdepth" "${MESH_OPTS[@]}" -o "$m" > /dev/null 2>&1

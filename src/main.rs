@@ -275,6 +275,8 @@ enum DepthArg {
     Expected,
     /// The AnyGS2Mesh network's refined depth (see --weights).
     Model,
+    /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %).
+    Consistent,
 }
 
 #[derive(Copy, Clone, ValueEnum)]
@@ -481,6 +483,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     cfg.depth = match f.depth {
         DepthArg::Median => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Median),
         DepthArg::Expected => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Expected),
+        DepthArg::Consistent => anygs2mesh::depth::DepthMode::Consistent(Default::default()),
         DepthArg::Model => anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
             weights: f.weights.clone().unwrap_or_else(anygs2mesh::model::default_weights),
             device: f.device,

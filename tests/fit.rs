@@ -171,6 +171,11 @@ fn photo_scene_fit_mesh_eval_end_to_end() {
     let o = ok(&["eval", mesh.to_str().unwrap(), "--gt", d.join("gt.obj").to_str().unwrap(), "--crop-to-gt", "0.05", "--threshold", "0.02", "--samples", "20000", "--json"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("cropped the prediction"), "{err}");
+    // The consistency-filtered depth keeps fewer pixels but still meshes the object.
+    let cmesh = dir.path().join("consistent.ply");
+    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "--depth", "consistent", "-o", cmesh.to_str().unwrap()]);
+    let (a, b) = (anygs2mesh::fusion::read_mesh(&mesh).unwrap(), anygs2mesh::fusion::read_mesh(&cmesh).unwrap());
+    assert!(b.triangles.len() > 100 && b.triangles.len() < a.triangles.len(), "{} vs {}", b.triangles.len(), a.triangles.len());
 }
 
 #[test]

@@ -129,6 +129,8 @@ pub struct Reconstructor {
     model: Option<crate::model::DepthModel>,
     model_scene_stale: bool,
     last_depth: Vec<f32>,
+    /// The previous views' depths, for `DepthMode::Consistent`.
+    consistency: Option<crate::depth::consistency::ConsistencyFilter>,
 }
 
 impl Reconstructor {
@@ -140,9 +142,13 @@ impl Reconstructor {
             DepthMode::Model(spec) => Some(
                 crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?,
             ),
-            DepthMode::Prior(_) => None,
+            DepthMode::Prior(_) | DepthMode::Consistent(_) => None,
         };
-        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0, model, model_scene_stale: true, last_depth: vec![] })
+        let consistency = match &config.depth {
+            DepthMode::Consistent(c) => Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize)),
+            _ => None,
+        };
+        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0, model, model_scene_stale: true, last_depth: vec![], consistency })
     }
 
     pub fn config(&self) -> &SessionConfig {
@@ -166,6 +172,9 @@ impl Reconstructor {
         self.last_depth.clear();
         if let Some(m) = self.model.as_mut() {
             m.reset_stream();
+        }
+        if let Some(c) = self.consistency.as_mut() {
+            c.clear();
         }
         Ok(())
     }
@@ -220,9 +229,12 @@ impl Reconstructor {
             }
         };
         let t1 = Instant::now();
-        let depth = match self.config.depth.select_prior(&priors) {
-            Some(d) => d,
-            None => self.model_depth(frame.sequence, &frame.camera, &priors)?,
+        let depth = match (&self.config.depth, self.consistency.as_mut()) {
+            (DepthMode::Consistent(spec), Some(filter)) => filter.filter(&frame.camera, &priors.masked_depth(spec.choice)),
+            _ => match self.config.depth.select_prior(&priors) {
+                Some(d) => d,
+                None => self.model_depth(frame.sequence, &frame.camera, &priors)?,
+            },
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();

@@ -1,5 +1,7 @@
 //! The choice of depth per view: which depth the session fuses.
 
+pub mod consistency;
+
 use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};
 use serde::{Deserialize, Serialize};
@@ -13,6 +15,26 @@ pub enum DepthMode {
     Prior(DepthChoice),
     /// The AnyGS2Mesh network's refined depth `D*` (median depth as its prior `D0`).
     Model(ModelSpec),
+    /// A rendered depth kept only where previous views agree with it (multi-view
+    /// geometric consistency, [`consistency`]): the non-learned baseline.
+    Consistent(ConsistencySpec),
+}
+
+/// Settings of [`DepthMode::Consistent`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ConsistencySpec {
+    /// The rendered depth that is filtered.
+    pub choice: DepthChoice,
+    /// Previous views checked against.
+    pub previous: u32,
+    /// Agreeing views needed.
+    pub min_agree: u32,
+}
+
+impl Default for ConsistencySpec {
+    fn default() -> Self {
+        ConsistencySpec { choice: DepthChoice::Median, previous: 8, min_agree: 2 }
+    }
 }
 
 /// Which weights the network loads and where it runs.
@@ -29,12 +51,12 @@ impl Default for DepthMode {
 }
 
 impl DepthMode {
-    /// The prior depth map to fuse (`H x W`, 0 where invalid); `None` for the model, whose
-    /// depth the session computes with its stateful network.
+    /// The prior depth map to fuse (`H x W`, 0 where invalid); `None` for the model and
+    /// the consistency filter, whose depth the session computes with their state.
     pub fn select_prior(&self, priors: &RenderOutput) -> Option<Vec<f32>> {
         match self {
             DepthMode::Prior(choice) => Some(priors.masked_depth(*choice)),
-            DepthMode::Model(_) => None,
+            DepthMode::Model(_) | DepthMode::Consistent(_) => None,
         }
     }
 }

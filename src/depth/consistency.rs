@@ -1,0 +1,154 @@
+//! Multi-view geometric consistency (the non-learned baseline for refined depth): a pixel
+//! of the current view's depth survives if enough of the previous views agree with it,
+//! as MVS fusion and PGSR-style checks do, causally (only views already seen).
+//!
+//! Agreement with a previous view `j`: the pixel's 3-D point `X` projects into `j` at
+//! `(u, v)` with depth `z_j`; `j`'s own depth there, `D_j(u, v)` (nearest pixel), lifted back
+//! to 3-D and projected into the current view, lands within [`REPROJECTION_PX`] pixels of
+//! the starting pixel, and `|z_j - D_j(u, v)| <= DEPTH_TOLERANCE x z_j`.
+
+use crate::camera::Camera;
+use glam::Vec3;
+use rayon::prelude::*;
+use std::collections::VecDeque;
+
+/// Forward-backward reprojection error allowed, pixels.
+pub const REPROJECTION_PX: f32 = 1.0;
+/// Relative depth disagreement allowed.
+pub const DEPTH_TOLERANCE: f32 = 0.01;
+
+/// The recent views' cameras and depths, and the filter over them.
+#[derive(Debug, Clone)]
+pub struct ConsistencyFilter {
+    /// At most this many previous views are kept (oldest dropped first).
+    pub previous: usize,
+    /// Agreeing views needed to keep a pixel (fewer while fewer views have been seen).
+    pub min_agree: usize,
+    history: VecDeque<(Camera, Vec<f32>)>,
+}
+
+impl ConsistencyFilter {
+    pub fn new(previous: usize, min_agree: usize) -> Self {
+        ConsistencyFilter { previous: previous.max(1), min_agree: min_agree.max(1), history: VecDeque::new() }
+    }
+
+    /// Views held.
+    pub fn len(&self) -> usize {
+        self.history.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.history.is_empty()
+    }
+
+    /// Forgets every previous view (a new scene version with `--scene-update reset`).
+    pub fn clear(&mut self) {
+        self.history.clear();
+    }
+
+    /// Filters `depth` (`H x W`, camera z, 0 = invalid) of `cam` against the previous views,
+    /// then remembers the unfiltered depth for the views that follow. A pixel needs
+    /// `min(min_agree, views held)` agreeing views; the first view passes unchanged.
+    pub fn filter(&mut self, cam: &Camera, depth: &[f32]) -> Vec<f32> {
+        let need = self.min_agree.min(self.history.len());
+        let out = if need == 0 {
+            depth.to_vec()
+        } else {
+            let w = cam.width as usize;
+            let history = &self.history;
+            let mut out = depth.to_vec();
+            out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+                for (x, d) in row.iter_mut().enumerate() {
+                    if *d <= 0.0 {
+                        continue;
+                    }
+                    let (u0, v0) = (x as f32 + 0.5, y as f32 + 0.5);
+                    let p = cam.to_world(cam.ray_cam(u0, v0) * *d);
+                    let agree = history.iter().filter(|(cj, dj)| agrees(cam, u0, v0, p, cj, dj)).count();
+                    if agree < need {
+                        *d = 0.0;
+                    }
+                }
+            });
+            out
+        };
+        self.history.push_back((cam.clone(), depth.to_vec()));
+        while self.history.len() > self.previous {
+            self.history.pop_front();
+        }
+        out
+    }
+}
+
+/// Whether view `cj` with depth `dj` confirms world point `p` seen at pixel `(u0, v0)` of `cam`.
+fn agrees(cam: &Camera, u0: f32, v0: f32, p: Vec3, cj: &Camera, dj: &[f32]) -> bool {
+    let q = cj.to_camera(p);
+    if q.z <= 1e-6 {
+        return false;
+    }
+    let u = cj.fx * q.x / q.z + cj.cx;
+    let v = cj.fy * q.y / q.z + cj.cy;
+    if !(u >= 0.0 && v >= 0.0 && u < cj.width as f32 && v < cj.height as f32) {
+        return false;
+    }
+    let (ui, vi) = (u as usize, v as usize);
+    let dz = dj[vi * cj.width as usize + ui];
+    if dz <= 0.0 || (dz - q.z).abs() > DEPTH_TOLERANCE * q.z {
+        return false;
+    }
+    // Back from j's own surface point into the current view.
+    let pj = cj.to_world(cj.ray_cam(ui as f32 + 0.5, vi as f32 + 0.5) * dz);
+    let r = cam.to_camera(pj);
+    if r.z <= 1e-6 {
+        return false;
+    }
+    let du = cam.fx * r.x / r.z + cam.cx - u0;
+    let dv = cam.fy * r.y / r.z + cam.cy - v0;
+    du * du + dv * dv <= REPROJECTION_PX * REPROJECTION_PX
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Mat3;
+
+    /// Depth of the plane z = 0 seen from a camera at `centre` looking down +z... (a
+    /// fronto-parallel wall at world z = 2).
+    fn wall(cam: &Camera) -> Vec<f32> {
+        let mut d = vec![0f32; (cam.width * cam.height) as usize];
+        for y in 0..cam.height {
+            for x in 0..cam.width {
+                let ray = cam.to_world(cam.ray_cam(x as f32 + 0.5, y as f32 + 0.5)) - cam.centre();
+                let t = (2.0 - cam.centre().z) / ray.z;
+                let p = cam.centre() + ray * t;
+                d[(y * cam.width + x) as usize] = cam.to_camera(p).z;
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn consistent_surfaces_pass_and_a_floater_is_dropped() {
+        let cam = |x: f32| Camera::from_cam_to_world(format!("c{x}"), 40, 30, [40.0, 40.0, 20.0, 15.0], Mat3::IDENTITY, Vec3::new(x, 0.0, 0.0));
+        let mut f = ConsistencyFilter::new(4, 2);
+        let c0 = cam(0.0);
+        let first = f.filter(&c0, &wall(&c0));
+        assert!(first.iter().all(|&d| d > 0.0), "the first view passes unchanged");
+        let c1 = cam(0.1);
+        let d1 = f.filter(&c1, &wall(&c1));
+        let kept = d1.iter().filter(|&&d| d > 0.0).count();
+        assert!(kept > 1000, "a consistent wall is kept ({kept} of 1200)");
+        // A third view with a floater patch at half the depth.
+        let c2 = cam(0.2);
+        let mut d2 = wall(&c2);
+        for y in 10..20 {
+            for x in 10..20 {
+                d2[y * 40 + x] *= 0.5;
+            }
+        }
+        let out = f.filter(&c2, &d2);
+        assert!((10..20).all(|y| (10..20).all(|x| out[y * 40 + x] == 0.0)), "the floater is dropped");
+        assert!(out.iter().filter(|&&d| d > 0.0).count() > 900);
+        assert_eq!(f.len(), 3);
+    }
+}
