@@ -220,36 +220,12 @@ pub fn render_view(surfaces: &[Surface], cam: &Camera) -> PhotoView {
             if a.z < 1e-3 || b.z < 1e-3 || c.z < 1e-3 {
                 continue;
             }
-            let proj = |p: Vec3| Vec2::new(hi.fx * p.x / p.z + hi.cx, hi.fy * p.y / p.z + hi.cy);
-            let (pa, pb, pcc) = (proj(a), proj(b), proj(c));
-            let area = (pb - pa).perp_dot(pcc - pa);
-            if area.abs() < 1e-12 {
-                continue;
-            }
-            let x0 = pa.x.min(pb.x).min(pcc.x).floor().max(0.0) as usize;
-            let y0 = pa.y.min(pb.y).min(pcc.y).floor().max(0.0) as usize;
-            let x1 = (pa.x.max(pb.x).max(pcc.x).ceil().max(0.0) as usize).min(hw);
-            let y1 = (pa.y.max(pb.y).max(pcc.y).ceil().max(0.0) as usize).min(hh);
-            let (iza, izb, izc) = (1.0 / a.z, 1.0 / b.z, 1.0 / c.z);
-            for y in y0..y1 {
-                for x in x0..x1 {
-                    let p = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-                    let wa = (pb - p).perp_dot(pcc - p) / area;
-                    let wb = (pcc - p).perp_dot(pa - p) / area;
-                    let wc = 1.0 - wa - wb;
-                    if wa < -1e-6 || wb < -1e-6 || wc < -1e-6 {
-                        continue;
-                    }
-                    let iz = wa * iza + wb * izb + wc * izc;
-                    let z = 1.0 / iz;
-                    let i = y * hw + x;
-                    if z < zbuf[i] {
-                        zbuf[i] = z;
-                        // Perspective-correct barycentrics.
-                        hit[i] = (si as u32, ti as u32, Vec2::new(wa * iza / iz, wb * izb / iz));
-                    }
+            crate::train::raster::for_each_covered_pixel(&hi, [a, b, c], |i, z, bc| {
+                if z < zbuf[i] {
+                    zbuf[i] = z;
+                    hit[i] = (si as u32, ti as u32, bc);
                 }
-            }
+            });
         }
     }
     let light = Vec3::new(0.4, -1.0, 0.3).normalize();
@@ -261,7 +237,7 @@ pub fn render_view(surfaces: &[Surface], cam: &Camera) -> PhotoView {
         }
         let s = &surfaces[si as usize];
         let t = s.mesh.triangles[ti as usize].map(|k| k as usize);
-        let w = [bc.x, bc.y, 1.0 - bc.x - bc.y];
+        let w = [1.0 - bc.x - bc.y, bc.x, bc.y];
         let p = s.mesh.positions[t[0]] * w[0] + s.mesh.positions[t[1]] * w[1] + s.mesh.positions[t[2]] * w[2];
         let mut n = (s.mesh.positions[t[1]] - s.mesh.positions[t[0]]).cross(s.mesh.positions[t[2]] - s.mesh.positions[t[0]]).normalize_or_zero();
         let v = (eye - p).normalize_or_zero();

@@ -13,6 +13,39 @@ pub struct GroundTruth {
     pub normal: Vec<f32>,
 }
 
+/// Calls `f(pixel index, z, perspective-correct barycentrics of b and c)` for every pixel
+/// centre of `cam` covered by the triangle `tri` (camera-frame vertices, all in front of
+/// the camera); `z` is the camera depth there. The caller does the depth test.
+pub(crate) fn for_each_covered_pixel(cam: &Camera, tri: [Vec3; 3], mut f: impl FnMut(usize, f32, Vec2)) {
+    let [a, b, c] = tri;
+    let (w, h) = (cam.width as usize, cam.height as usize);
+    let proj = |p: Vec3| Vec2::new(cam.fx * p.x / p.z + cam.cx, cam.fy * p.y / p.z + cam.cy);
+    let (pa, pb, pc) = (proj(a), proj(b), proj(c));
+    let area = (pb - pa).perp_dot(pc - pa);
+    if area.abs() < 1e-12 {
+        return;
+    }
+    let x0 = pa.x.min(pb.x).min(pc.x).floor().max(0.0) as usize;
+    let y0 = pa.y.min(pb.y).min(pc.y).floor().max(0.0) as usize;
+    let x1 = (pa.x.max(pb.x).max(pc.x).ceil().max(0.0) as usize).min(w);
+    let y1 = (pa.y.max(pb.y).max(pc.y).ceil().max(0.0) as usize).min(h);
+    let (iza, izb, izc) = (1.0 / a.z, 1.0 / b.z, 1.0 / c.z);
+    for y in y0..y1 {
+        for x in x0..x1 {
+            let p = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
+            let wa = (pb - p).perp_dot(pc - p) / area;
+            let wb = (pc - p).perp_dot(pa - p) / area;
+            let wc = 1.0 - wa - wb;
+            if wa < -1e-6 || wb < -1e-6 || wc < -1e-6 {
+                continue;
+            }
+            // 1/z is affine in screen space
+            let iz = wa * iza + wb * izb + wc * izc;
+            f(y * w + x, 1.0 / iz, Vec2::new(wb * izb / iz, wc * izc / iz));
+        }
+    }
+}
+
 /// Rasterises `mesh` into `cam`. Triangles crossing the near plane (z < `near`) are skipped.
 pub fn rasterize_mesh(mesh: &Mesh, cam: &Camera) -> GroundTruth {
     let (w, h) = (cam.width as usize, cam.height as usize);
@@ -25,39 +58,16 @@ pub fn rasterize_mesh(mesh: &Mesh, cam: &Camera) -> GroundTruth {
         if a.z < near || b.z < near || c.z < near {
             continue;
         }
-        let proj = |p: Vec3| Vec2::new(cam.fx * p.x / p.z + cam.cx, cam.fy * p.y / p.z + cam.cy);
-        let (pa, pb, pc2) = (proj(a), proj(b), proj(c));
-        let area = (pb - pa).perp_dot(pc2 - pa);
-        if area.abs() < 1e-12 {
-            continue;
-        }
         let mut n = (b - a).cross(c - a).normalize_or_zero();
         if n.dot(a) > 0.0 {
             n = -n;
         }
-        let x0 = pa.x.min(pb.x).min(pc2.x).floor().max(0.0) as usize;
-        let y0 = pa.y.min(pb.y).min(pc2.y).floor().max(0.0) as usize;
-        let x1 = (pa.x.max(pb.x).max(pc2.x).ceil().max(0.0) as usize).min(w);
-        let y1 = (pa.y.max(pb.y).max(pc2.y).ceil().max(0.0) as usize).min(h);
-        let (iza, izb, izc) = (1.0 / a.z, 1.0 / b.z, 1.0 / c.z);
-        for y in y0..y1 {
-            for x in x0..x1 {
-                let p = Vec2::new(x as f32 + 0.5, y as f32 + 0.5);
-                let wa = (pb - p).perp_dot(pc2 - p) / area;
-                let wb = (pc2 - p).perp_dot(pa - p) / area;
-                let wc = 1.0 - wa - wb;
-                if wa < -1e-6 || wb < -1e-6 || wc < -1e-6 {
-                    continue;
-                }
-                // 1/z is affine in screen space
-                let z = 1.0 / (wa * iza + wb * izb + wc * izc);
-                let i = y * w + x;
-                if z < depth[i] {
-                    depth[i] = z;
-                    normal[3 * i..3 * i + 3].copy_from_slice(&n.to_array());
-                }
+        for_each_covered_pixel(cam, [a, b, c], |i, z, _| {
+            if z < depth[i] {
+                depth[i] = z;
+                normal[3 * i..3 * i + 3].copy_from_slice(&n.to_array());
             }
-        }
+        });
     }
     for d in &mut depth {
         if !d.is_finite() {

@@ -25,10 +25,11 @@ fn bin<F: Real>(splats: &[Projected<F>], tiles_x: u32, tiles_y: u32) -> TileBins
 }
 
 /// Calls `f(l, dx, dy, vis)` for every pixel of the tile `[x0, x1) x [y0, y1)` whose
-/// centre lies inside the splat's cut-off ellipse (`0 <= sigma <= sigma_cut`), with
-/// `l` the pixel's index in the tile, `d = mean - centre` and `vis = exp(-sigma)`.
+/// centre lies inside the splat's cut-off ellipse (`0 <= sigma <= sigma_cut`) and for
+/// which `skip(l)` is false (checked before any per-pixel maths), with `l` the pixel's
+/// index in the tile, `d = mean - centre` and `vis = exp(-sigma)`.
 #[inline(always)]
-fn for_each_pixel<F: Real>(sp: &Projected<F>, x0: u32, y0: u32, x1: u32, y1: u32, mut f: impl FnMut(usize, F, F, F)) {
+fn for_each_pixel<F: Real>(sp: &Projected<F>, x0: u32, y0: u32, x1: u32, y1: u32, skip: impl Fn(usize) -> bool, mut f: impl FnMut(usize, F, F, F)) {
     let half = F::of(0.5);
     let one = F::one();
     // An infinite cut (three-sigma tiles) covers the whole tile.
@@ -64,13 +65,17 @@ fn for_each_pixel<F: Real>(sp: &Projected<F>, x0: u32, y0: u32, x1: u32, y1: u32
         let x_hi = ((sp.mean[0] - dx_lo).floor().f64() as i64).min(px_hi);
         let row = ((y as u32 - y0) * TILE) as usize;
         for x in x_lo..=x_hi {
+            let l = row + (x as u32 - x0) as usize;
+            if skip(l) {
+                continue;
+            }
             let px = F::of(x as f64) + half;
             let dx = sp.mean[0] - px;
             let sigma = half * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
             if sigma < F::zero() || sigma > slack {
                 continue;
             }
-            f(row + (x as u32 - x0) as usize, dx, dy, (-sigma).exp());
+            f(l, dx, dy, (-sigma).exp());
         }
     }
 }
@@ -116,10 +121,8 @@ pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &
                         break;
                     }
                     let sp = &splats[si as usize];
-                    for_each_pixel(sp, x0, y0, x1, y1, |l, _dx, _dy, vis| {
-                        if done[l] {
-                            return;
-                        }
+                    let done_now = done;
+                    for_each_pixel(sp, x0, y0, x1, y1, |l| done_now[l], |l, _dx, _dy, vis| {
                         let a = (sp.opacity * vis).min(max_alpha);
                         if a < thr {
                             return;
@@ -251,10 +254,8 @@ pub(super) fn rasterize_backward<F: Real>(
                 let sp = &splats[list[k] as usize];
                 let mut g = Grad2d::<F>::zero();
                 let [ca, cb, cc] = sp.conic;
-                for_each_pixel(sp, x0, y0, x1, y1, |l, dx, dy, vis| {
-                    if k as u32 >= lst[l] {
-                        return;
-                    }
+                let lst_ref = &lst;
+                for_each_pixel(sp, x0, y0, x1, y1, |l| k as u32 >= lst_ref[l], |l, dx, dy, vis| {
                     let raw = sp.opacity * vis;
                     let a = raw.min(max_alpha);
                     if a < thr {
