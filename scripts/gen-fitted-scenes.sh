@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Fitted photometric scenes (rendering-oriented 3DGS with exact geometry) for training and
+# evaluating the depth network (issue 10). Each scene: `photo-scene` on one shape with its
+# own seed (texture, room, camera jitter), 64 views at 320x240, fitted with `fit`.
+# Cached under $OUT (default ~/.cache/anygs2mesh-fitted); a rerun skips finished scenes
+# and resumes an interrupted fit from its checkpoint.
+#
+# Splits (fixed; evaluation shapes are never used for training):
+#   eval:  cow, suzanne, fandisk                       (seeds 1000+)
+#   train: alligator, beetle, cheburashka, homer, rocker-arm, teapot, woody, sample (seeds 0+)
+#   scripts/gen-fitted-scenes.sh train|eval [SCENES_PER_SHAPE] [ITERATIONS]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
+OUT=${OUT:-$HOME/.cache/anygs2mesh-fitted}
+SPLIT=${1:-train}
+PER=${2:-1}
+ITERS=${3:-3000}
+DATA=../shared/data/gt/train
+case "$SPLIT" in
+  train) SHAPES=(alligator beetle cheburashka homer rocker-arm teapot woody sample); BASE=0 ;;
+  eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
+  *) echo "split must be train or eval" >&2; exit 2 ;;
+esac
+cargo build --release -q
+BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
+mkdir -p "$OUT/$SPLIT"
+for k in $(seq 0 $((PER - 1))); do
+  for i in "${!SHAPES[@]}"; do
+    shape=${SHAPES[$i]}
+    seed=$((BASE + k * 100 + i))
+    d="$OUT/$SPLIT/$shape-$seed"
+    [ -f "$d/scene.ply" ] && continue
+    mesh=$shape; [ "$shape" = sample ] || mesh="$DATA/$shape.obj"
+    echo "== $SPLIT $shape seed $seed -> $d"
+    "$BIN" photo-scene --mesh "$mesh" -o "$d" --views 64 --resolution 320x240 --iterations "$ITERS" --seed "$seed" --json > "$d.log" 2>&1 \
+      || { echo "failed: see $d.log" >&2; exit 1; }
+    tail -1 "$d.log"
+  done
+done
