@@ -290,7 +290,7 @@ enum GaussianDepthArg {
 #[derive(Args, Clone)]
 struct FusionArgs {
     /// Which depth to fuse: a rendered prior, or the network's refined depth.
-    #[arg(long, value_enum, default_value = "median")]
+    #[arg(long, value_enum, default_value = "consistent")]
     depth: DepthArg,
     /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
     #[arg(long)]

@@ -167,13 +167,13 @@ fn photo_scene_fit_mesh_eval_end_to_end() {
 
     // Mesh it and score it cropped to the object.
     let mesh = dir.path().join("mesh.ply");
-    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "-o", mesh.to_str().unwrap()]);
+    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "--depth", "median", "-o", mesh.to_str().unwrap()]);
     let o = ok(&["eval", mesh.to_str().unwrap(), "--gt", d.join("gt.obj").to_str().unwrap(), "--crop-to-gt", "0.05", "--threshold", "0.02", "--samples", "20000", "--json"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("cropped the prediction"), "{err}");
-    // The consistency-filtered depth keeps fewer pixels but still meshes the object.
+    // The consistency-filtered depth (the default) keeps fewer pixels but still meshes.
     let cmesh = dir.path().join("consistent.ply");
-    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "--depth", "consistent", "-o", cmesh.to_str().unwrap()]);
+    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "-o", cmesh.to_str().unwrap()]);
     let (a, b) = (anygs2mesh::fusion::read_mesh(&mesh).unwrap(), anygs2mesh::fusion::read_mesh(&cmesh).unwrap());
     assert!(b.triangles.len() > 100 && b.triangles.len() < a.triangles.len(), "{} vs {}", b.triangles.len(), a.triangles.len());
 }
@@ -225,7 +225,9 @@ fn live_fit_streams_into_serve_and_ends_with_the_final_scene_mesh() {
     ok(&["photo-scene", "--mesh", "sample", "-o", d.to_str().unwrap(), "--views", "8", "--resolution", "48x48", "--render-only"]);
     let name = format!("ags2m-test-live-{}", std::process::id());
     let live = dir.path().join("live.ply");
-    let mesh_opts = ["--voxel-size", "0.01", "--depth-max", "2.7"];
+    // The raw median depth: this tiny, briefly fitted scene is too rough for the
+    // consistency filter's 1 % agreement, and the point here is live == offline.
+    let mesh_opts = ["--voxel-size", "0.01", "--depth-max", "2.7", "--depth", "median"];
     let mut serve_args = vec!["serve", "--service", &name, "--idle-timeout", "60", "--scene-update", "reset", "-o", live.to_str().unwrap()];
     serve_args.extend(mesh_opts);
     let mut server = Command::new(env!("CARGO_BIN_EXE_anygs2mesh")).args(&serve_args).spawn().unwrap();

@@ -44,9 +44,12 @@ pub struct ModelSpec {
     pub device: ModelDevice,
 }
 
+/// The default is the consistency-filtered median depth: on fitted (rendering-oriented)
+/// 3DGS it meshes with 30-44 % lower Chamfer than the raw median, on mesh-to-splat scenes
+/// about the same (README, Results).
 impl Default for DepthMode {
     fn default() -> Self {
-        DepthMode::Prior(DepthChoice::Median)
+        DepthMode::Consistent(ConsistencySpec::default())
     }
 }
 
