@@ -148,7 +148,12 @@ fn initial_gaussians(views: &[FitView], init_scene: Option<&Path>, colmap: Optio
         bail!("--init-points must be at least 1 when there is neither --init nor COLMAP points3D");
     }
     let points = init::random_frustum_points(views, t.init_points, t.seed);
-    Ok((init::gaussians_from_points(&points), format!("{} random points in the cameras' frusta", points.len())))
+    let mut g = init::gaussians_from_points(&points);
+    // Scales capped at the clone/split boundary (1 % of the extent, as `Fitter` computes it).
+    let (_, radius) = init::camera_focus(views);
+    let cap = 0.01 * 1.1 * radius;
+    init::cap_scales(&mut g, cap);
+    Ok((g, format!("{} random points in the cameras' frusta (scales capped at {cap:.4})", points.len())))
 }
 
 /// Where the checkpoint of output `out` lives.

@@ -46,6 +46,18 @@ pub fn gaussians_from_points(points: &[InitPoint]) -> GaussianParams<f32> {
     out
 }
 
+/// Caps every Gaussian's scale at `max` (scene units). Random points in a large volume
+/// have large nearest-neighbour distances: capped, the first iterations render small
+/// Gaussians (fast) and density control grows them where the images need it.
+pub fn cap_scales(params: &mut GaussianParams<f32>, max: f32) {
+    let cap = max.max(1e-12).ln();
+    for s in &mut params.log_scales {
+        for v in s.iter_mut() {
+            *v = v.min(cap);
+        }
+    }
+}
+
 /// The point the cameras look at (least-squares closest point to every optical axis) and
 /// the largest camera distance from it.
 pub fn camera_focus(views: &[FitView]) -> (Vec3, f32) {
