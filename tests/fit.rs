@@ -187,10 +187,9 @@ fn fit_input_errors_are_clear() {
     let cams = d.join("cameras.json");
     let imgs = d.join("images");
     let out = dir.path().join("o.ply");
-    let base = |images: &std::path::Path| -> Vec<String> {
-        vec!["fit".into(), images.to_str().unwrap().into(), "--cameras".into(), cams.to_str().unwrap().into(), "-o".into(), out.to_str().unwrap().into(), "--iterations".into(), "5".into()]
+    let args = |images: &std::path::Path| -> Vec<String> {
+        ["fit", images.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "-o", out.to_str().unwrap(), "--iterations", "5"].map(String::from).to_vec()
     };
-    let args = |v: &Vec<String>| v.iter().map(String::as_str).collect::<Vec<_>>().iter().map(|s| s.to_string()).collect::<Vec<_>>();
     // An image of another size.
     let img2 = dir.path().join("imgs2");
     std::fs::create_dir_all(&img2).unwrap();
@@ -199,7 +198,7 @@ fn fit_input_errors_are_clear() {
         std::fs::copy(&p, img2.join(p.file_name().unwrap())).unwrap();
     }
     image::save_buffer(img2.join("view_0002.png"), &[0u8; 10 * 12 * 3], 10, 12, image::ColorType::Rgb8).unwrap();
-    let a = args(&base(&img2));
+    let a = args(&img2);
     fails_with(&a.iter().map(String::as_str).collect::<Vec<_>>(), "image is 10x12 but camera 'view_0002' is 24x24");
     // An unreadable image.
     std::fs::write(img2.join("view_0002.png"), b"not a png").unwrap();

@@ -149,7 +149,8 @@ fn initial_gaussians(views: &[FitView], init_scene: Option<&Path>, colmap: Optio
     }
     let points = init::random_frustum_points(views, t.init_points, t.seed);
     let mut g = init::gaussians_from_points(&points);
-    // Scales capped at the clone/split boundary (1 % of the extent, as `Fitter` computes it).
+    // Scales capped at the clone/split boundary: 1 % of the extent (1.1 x the cameras'
+    // radius around the point they look at; `Fitter` measures it on the training views).
     let (_, radius) = init::camera_focus(views);
     let cap = 0.01 * 1.1 * radius;
     init::cap_scales(&mut g, cap);

@@ -103,14 +103,12 @@ impl<F: Real> GaussianParams<F> {
     /// opacities clamped to `[1e-6, 1 - 1e-6]`, SH padded to 16 coefficients).
     pub fn from_scene(scene: &GaussianScene) -> Self {
         let n = scene.len();
-        let k = scene.sh_coeffs();
         let mut sh = vec![[F::zero(); 3]; n * SH_STORED];
         for i in 0..n {
             for (j, c) in scene.sh_of(i).iter().enumerate().take(SH_STORED) {
                 sh[i * SH_STORED + j] = c.map(|v| F::of(v as f64));
             }
         }
-        let _ = k;
         GaussianParams {
             means: scene.means.iter().map(|m| m.to_array().map(|v| F::of(v as f64))).collect(),
             log_scales: scene.scales.iter().map(|s| s.to_array().map(|v| F::of((v.max(1e-12) as f64).ln()))).collect(),
