@@ -340,17 +340,8 @@ pub fn run_fit(a: &FitArgs) -> Result<()> {
     train(&views, init, &desc, &a.train, &a.out)
 }
 
-fn parse_resolution(s: &str) -> Result<(u32, u32)> {
-    let (w, h) = s.split_once('x').with_context(|| format!("--resolution '{s}': expected WxH"))?;
-    let (w, h): (u32, u32) = (w.parse()?, h.parse()?);
-    if w == 0 || h == 0 || w > 8192 || h > 8192 {
-        bail!("--resolution '{s}': each side must be 1..8192");
-    }
-    Ok((w, h))
-}
-
 pub fn run_photo_scene(a: &PhotoSceneArgs) -> Result<()> {
-    let (width, height) = parse_resolution(&a.resolution)?;
+    let (width, height) = crate::parse_resolution(&a.resolution)?;
     if a.views < 2 {
         bail!("--views must be at least 2");
     }
