@@ -22,7 +22,7 @@ case "$SPLIT" in
   eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
   *) echo "split must be train or eval" >&2; exit 2 ;;
 esac
-cargo build --release -q
+[ -n "${NO_BUILD:-}" ] || cargo build --release -q
 BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 mkdir -p "$OUT/$SPLIT"
 for k in $(seq 0 $((PER - 1))); do

@@ -48,6 +48,12 @@ enum Command {
         /// The recording to replay.
         #[arg(long, default_value = "recordings/sample.mcap")]
         recording: PathBuf,
+        /// Which depth to fuse (as `mesh --depth`).
+        #[arg(long, value_enum, default_value = "consistent")]
+        depth: DepthArg,
+        /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
+        #[arg(long)]
+        weights: Option<PathBuf>,
     },
     /// Reconstruct from a live iceoryx2 stream (a trainer publishing a scene and views).
     Serve(ServeArgs),
@@ -121,6 +127,31 @@ struct TrainArgs {
     /// Log the losses to this Rerun recording.
     #[arg(long)]
     rrd: Option<PathBuf>,
+    /// Fitted photometric scene folders (photo-scene output) to train on instead of the
+    /// procedural generator; a folder holding such folders adds all of them.
+    #[arg(long, value_name = "DIR")]
+    scenes: Vec<PathBuf>,
+    /// Views per sample, MIN..MAX (a causal run of consecutive views).
+    #[arg(long, value_name = "MIN..MAX")]
+    views: Option<String>,
+    /// Which parameters train: all, or the heads on a frozen token trunk.
+    #[arg(long, value_enum, default_value_t = anygs2mesh::train::TrainScope::All)]
+    scope: anygs2mesh::train::TrainScope,
+    /// Train SHDR and the losses on a random WxH window of each view (the trunk still
+    /// sees the whole view): SHDR's cost is per pixel.
+    #[arg(long, value_name = "WxH")]
+    crop: Option<String>,
+}
+
+/// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
+fn parse_count_range(s: &str, what: &str, lo: usize) -> Result<(usize, usize)> {
+    let (a, b) = s.split_once("..").unwrap_or((s, s));
+    let p = |t: &str| t.trim().parse::<usize>().with_context(|| format!("{what} '{s}': expected MIN..MAX"));
+    let (a, b) = (p(a)?, p(b)?);
+    if a < lo || b < a || b > 64 {
+        bail!("{what} '{s}': need {lo} <= MIN <= MAX <= 64");
+    }
+    Ok((a, b))
 }
 
 #[derive(Subcommand)]
@@ -295,6 +326,9 @@ struct FusionArgs {
     /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
     #[arg(long)]
     weights: Option<PathBuf>,
+    /// Switch a part of the network off (`--depth model`; for measuring what it is worth).
+    #[arg(long, value_enum, default_value = "full")]
+    ablation: anygs2mesh::model::Ablation,
     /// Device of the network.
     #[arg(long, value_enum, default_value = "cpu")]
     device: anygs2mesh::model::ModelDevice,
@@ -480,15 +514,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
-    cfg.depth = match f.depth {
-        DepthArg::Median => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Median),
-        DepthArg::Expected => anygs2mesh::depth::DepthMode::Prior(DepthChoice::Expected),
-        DepthArg::Consistent => anygs2mesh::depth::DepthMode::Consistent(Default::default()),
-        DepthArg::Model => anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
-            weights: f.weights.clone().unwrap_or_else(anygs2mesh::model::default_weights),
-            device: f.device,
-        }),
-    };
+    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation);
     cfg.render.depth = gaussian_depth(f.gaussian_depth);
 }
 
@@ -637,6 +663,21 @@ fn replay_source(path: PathBuf) -> impl FnOnce(crossbeam::channel::Sender<Input>
     }
 }
 
+/// The session's depth source for a `--depth` choice (`weights` defaults to the shipped ones).
+fn depth_mode(depth: DepthArg, weights: Option<&Path>, device: anygs2mesh::model::ModelDevice, ablation: anygs2mesh::model::Ablation) -> anygs2mesh::depth::DepthMode {
+    use anygs2mesh::depth::DepthMode;
+    match depth {
+        DepthArg::Median => DepthMode::Prior(DepthChoice::Median),
+        DepthArg::Expected => DepthMode::Prior(DepthChoice::Expected),
+        DepthArg::Consistent => DepthMode::Consistent(Default::default()),
+        DepthArg::Model => DepthMode::Model(anygs2mesh::depth::ModelSpec {
+            weights: weights.map(Path::to_path_buf).unwrap_or_else(anygs2mesh::model::default_weights),
+            device,
+            ablation,
+        }),
+    }
+}
+
 fn streaming_config(f: &FusionArgs) -> PipelineConfig {
     let f = f.clone();
     let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
@@ -723,7 +764,7 @@ fn main() -> Result<()> {
             print_eval(&r, a.json)?;
         }
         Command::Sample { out } => write_sample(&out)?,
-        Command::Demo { out, recording } => {
+        Command::Demo { out, recording, depth, weights } => {
             if !recording.is_file() {
                 bail!("{} not found: run the demo from the repository root (or pass --recording)", recording.display());
             }
@@ -740,7 +781,8 @@ fn main() -> Result<()> {
             // A coarser grid than the default (extent/256) keeps the per-view meshes in the
             // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
             let pc = PipelineConfig {
-                adjust: Box::new(|c| {
+                adjust: Box::new(move |c| {
+                    c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default());
                     c.tsdf.voxel_size *= 2.0;
                     c.tsdf.truncation *= 2.0;
                     c.mesh.max_crossing_jump *= 2.0;
@@ -823,6 +865,27 @@ fn main() -> Result<()> {
             cfg.checkpoint_every = a.checkpoint_every.max(1);
             cfg.init = a.init;
             cfg.meshes = a.mesh;
+            cfg.scope = a.scope;
+            if let Some(c) = &a.crop {
+                let (w, h) = parse_resolution(c).with_context(|| "--crop")?;
+                cfg.crop = Some((w as usize, h as usize));
+            }
+            for d in &a.scenes {
+                if d.join("scene.ply").is_file() {
+                    cfg.scenes.push(d.clone());
+                } else {
+                    let found = anygs2mesh::train::fitted::find_scenes(d)?;
+                    if found.is_empty() {
+                        bail!("--scenes {}: neither a fitted scene folder (scene.ply, cameras.json, depth/) nor a folder of them", d.display());
+                    }
+                    cfg.scenes.extend(found);
+                }
+            }
+            if let Some(v) = &a.views {
+                cfg.views = parse_count_range(v, "--views", 2)?;
+            } else if !cfg.scenes.is_empty() {
+                cfg.views = (8, 8);
+            }
             let stop = install_ctrlc();
             let s = anygs2mesh::train::train(&cfg, &a.out, a.rrd.as_deref(), true, &stop)?;
             println!("ran {} steps; last {:?}; weights {}", s.steps_run, s.last, s.weights.display());

@@ -54,7 +54,20 @@ fn priors(scene: &GaussianScene, cams: &[Camera]) -> Vec<Priors> {
 }
 
 fn inputs(p: &[Priors]) -> Vec<ViewInput<'_>> {
-    p.iter().map(|p| ViewInput { camera: &p.cam, rgb: &p.out.rgb, depth: &p.depth, normal: &p.out.normal, mask: &p.out.mask }).collect()
+    p.iter().map(|p| ViewInput { camera: &p.cam, rgb: &p.out.rgb, depth: &p.depth, mask: &p.out.mask }).collect()
+}
+
+/// The init keeps the depth logit near 0 (`D2D` starts at the prior) and the residual
+/// branches at LayerScale 0.01: make the depth head large and the causal blocks' attention
+/// residuals full strength, so the past views' tokens visibly drive `D*`.
+fn responsive(net: &mut Network) {
+    let w = net.net.depth_head.scratch.output_conv2b.weight.val();
+    w.device().seed(7);
+    net.net.depth_head.scratch.output_conv2b.weight = Param::from_tensor(Tensor::random(w.shape(), burn::tensor::Distribution::Normal(0.0, 2.0), &w.device()));
+    let one = |g: &Param<Tensor<1>>| Param::from_tensor(g.val().ones_like());
+    for b in net.net.spge.view_blocks.iter_mut().chain(net.net.gsrt.global_blocks.iter_mut()) {
+        b.ls1.gamma = one(&b.ls1.gamma);
+    }
 }
 
 fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
@@ -66,21 +79,20 @@ fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
 fn streaming_equals_batched_block_causal_pass_with_mixed_resolutions() {
     let s = scene();
     let mut net = Network::new(micro(), Device::flex()).unwrap();
-    // the shipped init keeps the depth logit near 0 (D2D starts at the prior); make it
-    // large so the views' tokens visibly drive D*
-    let w = net.net.depth_head.scratch.output_conv2b.weight.val();
-    net.net.depth_head.scratch.output_conv2b.weight = Param::from_tensor(Tensor::random(w.shape(), burn::tensor::Distribution::Normal(0.0, 0.5), &w.device()));
+    responsive(&mut net);
     let ctx = net.encode_scene(&s, 0).unwrap();
     // three resolutions, none a multiple of the patch size
     let p = priors(&s, &cameras(&s, &[(75, 61), (98, 70), (50, 44)]));
     let views = inputs(&p);
     let batch = net.forward_batch(&views, &ctx).unwrap();
     let mut state = StreamState::new(&net.config);
+    let mut worst = 0f32;
     for (i, v) in views.iter().enumerate() {
         let one = net.forward_view(v, &ctx, &mut state).unwrap();
         let (a, b) = (to_vec(batch[i].depth.clone()), to_vec(one.depth));
         assert_eq!(a.len(), (v.camera.width * v.camera.height) as usize);
         let d = max_rel_diff(&a, &b);
+        worst = worst.max(d);
         assert!(d < 1e-4, "view {i}: streaming vs batched rel diff {d}");
         assert!(a.iter().filter(|&&x| x > 0.0).count() > 100, "view {i} has no refined depth");
         assert!(a.iter().all(|x| x.is_finite()));
@@ -88,7 +100,8 @@ fn streaming_equals_batched_block_causal_pass_with_mixed_resolutions() {
     // the cache matters: view 2 alone (a fresh stream) differs from view 2 after 0 and 1
     let mut fresh = StreamState::new(&net.config);
     let alone = to_vec(net.forward_view(&views[2], &ctx, &mut fresh).unwrap().depth);
-    assert!(max_rel_diff(&alone, &to_vec(batch[2].depth.clone())) > 1e-6, "earlier views had no influence");
+    let gap = max_rel_diff(&alone, &to_vec(batch[2].depth.clone()));
+    assert!(gap > 1e-3 && gap > 100.0 * worst, "earlier views changed view 2 by {gap}: not 10x the streaming-vs-batched tolerance (1e-4) and 100x its measured gap ({worst})");
 }
 
 #[test]
@@ -110,6 +123,11 @@ fn kv_cache_reports_per_layer_bytes_and_keeps_its_budget() {
         assert!(st.total_bytes <= st.budget_bytes, "view {i}: {st:?}");
         let per_layer = (tokens * 2 * c.dim * 4) as u64;
         assert!(st.per_layer_bytes.iter().all(|&b| b == per_layer * st.views_cached as u64), "{st:?}");
+        // sliding window with one anchor: the anchor and the newest views, the oldest
+        // non-anchor view dropped first
+        let cached: Vec<u64> = state.cache.views.iter().map(|v| v.view).collect();
+        let want: Vec<u64> = if i < 2 { (0..=i as u64).collect() } else { vec![0, i as u64] };
+        assert_eq!(cached, want, "after view {i}");
     }
     let st = state.cache.stats();
     assert_eq!(st.views_cached, 2);
@@ -326,4 +344,44 @@ fn shipped_tiny_weights_load_and_fit_the_size_limit() {
     let net = weights::load(&p, Device::flex()).unwrap();
     assert_eq!(net.config.preset, "tiny");
     assert_eq!(net.config, { let mut c = ModelConfig::tiny(); c.kv = net.config.kv; c });
+}
+
+/// A session on the micro network with its depth head made to respond to its inputs (the
+/// init keeps `D2D` at the prior), so the KV cache's influence is visible in `D*`.
+fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> anygs2mesh::stream::Reconstructor {
+    let mut net = Network::new(micro(), Device::flex()).unwrap();
+    responsive(&mut net);
+    let path = dir.join("micro.safetensors");
+    weights::save(&net, &path).unwrap();
+    let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
+    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: path, device: Default::default(), ablation: Default::default() });
+    let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
+    r.set_scene(s.clone());
+    r
+}
+
+#[test]
+fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_views_matter() {
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    let mut r = micro_session(dir.path(), &s, &cams);
+    for i in 0..3 {
+        r.push_view(frame(i)).unwrap();
+        let st = r.kv_stats().expect("model session has a KV cache");
+        assert_eq!(st.views_cached, i + 1, "after push {i}: {st:?}");
+        assert!(st.total_bytes > 0);
+    }
+    let streamed = r.last_fused_depth().to_vec();
+    // the same view as the first of a fresh session: no past views
+    let mut alone = micro_session(dir.path(), &s, &cams);
+    alone.push_view(frame(2)).unwrap();
+    let fresh = alone.last_fused_depth().to_vec();
+    let both: Vec<(f32, f32)> = streamed.iter().zip(&fresh).filter(|(a, b)| **a > 0.0 && **b > 0.0).map(|(a, b)| (*a, *b)).collect();
+    assert!(both.len() > 100, "too few refined pixels in both");
+    let (a, b): (Vec<f32>, Vec<f32>) = both.into_iter().unzip();
+    let gap = max_rel_diff(&a, &b);
+    // the streaming-vs-batched tolerance is 1e-4; the past views' influence is 100x that
+    assert!(gap > 1e-2, "earlier views changed D* by only {gap}");
 }

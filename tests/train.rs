@@ -9,6 +9,10 @@ use anygs2mesh::train::{TrainConfig, train};
 use burn::prelude::*;
 use std::sync::atomic::AtomicBool;
 
+/// burn's CPU backend has one global RNG: tests that seed it and initialise networks run
+/// one at a time, or a seeded run would not be reproducible.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn micro() -> ModelConfig {
     common::micro_config()
 }
@@ -35,6 +39,7 @@ fn params(path: &std::path::Path) -> Vec<f32> {
 
 #[test]
 fn same_seed_same_run_and_resume_equals_uninterrupted() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let stop = AtomicBool::new(false);
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
@@ -44,14 +49,17 @@ fn same_seed_same_run_and_resume_equals_uninterrupted() {
     train(&cfg(2), b.path(), None, false, &stop).unwrap();
     // interrupted after one step, then resumed
     train(&cfg(1), c.path(), None, false, &stop).unwrap();
+    let after_one = params(&c.path().join("weights.safetensors"));
     let rc = train(&cfg(2), c.path(), None, false, &stop).unwrap();
     assert_eq!(rc.steps_run, 1, "resume continues at step 1");
     let (pa, pb, pc) = (params(&a.path().join("weights.safetensors")), params(&b.path().join("weights.safetensors")), params(&c.path().join("weights.safetensors")));
     assert_eq!(pa, pb, "same seed, different runs");
     assert_eq!(pa, pc, "resumed run differs");
+    let moved = after_one.iter().zip(&pc).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    assert!(moved > 1e-6, "the second step did not move the parameters ({moved})");
     let csv = std::fs::read_to_string(c.path().join("metrics.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
-    assert!(csv.starts_with("step,lr,loss,depth,normal,consistency,prior_depth"));
+    assert!(csv.starts_with("step,lr,loss,depth,confidence,normal,consistency,prior_depth,kept,kept_outliers"), "{csv}");
     // another seed is another run, and the folder refuses to mix them
     let mut other = cfg(3);
     other.seed = 5;
@@ -75,4 +83,65 @@ fn generator_is_reproducible_and_splits_are_disjoint() {
             assert!(n > (c.width * c.height) as usize / 20, "the mesh is visible: {n}");
         }
     }
+}
+
+/// A folder laid out like `photo-scene`'s output (scene.ply, cameras.json, depth/), from
+/// the sample scene's splats and its exact mesh.
+fn fitted_folder(dir: &std::path::Path) {
+    use anygs2mesh::camera::{OrbitSpec, orbit_cameras, write_cameras_json};
+    let synth = anygs2mesh::synth::sample_scene();
+    let scene = synth.splats(&anygs2mesh::synth::SplatParams { count: 2000, ..Default::default() });
+    let mesh = synth.ground_truth(24);
+    let (lo, hi) = mesh.bounds();
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 6, width: 48, height: 36, fov_y_deg: 50.0, margin: 1.05 });
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    anygs2mesh::scene::write_inria_ply(&scene, &dir.join("scene.ply")).unwrap();
+    write_cameras_json(&cams, &dir.join("cameras.json")).unwrap();
+    for c in &cams {
+        let gt = anygs2mesh::train::raster::rasterize_mesh(&mesh, c);
+        anygs2mesh::render::write_npy_f32(&dir.join("depth").join(format!("{}.npy", c.name)), &[36, 48], &gt.depth).unwrap();
+    }
+}
+
+#[test]
+fn training_on_fitted_scene_folders_with_a_frozen_trunk_moves_only_the_heads() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let stop = AtomicBool::new(false);
+    let scenes = tempfile::tempdir().unwrap();
+    let s0 = scenes.path().join("a");
+    fitted_folder(&s0);
+    let out = tempfile::tempdir().unwrap();
+    let mut t = cfg(2);
+    t.scenes = vec![s0.clone()];
+    t.views = (3, 3);
+    t.scope = anygs2mesh::train::TrainScope::Heads;
+    // SHDR and the losses on a 20x16 window of each 48x36 view
+    t.crop = Some((20, 16));
+    let init = anygs2mesh::model::network::Network::new(micro(), Device::flex()).unwrap();
+    let init_path = out.path().join("init.safetensors");
+    weights::save(&init, &init_path).unwrap();
+    t.init = Some(init_path);
+    let r = train(&t, &out.path().join("run"), None, false, &stop).unwrap();
+    assert_eq!(r.steps_run, 2);
+    let net = weights::load(&r.weights, Device::flex()).unwrap();
+    let v = |n: &anygs2mesh::model::network::Network| {
+        (
+            anygs2mesh::model::util::to_vec(n.net.gsrt.global_blocks[1].attn.qkv.weight.val()),
+            anygs2mesh::model::util::to_vec(n.net.shdr.fusion.out.weight.val()),
+        )
+    };
+    let ((trunk0, head0), (trunk1, head1)) = (v(&init), v(&net));
+    assert_eq!(trunk0, trunk1, "the frozen trunk moved");
+    assert!(head0.iter().zip(&head1).any(|(a, b)| (a - b).abs() > 1e-7), "SHDR did not train");
+    let csv = std::fs::read_to_string(out.path().join("run").join("metrics.csv")).unwrap();
+    let row: Vec<&str> = csv.lines().nth(1).unwrap().split(',').collect();
+    assert_eq!(row[12], "3", "three views per sample: {csv}");
+    let pixels: usize = row[13].parse().unwrap();
+    assert!(pixels > 0 && pixels <= 3 * 20 * 16, "the losses cover the windows only: {pixels} pixels");
+    // a folder without ground truth is an error naming the file
+    std::fs::remove_file(s0.join("depth").join("view_00000.npy")).ok();
+    let first = anygs2mesh::camera::load_cameras(&s0.join("cameras.json")).unwrap()[0].name.clone();
+    std::fs::remove_file(s0.join("depth").join(format!("{first}.npy"))).ok();
+    let e = format!("{:#}", train(&t, &out.path().join("run2"), None, false, &stop).unwrap_err());
+    assert!(e.contains(&first) && e.contains(".npy"), "{e}");
 }

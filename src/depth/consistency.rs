@@ -54,29 +54,40 @@ impl ConsistencyFilter {
         let out = if need == 0 {
             depth.to_vec()
         } else {
-            let w = cam.width as usize;
-            let history = &self.history;
-            let mut out = depth.to_vec();
-            out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-                for (x, d) in row.iter_mut().enumerate() {
-                    if *d <= 0.0 {
-                        continue;
-                    }
-                    let (u0, v0) = (x as f32 + 0.5, y as f32 + 0.5);
-                    let p = cam.to_world(cam.ray_cam(u0, v0) * *d);
-                    let agree = history.iter().filter(|(cj, dj)| agrees(cam, u0, v0, p, cj, dj)).count();
-                    if agree < need {
-                        *d = 0.0;
-                    }
-                }
-            });
-            out
+            let agree = self.agreement(cam, depth);
+            depth.iter().zip(&agree).map(|(&d, &a)| if (a as usize) < need { 0.0 } else { d }).collect()
         };
+        self.remember(cam, depth);
+        out
+    }
+
+    /// For every pixel of `depth` (`H x W`, camera z, 0 = invalid) of `cam`: how many of the
+    /// previous views held agree with it (0 where the depth is invalid). The history is
+    /// not changed.
+    pub fn agreement(&self, cam: &Camera, depth: &[f32]) -> Vec<u16> {
+        let w = cam.width as usize;
+        let history = &self.history;
+        let mut out = vec![0u16; depth.len()];
+        out.par_chunks_mut(w).zip(depth.par_chunks(w)).enumerate().for_each(|(y, (row, drow))| {
+            for (x, (a, &d)) in row.iter_mut().zip(drow).enumerate() {
+                if d <= 0.0 {
+                    continue;
+                }
+                let (u0, v0) = (x as f32 + 0.5, y as f32 + 0.5);
+                let p = cam.to_world(cam.ray_cam(u0, v0) * d);
+                *a = history.iter().filter(|(cj, dj)| agrees(cam, u0, v0, p, cj, dj)).count() as u16;
+            }
+        });
+        out
+    }
+
+    /// Adds a view (its unfiltered depth) to the history, dropping the oldest beyond
+    /// `previous`.
+    pub fn remember(&mut self, cam: &Camera, depth: &[f32]) {
         self.history.push_back((cam.clone(), depth.to_vec()));
         while self.history.len() > self.previous {
             self.history.pop_front();
         }
-        out
     }
 }
 

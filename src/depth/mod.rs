@@ -1,6 +1,7 @@
 //! The choice of depth per view: which depth the session fuses.
 
 pub mod consistency;
+pub mod normals;
 
 use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};
@@ -42,6 +43,9 @@ impl Default for ConsistencySpec {
 pub struct ModelSpec {
     pub weights: PathBuf,
     pub device: ModelDevice,
+    /// Parts switched off (evaluation only; `Full` in normal use).
+    #[serde(default)]
+    pub ablation: crate::model::Ablation,
 }
 
 /// The default is the consistency-filtered median depth: on fitted (rendering-oriented)

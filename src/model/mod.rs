@@ -21,7 +21,7 @@ pub mod weights;
 
 pub use config::{KvPolicy, ModelConfig};
 pub use kv_cache::KvCacheStats;
-pub use network::{Network, SceneContext, StreamState, ViewInput, ViewPrediction};
+pub use network::{Ablation, Network, SceneContext, StreamState, ViewInput, ViewPrediction};
 
 use crate::camera::Camera;
 use crate::render::RenderOutput;
@@ -118,6 +118,15 @@ pub fn default_weights() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("tiny.safetensors")
 }
 
+/// Pixels whose confidence is below this are not fused.
+pub const KEEP_CONFIDENCE: f32 = 0.5;
+
+/// The depth fusion integrates from `D*` and its confidence (both `H x W`): `D*` where the
+/// confidence reaches [`KEEP_CONFIDENCE`] and the depth is positive and finite, else 0.
+pub fn fusion_depth(depth: &[f32], confidence: &[f32]) -> Vec<f32> {
+    depth.iter().zip(confidence).map(|(&d, &c)| if c >= KEEP_CONFIDENCE && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
+}
+
 /// The network inside a reconstruction session.
 pub struct DepthModel {
     pub network: Network,
@@ -155,17 +164,18 @@ impl DepthModel {
     }
 
     /// `D*` for one view from its rendered priors (median depth as `D0`), `W x H` metric
-    /// z-depth, 0 where invalid. The view joins the KV cache.
+    /// z-depth, 0 where the network rejects the pixel (confidence below
+    /// [`KEEP_CONFIDENCE`]) or the value is not a positive finite depth. The view joins the
+    /// KV cache and the agreement history.
     pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>, ModelError> {
         let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
         if (priors.width, priors.height) != (camera.width, camera.height) {
             return Err(ModelError::Input(format!("priors are {}x{}, camera '{}' is {}x{}", priors.width, priors.height, camera.name, camera.width, camera.height)));
         }
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
-        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, normal: &priors.normal, mask: &priors.mask };
+        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        let d = util::to_vec(pred.depth);
-        Ok(d.into_iter().map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 }).collect())
+        Ok(fusion_depth(&util::to_vec(pred.depth), &util::to_vec(pred.confidence)))
     }
 
     /// KV-cache memory, per layer.

@@ -23,6 +23,7 @@ use super::util::float;
 use super::voxel::{Hierarchy, Voxels, voxelize};
 use super::{ModelError, attention::block_causal_mask};
 use crate::camera::Camera;
+use crate::depth::consistency::ConsistencyFilter;
 use crate::scene::GaussianScene;
 use burn::prelude::*;
 use glam::{Mat3, Quat, Vec3};
@@ -51,7 +52,10 @@ impl AnyGs2MeshNet {
     }
 }
 
-/// One view's priors as rendered from the Gaussians (all `W x H`, row-major).
+/// One view's priors as rendered from the Gaussians (all `W x H`, row-major). The normal
+/// input plane is derived from the prior depth inside the network
+/// ([`crate::depth::normals`]), so rendered views, published views and training see the
+/// same normals whatever their source carries.
 #[derive(Debug, Clone, Copy)]
 pub struct ViewInput<'a> {
     pub camera: &'a Camera,
@@ -59,8 +63,6 @@ pub struct ViewInput<'a> {
     pub rgb: &'a [f32],
     /// Prior depth (z, scene units); `<= 0` or non-finite = invalid.
     pub depth: &'a [f32],
-    /// World-frame unit normals, interleaved `H x W x 3` (zero where unknown).
-    pub normal: &'a [f32],
     /// Valid prior geometry.
     pub mask: &'a [bool],
 }
@@ -77,9 +79,6 @@ impl ViewInput<'_> {
         if self.depth.len() != n {
             return Err(bad("depth", self.depth.len(), n));
         }
-        if self.normal.len() != 3 * n {
-            return Err(bad("normal", self.normal.len(), 3 * n));
-        }
         if self.mask.len() != n {
             return Err(bad("mask", self.mask.len(), n));
         }
@@ -90,19 +89,26 @@ impl ViewInput<'_> {
     }
 }
 
+/// Previous views the multi-view agreement cue asks (the `consistent` baseline's window).
+pub const CUE_WINDOW: usize = 8;
+
 /// The network's per-view outputs (tensors keep their autodiff graph in training).
 #[derive(Debug, Clone)]
 pub struct ViewPrediction {
-    /// `[H, W]` refined metric depth `D*`.
+    /// `[H, W]` refined metric depth `D*` (every pixel; not masked by the prior).
     pub depth: Tensor<2>,
-    /// `[H, W]` 1 where `D*` is meaningful (the prior's valid mask).
-    pub valid: Tensor<2>,
+    /// `[H, W]` keep-probability of `D*`; fusion keeps pixels with `confidence >= 0.5`.
+    pub confidence: Tensor<2>,
+    /// `[H, W]` 1 where the prior had a valid depth (an input, not a limit on `D*`).
+    pub prior_valid: Tensor<2>,
     /// `[H, W]` metric `a D2D + b` and `D3D`, the SHDR weight `W`.
     pub d2d: Tensor<2>,
     pub d3d: Tensor<2>,
     pub weight: Tensor<2>,
     /// View scale `s` (mean valid prior depth).
     pub scale: f32,
+    /// The training crop `[y0, x0, h, w]` every map above covers (`None`: the whole view).
+    pub window: Option<[usize; 4]>,
 }
 
 /// The scene's 3-D stream, computed once per scene.
@@ -117,12 +123,14 @@ pub struct SceneContext {
     pub gaussians: PredictedGaussians,
 }
 
-/// The live streaming state: KV cache plus the first view's frame (pose normalisation).
+/// The live streaming state: KV cache, the first view's frame (pose normalisation) and
+/// the last [`CUE_WINDOW`] views' prior depths (the agreement cue), all causal.
 #[derive(Debug, Clone)]
 pub struct StreamState {
     pub cache: KvCache,
     pub anchor: Option<Anchor>,
     pub views: u64,
+    pub cues: ConsistencyFilter,
 }
 
 /// The first view defines the pose frame: poses are expressed relative to its camera and
@@ -136,7 +144,7 @@ pub struct Anchor {
 
 impl StreamState {
     pub fn new(c: &ModelConfig) -> Self {
-        StreamState { cache: KvCache::new(c.causal_layers(), c.dim, c.kv), anchor: None, views: 0 }
+        StreamState { cache: KvCache::new(c.causal_layers(), c.dim, c.kv), anchor: None, views: 0, cues: ConsistencyFilter::new(CUE_WINDOW, 1) }
     }
 }
 
@@ -154,6 +162,8 @@ struct Prepared {
     normal_in: Tensor<4>,
     log_d0: Tensor<4>,
     valid0: Tensor<4>,
+    /// `[1, 3, H, W]` prior validity, agreement fraction, history fraction.
+    cues: Tensor<4>,
     win: WindowLayout,
     rope: RopeTables,
     assoc: PatchAssociation,
@@ -186,12 +196,57 @@ pub fn depth_scale(depth: &[f32], mask: &[bool]) -> Option<f32> {
     (n > 0).then(|| (sum / n as f64) as f32)
 }
 
+/// A view's prior depth as the agreement cue reads it: the depth where the mask and the
+/// value are valid, 0 elsewhere.
+fn prior_depth(v: &ViewInput) -> Vec<f32> {
+    v.depth.iter().zip(v.mask).map(|(&d, &m)| if m && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
+}
+
+/// Parts of the trained network switched off at inference, to measure what each is worth
+/// (README, the network table). Not a training setting: the weights are the same.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum Ablation {
+    /// The whole network.
+    #[default]
+    Full,
+    /// No 3-D Gaussian stream: the 2-D tokens skip the fusion with the scene's 3-D
+    /// tokens, and SHDR gets no `D3D` (as where the Gaussian head renders nothing).
+    Without3d,
+    /// No SHDR: `D*` is the DPT head's `D2D`, kept wherever the prior was valid.
+    WithoutShdr,
+}
+
 /// The network plus its config, on a device.
 #[derive(Debug, Clone)]
 pub struct Network {
     pub net: AnyGs2MeshNet,
     pub config: ModelConfig,
     pub device: Device,
+    pub ablation: Ablation,
+    /// Training only: run SHDR on a `height x width` window of each view (origin from
+    /// `seed` and the view's index), so a step costs a fraction of a full view. `None` at
+    /// inference.
+    pub shdr_crop: Option<ShdrCrop>,
+}
+
+/// See [`Network::shdr_crop`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ShdrCrop {
+    pub height: usize,
+    pub width: usize,
+    pub seed: u64,
+}
+
+impl ShdrCrop {
+    /// The window `[y0, x0, h, w]` for view `index` of an `h x w` image.
+    pub fn window(&self, index: usize, h: usize, w: usize) -> [usize; 4] {
+        let (ch, cw) = (self.height.min(h), self.width.min(w));
+        let mut z = self.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (index as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 31)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        let y0 = (z % (h - ch + 1) as u64) as usize;
+        let x0 = ((z >> 32) % (w - cw + 1) as u64) as usize;
+        [y0, x0, ch, cw]
+    }
 }
 
 /// Where causal layers get their past from.
@@ -206,7 +261,7 @@ impl Network {
     pub fn new(config: ModelConfig, device: Device) -> Result<Self, ModelError> {
         config.validate().map_err(ModelError::Config)?;
         let net = AnyGs2MeshNet::new(&config, &device);
-        Ok(Network { net, config, device })
+        Ok(Network { net, config, device, ablation: Ablation::Full, shdr_crop: None })
     }
 
     pub fn specials(&self) -> usize {
@@ -228,7 +283,9 @@ impl Network {
         Ok(SceneContext { voxels, index, f3d, g3, gaussians })
     }
 
-    fn prepare(&self, v: &ViewInput, scene: &SceneContext) -> Result<Prepared, ModelError> {
+    /// Host-side inputs of one view; `history` holds the previous views' prior depths
+    /// (the agreement cue), read only.
+    fn prepare(&self, v: &ViewInput, scene: &SceneContext, history: &ConsistencyFilter) -> Result<Prepared, ModelError> {
         v.validate()?;
         let dev = &self.device;
         let cam = v.camera;
@@ -243,7 +300,8 @@ impl Network {
         let mut normal_in = vec![0.0f32; 4 * hp * wp];
         let mut log_d0 = vec![0.0f32; h * w];
         let mut valid0 = vec![0.0f32; h * w];
-        let mut d0 = vec![0.0f32; h * w];
+        let d0: Vec<f32> = prior_depth(v);
+        let normal = crate::depth::normals::normals_from_depth(cam, &d0, crate::depth::normals::NormalFrame::Camera);
         for y in 0..h {
             for x in 0..w {
                 let i = y * w + x;
@@ -262,15 +320,21 @@ impl Network {
                     depth_in[hp * wp + j] = 1.0;
                     log_d0[i] = dn.ln();
                     valid0[i] = 1.0;
-                    d0[i] = d;
-                    let nw = Vec3::from_slice(&v.normal[3 * i..]);
-                    let nc = if nw.is_finite() { (cam.rotation * nw).normalize_or_zero() } else { Vec3::ZERO };
+                    let nc = Vec3::from_slice(&normal[3 * i..]);
                     normal_in[j] = nc.x;
                     normal_in[hp * wp + j] = nc.y;
                     normal_in[2 * hp * wp + j] = nc.z;
-                    normal_in[3 * hp * wp + j] = 1.0;
+                    normal_in[3 * hp * wp + j] = if nc == Vec3::ZERO { 0.0 } else { 1.0 };
                 }
             }
+        }
+        let agree = history.agreement(cam, &d0);
+        let held = history.len();
+        let mut cues = vec![0.0f32; 3 * h * w];
+        for i in 0..h * w {
+            cues[i] = valid0[i];
+            cues[h * w + i] = if held == 0 { valid0[i] } else { agree[i] as f32 / held as f32 };
+            cues[2 * h * w + i] = held as f32 / CUE_WINDOW as f32;
         }
         let specials = self.specials();
         let c = &self.config;
@@ -288,6 +352,7 @@ impl Network {
             normal_in: float(normal_in, [1, 4, hp, wp], dev),
             log_d0: float(log_d0, [1, 1, h, w], dev),
             valid0: float(valid0, [1, 1, h, w], dev),
+            cues: float(cues, [1, 3, h, w], dev),
             win: WindowLayout::new(rows, cols, c.window, specials, c.head_dim(), c.rope_freq, dev),
             rope: view_rope(specials, rows, cols, c.head_dim(), c.rope_freq, dev),
             assoc,
@@ -345,7 +410,7 @@ impl Network {
             let fr: Vec<Tensor<3>> = xs.into_iter().zip(views).map(|(x, p)| net.gsrt.frame_blocks[i].forward(x, Some(&p.rope), None)).collect();
             let mut gl = self.causal(&net.gsrt.global_blocks[i], layer, fr.clone(), views, mode);
             layer += 1;
-            if i + 1 == c.gsrt_depth {
+            if i + 1 == c.gsrt_depth && self.ablation != Ablation::Without3d {
                 gl = gl.into_iter().zip(views).map(|(x, p)| net.gsrt.fusion.forward(x, &scene.g3, &p.assoc, &p.win, sp)).collect();
             }
             if c.dpt.layers.contains(&i) {
@@ -358,7 +423,8 @@ impl Network {
         views
             .iter()
             .zip(inter)
-            .map(|(p, layers)| {
+            .enumerate()
+            .map(|(vi, (p, layers))| {
                 let m = p.rows * p.cols;
                 let pick = |l: usize| layers.iter().find(|(i, _)| *i == l).expect("DPT layer kept").1.clone().narrow(1, sp, m);
                 let layers: [Tensor<3>; 4] = c.dpt.layers.map(pick);
@@ -366,34 +432,55 @@ impl Network {
                 let raw = net.depth_head.forward(layers, p.rows, p.cols, p.rows * ps, p.cols * ps).raw;
                 let raw = raw.narrow(2, 0, p.h).narrow(3, 0, p.w);
                 let d2d = (raw.narrow(1, 0, 1) + p.log_d0.clone()).clamp(-10.0, 10.0).exp();
-                self.finish(p, d2d, scene)
+                self.finish(p, d2d, scene, vi)
             })
             .collect()
     }
 
-    /// Renders `D3D`, runs SHDR and converts to metric depth.
-    fn finish(&self, p: &Prepared, d2d: Tensor<4>, scene: &SceneContext) -> ViewPrediction {
+    /// Renders `D3D`, runs SHDR and converts to metric depth. `index`: the view's place in
+    /// the pass (it picks the training crop).
+    fn finish(&self, p: &Prepared, d2d: Tensor<4>, scene: &SceneContext, index: usize) -> ViewPrediction {
         let r = render_depth(&scene.gaussians, &p.camera, self.config.gauss_head.max_per_pixel);
         let (h, w) = (p.h, p.w);
-        let valid3d = r.alpha.clone().greater_equal_elem(0.5).float() * r.depth.clone().greater_elem(0.0).float();
+        let mut valid3d = r.alpha.clone().greater_equal_elem(0.5).float() * r.depth.clone().greater_elem(0.0).float();
+        if self.ablation == Ablation::Without3d {
+            valid3d = valid3d.zeros_like();
+        }
         let d3d = (r.depth / p.scale).reshape([1, 1, h, w]) * valid3d.clone().reshape([1, 1, h, w]);
-        let out = self.net.shdr.forward(p.rgb.clone(), d3d.clone(), d2d, valid3d.reshape([1, 1, h, w]));
         let s = p.scale;
-        let valid = p.valid0.clone().reshape([h, w]);
+        if self.ablation == Ablation::WithoutShdr {
+            let prior_valid = p.valid0.clone().reshape([h, w]);
+            return ViewPrediction {
+                depth: d2d.clone().reshape([h, w]).mul_scalar(s),
+                confidence: prior_valid.clone(),
+                prior_valid,
+                d2d: d2d.reshape([h, w]).mul_scalar(s),
+                d3d: d3d.reshape([h, w]).mul_scalar(s),
+                weight: Tensor::ones([h, w], &self.device),
+                scale: s,
+                window: None,
+            };
+        }
+        let window = self.shdr_crop.map(|c| c.window(index, h, w));
+        let out = self.net.shdr.forward(p.rgb.clone(), d3d.clone(), d2d, valid3d.reshape([1, 1, h, w]), p.cues.clone(), window);
+        let [y0, x0, h, w] = window.unwrap_or([0, 0, h, w]);
+        let cut = |t: Tensor<4>| t.narrow(2, y0, h).narrow(3, x0, w).reshape([h, w]);
         ViewPrediction {
-            depth: out.refined.reshape([h, w]).clamp_min(0.0).mul_scalar(s) * valid.clone(),
-            valid,
+            depth: out.refined.reshape([h, w]).clamp_min(0.0).mul_scalar(s),
+            confidence: out.confidence.reshape([h, w]),
+            prior_valid: cut(p.valid0.clone()),
             d2d: out.aligned.reshape([h, w]).mul_scalar(s),
-            d3d: d3d.reshape([h, w]).mul_scalar(s),
+            d3d: cut(d3d).mul_scalar(s),
             weight: out.weight.reshape([h, w]),
             scale: s,
+            window,
         }
     }
 
     /// Streaming: encodes `view` against `state`'s KV cache and appends it. On error the
     /// state is unchanged.
     pub fn forward_view(&self, view: &ViewInput, scene: &SceneContext, state: &mut StreamState) -> Result<ViewPrediction, ModelError> {
-        let p = self.prepare(view, scene)?;
+        let p = self.prepare(view, scene, &state.cues)?;
         let first = state.views == 0;
         let anchor = state.anchor.clone().unwrap_or(Anchor { rotation: view.camera.rotation, translation: view.camera.translation, scale: p.scale });
         let pose = pose_encoding(view.camera, &anchor);
@@ -405,6 +492,7 @@ impl Network {
             self.run(&views, &[pose], &[first], scene, &mut mode)
         };
         state.cache.commit(state.views, tokens);
+        state.cues.remember(view.camera, &prior_depth(view));
         state.anchor = Some(anchor);
         state.views += 1;
         Ok(out.pop().unwrap())
@@ -416,7 +504,12 @@ impl Network {
         if views.is_empty() {
             return Ok(vec![]);
         }
-        let prepared: Vec<Prepared> = views.iter().map(|v| self.prepare(v, scene)).collect::<Result<_, _>>()?;
+        let mut history = ConsistencyFilter::new(CUE_WINDOW, 1);
+        let mut prepared = Vec::with_capacity(views.len());
+        for v in views {
+            prepared.push(self.prepare(v, scene, &history)?);
+            history.remember(v.camera, &prior_depth(v));
+        }
         let anchor = Anchor { rotation: views[0].camera.rotation, translation: views[0].camera.translation, scale: prepared[0].scale };
         let poses: Vec<[f32; 9]> = views.iter().map(|v| pose_encoding(v.camera, &anchor)).collect();
         let first: Vec<bool> = (0..views.len()).map(|i| i == 0).collect();

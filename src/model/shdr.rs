@@ -3,6 +3,13 @@
 //! `(W, dD) = F_fusion(I, D3D, D2D~, |D3D - D2D~|)`,
 //! `D* = W D2D~ + (1 - W) D3D + dD`, all in units of the view's depth scale `s`
 //! (mean valid prior depth), so the module is scale invariant.
+//!
+//! Beyond the paper, `F_fusion` also sees the prior's validity and the multi-view
+//! agreement of the prior depth with the previous views (the fraction that confirm each
+//! pixel, and how many views were there to ask), and predicts a per-pixel **confidence**
+//! `C` in `(0, 1)`: fusion drops pixels with `C < 0.5` (floaters, haze, holes that stay
+//! holes). `D*` is not multiplied by the prior's mask: where the prior is missing or wrong
+//! the network may fill or move the surface and keep it with a high confidence.
 
 use super::config::ShdrConfig;
 use super::util::{conv, resize};
@@ -12,6 +19,10 @@ use burn::prelude::*;
 use burn::tensor::activation::{relu, sigmoid, softplus};
 use burn::tensor::module::max_pool2d;
 use burn::tensor::ops::MaxPoolOptions;
+
+/// Channels into `F_fusion`: RGB, D3D (filled), aligned D2D, |difference|, D3D validity,
+/// and the three cues (prior validity, agreement, history).
+pub const FUSION_INPUTS: usize = 10;
 
 /// Shallow stride-2 encoder, global average pooling, two linear predictors.
 #[derive(Module, Debug)]
@@ -55,6 +66,8 @@ pub struct Shdr {
 #[derive(Debug, Clone)]
 pub struct ShdrOutput {
     pub refined: Tensor<4>,
+    /// Keep-probability `C`; its logit starts at +1 where the prior is valid, -1 elsewhere (a change of 1 flips a pixel, so short fine-tuning can learn rejections).
+    pub confidence: Tensor<4>,
     pub weight: Tensor<4>,
     pub delta: Tensor<4>,
     pub aligned: Tensor<4>,
@@ -80,23 +93,29 @@ impl Shdr {
         shift.bias = shift.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
         let fc = &c.fusion_channels;
         let mut enc = vec![];
-        let mut cin = 7;
+        let mut cin = FUSION_INPUTS;
         for &ch in fc {
             enc.push(DoubleConv::new(cin, ch, device));
             cin = ch;
         }
         let dec = (0..fc.len() - 1).rev().map(|l| DoubleConv::new(fc[l + 1] + fc[l], fc[l], device)).collect();
-        let mut out = conv(fc[0], 2, 1, 1, true, device);
+        let mut out = conv(fc[0], 3, 1, 1, true, device);
         // small residual dD, W starts at sigmoid(2) = 0.88 (trust the aligned 2-D depth,
-        // which starts at the prior)
+        // which starts at the prior), the confidence logit at the prior's validity offset
         out.weight = out.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
-        out.bias = out.bias.map(|b| b.map(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0], [2]), &t.device()))));
+        out.bias = out.bias.map(|b| b.map(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0, 0.0], [3]), &t.device()))));
         Shdr { align: AlignHead { convs, scale, shift }, fusion: FusionNet { enc, dec, out } }
     }
 
-    /// `rgb` `[1,3,H,W]`, `d3d`, `d2d`, `valid3d` (1 where D3D exists) `[1,1,H,W]`.
-    pub fn forward(&self, rgb: Tensor<4>, d3d: Tensor<4>, d2d: Tensor<4>, valid3d: Tensor<4>) -> ShdrOutput {
-        let [_, _, h, w] = d2d.dims();
+    /// `rgb` `[1,3,H,W]`, `d3d`, `d2d`, `valid3d` (1 where D3D exists) `[1,1,H,W]`,
+    /// `cues` `[1,3,H,W]`: prior validity (0/1), the fraction of previous views agreeing
+    /// with the prior depth, and the number of previous views asked / the window (a
+    /// constant plane).
+    ///
+    /// `crop` (`y0, x0, height, width`, pixels) runs the fusion U-Net on that window only
+    /// (training: SHDR's cost is per pixel); the alignment still sees the whole view, and
+    /// every output map is the window's.
+    pub fn forward(&self, rgb: Tensor<4>, d3d: Tensor<4>, d2d: Tensor<4>, valid3d: Tensor<4>, cues: Tensor<4>, crop: Option<[usize; 4]>) -> ShdrOutput {
         let mut x = Tensor::cat(vec![rgb.clone(), d3d.clone(), d2d.clone(), valid3d.clone()], 1);
         for c in &self.align.convs {
             x = relu(c.forward(x));
@@ -108,10 +127,17 @@ impl Shdr {
         let a = a.reshape([1]);
         let b = b.reshape([1]);
         let aligned = d2d * a.clone().reshape([1, 1, 1, 1]) + b.clone().reshape([1, 1, 1, 1]);
+        let window = |t: Tensor<4>| match crop {
+            Some([y0, x0, ch, cw]) => t.narrow(2, y0, ch).narrow(3, x0, cw),
+            None => t,
+        };
+        let (rgb, d3d, aligned, valid3d, cues) = (window(rgb), window(d3d), window(aligned), window(valid3d), window(cues));
+        let [_, _, h, w] = aligned.dims();
         // where D3D is missing, it is replaced by the aligned 2-D depth
         let d3f = d3d.clone() * valid3d.clone() + aligned.clone() * (valid3d.clone().neg() + 1.0);
         let diff = (d3f.clone() - aligned.clone()).abs();
-        let inp = Tensor::cat(vec![rgb, d3f.clone(), aligned.clone(), diff, valid3d], 1);
+        let valid0 = cues.clone().narrow(1, 0, 1);
+        let inp = Tensor::cat(vec![rgb, d3f.clone(), aligned.clone(), diff, valid3d, cues], 1);
         let mut skips = vec![];
         let mut y = inp;
         for (l, e) in self.fusion.enc.iter().enumerate() {
@@ -130,8 +156,9 @@ impl Shdr {
         let o = self.fusion.out.forward(y);
         let o = resize(o, h, w);
         let weight = sigmoid(o.clone().narrow(1, 0, 1));
-        let delta = o.narrow(1, 1, 1);
+        let delta = o.clone().narrow(1, 1, 1);
+        let confidence = sigmoid(o.narrow(1, 2, 1) + valid0.mul_scalar(2.0) - 1.0);
         let refined = weight.clone() * aligned.clone() + (weight.clone().neg() + 1.0) * d3f + delta.clone();
-        ShdrOutput { refined, weight, delta, aligned, a, b }
+        ShdrOutput { refined, confidence, weight, delta, aligned, a, b }
     }
 }

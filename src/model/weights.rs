@@ -19,8 +19,9 @@ use std::path::Path;
 pub const CONFIG_KEY: &str = "anygs2mesh.config";
 /// Metadata key holding the format version.
 pub const FORMAT_KEY: &str = "anygs2mesh.format";
-/// Current weight-file format version.
-pub const FORMAT_VERSION: &str = "1";
+/// Current weight-file format version: "2" since SHDR predicts a confidence and sees the
+/// agreement cues (its fusion U-Net's first and last layers changed shape).
+pub const FORMAT_VERSION: &str = "2";
 
 fn werr(path: &Path, msg: impl Into<String>) -> ModelError {
     ModelError::Weights { path: path.display().to_string(), msg: msg.into() }
@@ -59,6 +60,12 @@ pub fn read_config(path: &Path) -> Result<ModelConfig, ModelError> {
     let meta = read_metadata(path)?;
     match meta.get(FORMAT_KEY).and_then(|v| v.as_str()) {
         Some(FORMAT_VERSION) => {}
+        Some("1") => {
+            return Err(werr(
+                path,
+                format!("{FORMAT_KEY} '1': weights from before the confidence output (SHDR changed shape); retrain them (`anygs2mesh train`) or use the shipped models/tiny.safetensors"),
+            ));
+        }
         Some(other) => return Err(werr(path, format!("unknown {FORMAT_KEY} '{other}' (this build reads '{FORMAT_VERSION}')"))),
         None => return Err(werr(path, format!("no '{FORMAT_KEY}' metadata: not an anygs2mesh weight file (import VGGT/DINOv2 checkpoints with `import-weights`)"))),
     }
@@ -87,6 +94,38 @@ pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
         return Err(werr(path, format!("does not match its own config: missing {missing:?}{}", describe(&r))));
     }
     Ok(net)
+}
+
+/// Parameters whose shape changed from format 1 to 2 (SHDR's new inputs and output).
+pub const CHANGED_IN_FORMAT_2: &[&str] = &["shdr.fusion.enc.0.conv1.", "shdr.fusion.out."];
+
+/// Loads an own weight file of this format or of format 1 (before the confidence
+/// output): format-1 files load every parameter except those in [`CHANGED_IN_FORMAT_2`],
+/// which keep their fresh initialisation (their names are returned). For starting a
+/// training run from older weights.
+pub fn load_upgrading(path: &Path, device: Device) -> Result<(Network, Vec<String>), ModelError> {
+    let meta = read_metadata(path)?;
+    if meta.get(FORMAT_KEY).and_then(|v| v.as_str()) != Some("1") {
+        return load(path, device).map(|n| (n, vec![]));
+    }
+    let json = meta.get(CONFIG_KEY).and_then(|v| v.as_str()).ok_or_else(|| werr(path, format!("missing '{CONFIG_KEY}' metadata")))?;
+    let config: ModelConfig = serde_json::from_str(json).map_err(|e| werr(path, format!("field '{CONFIG_KEY}': {e}")))?;
+    config.validate().map_err(|e| werr(path, format!("config: {e}")))?;
+    let mut net = Network::new(config, device)?;
+    let changed = |p: &str| CHANGED_IN_FORMAT_2.iter().any(|c| p.starts_with(c));
+    let mut store = SafetensorsStore::from_file(path)
+        .allow_partial(true)
+        .map_indices_contiguous(false)
+        .with_predicate(|p, _| !CHANGED_IN_FORMAT_2.iter().any(|c| p.starts_with(c)));
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("format 1 upgrade: {e:?}")))?;
+    if !r.errors.is_empty() {
+        return Err(werr(path, format!("format 1 upgrade:{}", describe(&r))));
+    }
+    let (reinit, missing): (Vec<String>, Vec<String>) = r.missing.iter().map(|(k, _)| k.clone()).partition(|k| changed(k));
+    if !missing.is_empty() {
+        return Err(werr(path, format!("format 1 upgrade: missing {missing:?}")));
+    }
+    Ok((net, reinit))
 }
 
 /// Which public checkpoint layout to import.

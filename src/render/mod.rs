@@ -10,7 +10,7 @@ mod npy;
 mod project;
 pub(crate) mod rasterize;
 
-pub use npy::write_npy_f32;
+pub use npy::{decode_npy_f32, read_npy_f32, write_npy_f32};
 pub use project::{ProjectedSplat, project_scene};
 
 use crate::camera::Camera;

@@ -259,6 +259,7 @@ pub fn decode_view(h: &FrameHeader, payload: &[u8]) -> std::result::Result<ViewF
             return Err("depth plane holds non-finite values".into());
         }
         let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0).collect();
+        let normal = crate::depth::normals::normals_from_depth(&camera, &depth, crate::depth::normals::NormalFrame::World);
         Some(RenderOutput {
             width: w,
             height: hh,
@@ -266,7 +267,8 @@ pub fn decode_view(h: &FrameHeader, payload: &[u8]) -> std::result::Result<ViewF
             alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
             depth_expected: depth.clone(),
             depth_median: depth,
-            normal: vec![0.0; 3 * npx],
+            // normals derived from the depth (world frame), as the network was trained on
+            normal,
             mask,
             visible: 0,
             intersections: 0,

@@ -127,8 +127,10 @@ pub struct ReplayStats {
     pub damaged: Option<String>,
 }
 
-/// Priors from a view's own images: RGB and depth (mask = depth > 0).
-fn priors_from_images(w: u32, h: u32, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> RenderOutput {
+/// Priors from a view's own images: RGB and depth (mask = depth > 0), normals derived
+/// from the depth (world frame, [`crate::depth::normals`]) as the network expects.
+fn priors_from_images(camera: &Camera, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> RenderOutput {
+    let (w, h) = (camera.width, camera.height);
     let n = (w * h) as usize;
     let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0 && d.is_finite()).collect();
     let depth: Vec<f32> = depth.iter().zip(&mask).map(|(&d, &m)| if m { d } else { 0.0 }).collect();
@@ -136,6 +138,7 @@ fn priors_from_images(w: u32, h: u32, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> 
         Some(b) => b.iter().map(|&v| v as f32 / 255.0).collect(),
         None => vec![0.5; n * 3],
     };
+    let normal = crate::depth::normals::normals_from_depth(camera, &depth, crate::depth::normals::NormalFrame::World);
     RenderOutput {
         width: w,
         height: h,
@@ -143,7 +146,7 @@ fn priors_from_images(w: u32, h: u32, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> 
         alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
         depth_expected: depth.clone(),
         depth_median: depth,
-        normal: vec![0.0; n * 3],
+        normal,
         mask,
         visible: 0,
         intersections: 0,
@@ -245,7 +248,7 @@ pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<Replay
             }
             let priors = match p.depth {
                 Some(d) if d.len() == (w * h) as usize && p.rgb.as_ref().is_none_or(|r| r.len() == (w * h * 3) as usize) => {
-                    Some(priors_from_images(w, h, p.rgb, d))
+                    Some(priors_from_images(&camera, p.rgb, d))
                 }
                 Some(_) => {
                     st.rejected += 1;

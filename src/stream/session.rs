@@ -139,9 +139,11 @@ impl Reconstructor {
         let tsdf = Tsdf::new(config.tsdf)?;
         config.mesh.min_weight = config.min_weight.after(0);
         let model = match &config.depth {
-            DepthMode::Model(spec) => Some(
-                crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?,
-            ),
+            DepthMode::Model(spec) => Some({
+                let mut m = crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?;
+                m.network.ablation = spec.ablation;
+                m
+            }),
             DepthMode::Prior(_) | DepthMode::Consistent(_) => None,
         };
         let consistency = match &config.depth {

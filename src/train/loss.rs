@@ -1,7 +1,13 @@
-//! The paper's training losses on the refined depth `D*`:
-//! `L = 1.0 L_depth + 0.1 L_normal + 0.05 L_cons` with
-//! * `L_depth`: L1 between `D*` and ground truth on pixels where both exist, in units of
-//!   the view's scale `s` (mean prior depth) so scenes of any size weigh the same;
+//! Training losses on the refined depth `D*` and its confidence `C`:
+//! `L = 1.0 L_depth + 0.5 L_conf + 0.1 L_normal + 0.05 L_cons` with
+//! * `L_depth`: a robust error that saturates near the TSDF truncation, as fusion does:
+//!   `1 - exp(-|D* - D_gt| / tau)` with `tau` = [`TAU_REL`] x the view's scale `s` (mean
+//!   prior depth), on every pixel with ground truth (not only where the prior was valid, so
+//!   holes can be filled). A floater pixel far off costs at most 1 and pushes its
+//!   confidence down instead of dragging `D*` through the volume (the paper's L1 weighed a
+//!   floater pixel like any other while Chamfer after fusion is ruled by such outliers);
+//! * `L_conf`: binary cross-entropy of `C` against "this pixel's `D*` lies within `tau` of
+//!   the truth" (detached): a pixel fusion should reject has target 0;
 //! * `L_normal`: `1 - cos` between normals derived from `D*` (unprojected central
 //!   differences) and the ground-truth normals;
 //! * `L_cons`: PGSR's multi-view geometric consistency, the forward-backward reprojection
@@ -13,17 +19,27 @@ use crate::model::util::float;
 use burn::prelude::*;
 use burn::tensor::ops::{GridSampleOptions, GridSamplePaddingMode, InterpolateMode};
 
-/// Loss weights (paper: 1, 0.1, 0.05).
+/// The robust depth scale `tau` relative to the view scale `s`: 1 % of the mean depth,
+/// about the TSDF truncation (4 voxels of extent/512) for an object seen from 2-3 extents.
+pub const TAU_REL: f32 = 0.01;
+
+/// Loss weights (paper: depth 1, normal 0.1, consistency 0.05; confidence is ours).
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct LossWeights {
     pub depth: f32,
+    #[serde(default = "default_confidence_weight")]
+    pub confidence: f32,
     pub normal: f32,
     pub consistency: f32,
 }
 
+fn default_confidence_weight() -> f32 {
+    0.5
+}
+
 impl Default for LossWeights {
     fn default() -> Self {
-        LossWeights { depth: 1.0, normal: 0.1, consistency: 0.05 }
+        LossWeights { depth: 1.0, confidence: default_confidence_weight(), normal: 0.1, consistency: 0.05 }
     }
 }
 
@@ -32,7 +48,9 @@ pub struct LossView<'a> {
     pub camera: &'a Camera,
     /// `[H, W]` predicted metric depth.
     pub depth: Tensor<2>,
-    /// `[H, W]` 1 where the prediction is valid.
+    /// `[H, W]` keep-probability `C` of the prediction.
+    pub confidence: Tensor<2>,
+    /// `[H, W]` 1 where the prediction is kept (`C >= 0.5`), detached.
     pub valid: Tensor<2>,
     /// `[H, W]` ground-truth depth (0 = none) and `[3, H, W]` camera-frame normals.
     pub gt_depth: Tensor<2>,
@@ -44,6 +62,7 @@ pub struct LossView<'a> {
 pub struct Losses {
     pub total: Tensor<1>,
     pub depth: Tensor<1>,
+    pub confidence: Tensor<1>,
     pub normal: Tensor<1>,
     pub consistency: Tensor<1>,
 }
@@ -59,6 +78,29 @@ fn rays(cam: &Camera, device: &Device) -> (Tensor<2>, Tensor<2>) {
         }
     }
     (float(rx, [h, w], device), float(ry, [h, w], device))
+}
+
+/// The robust depth term (see the module docs) over pixels with ground truth.
+pub fn robust_depth(v: &LossView) -> Tensor<1> {
+    let m = v.gt_depth.clone().greater_elem(0.0).float();
+    let tau = TAU_REL * v.scale;
+    let rho = ((v.depth.clone() - v.gt_depth.clone()).abs().div_scalar(tau).neg().exp().neg() + 1.0) * m.clone();
+    rho.sum() / m.sum().clamp_min(1.0)
+}
+
+/// The keep target of every pixel: ground truth exists and `D*` is within `tau` of it.
+pub fn keep_target(v: &LossView) -> Tensor<2> {
+    let tau = TAU_REL * v.scale;
+    let close = (v.depth.clone().detach() - v.gt_depth.clone()).abs().lower_elem(tau).float();
+    close * v.gt_depth.clone().greater_elem(0.0).float()
+}
+
+/// Binary cross-entropy of the confidence against [`keep_target`], over all pixels.
+pub fn confidence_bce(v: &LossView) -> Tensor<1> {
+    let t = keep_target(v);
+    let c = v.confidence.clone().clamp(1e-6, 1.0 - 1e-6);
+    let ll = t.clone() * c.clone().log() + (t.neg() + 1.0) * (c.neg() + 1.0).log();
+    ll.mean().neg()
 }
 
 /// L1 depth in units of the view scale over pixels with prediction and ground truth.
@@ -189,10 +231,12 @@ pub fn total_loss(views: &[LossView], wts: LossWeights) -> Losses {
     let device = views[0].depth.device();
     let n = views.len() as f32;
     let mut ld = Tensor::<1>::zeros([1], &device);
+    let mut lk = Tensor::<1>::zeros([1], &device);
     let mut ln = Tensor::<1>::zeros([1], &device);
     let mut lc = Tensor::<1>::zeros([1], &device);
     for v in views {
-        ld = ld + depth_l1(v) / n;
+        ld = ld + robust_depth(v) / n;
+        lk = lk + confidence_bce(v) / n;
         ln = ln + normal_loss(v) / n;
     }
     let mut pairs = 0.0;
@@ -205,8 +249,8 @@ pub fn total_loss(views: &[LossView], wts: LossWeights) -> Losses {
     for c in cons {
         lc = lc + c / pairs;
     }
-    let total = ld.clone() * wts.depth + ln.clone() * wts.normal + lc.clone() * wts.consistency;
-    Losses { total, depth: ld, normal: ln, consistency: lc }
+    let total = ld.clone() * wts.depth + lk.clone() * wts.confidence + ln.clone() * wts.normal + lc.clone() * wts.consistency;
+    Losses { total, depth: ld, confidence: lk, normal: ln, consistency: lc }
 }
 
 #[cfg(test)]
@@ -255,6 +299,7 @@ mod tests {
             LossView {
             camera: c,
             depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], dev),
+            confidence: Tensor::ones([24, 32], dev),
             valid: Tensor::ones([24, 32], dev),
             gt_depth: float(plane_depth(c), [24, 32], dev),
             gt_normal: Tensor::zeros([3, 24, 32], dev),
@@ -269,5 +314,30 @@ mod tests {
         assert!(e2 > 0.05, "{e2}");
         let l: f32 = depth_l1(&b2).into_scalar();
         assert!((l - 0.03 * 2.2 / 2.0).abs() < 0.02, "{l}");
+    }
+
+    #[test]
+    fn robust_depth_saturates_and_the_keep_target_follows_tau() {
+        let dev = Device::flex();
+        let c = cam(Vec3::ZERO);
+        let gt = plane_depth(&c);
+        // half the pixels exact, half a floater 30 % in front
+        let pred: Vec<f32> = gt.iter().enumerate().map(|(i, d)| if i % 2 == 0 { *d } else { 0.7 * d }).collect();
+        let v = LossView {
+            camera: &c,
+            depth: float(pred, [24, 32], &dev),
+            confidence: Tensor::full([24, 32], 0.5, &dev),
+            valid: Tensor::ones([24, 32], &dev),
+            gt_depth: float(gt, [24, 32], &dev),
+            gt_normal: Tensor::zeros([3, 24, 32], &dev),
+            scale: 2.0,
+        };
+        let r: f32 = robust_depth(&v).into_scalar();
+        // exact pixels cost 0, the floaters (error >> tau) cost ~1 each
+        assert!((r - 0.5).abs() < 1e-3, "{r}");
+        let t = crate::model::util::to_vec(keep_target(&v));
+        assert!(t.iter().enumerate().all(|(i, &k)| k == if i % 2 == 0 { 1.0 } else { 0.0 }));
+        let b: f32 = confidence_bce(&v).into_scalar();
+        assert!((b - std::f32::consts::LN_2).abs() < 1e-4, "{b}");
     }
 }

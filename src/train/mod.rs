@@ -11,6 +11,7 @@
 //! visible while training.
 
 pub mod data;
+pub mod fitted;
 pub mod loss;
 pub mod raster;
 
@@ -51,6 +52,32 @@ pub struct TrainConfig {
     pub meshes: Vec<PathBuf>,
     /// Pretrained weights to start from (their layers train at 0.1x the learning rate).
     pub init: Option<PathBuf>,
+    /// Fitted photometric scene folders ([`fitted`]); when given, every sample comes from
+    /// them (their own cameras and resolution) instead of the procedural generator.
+    #[serde(default)]
+    pub scenes: Vec<PathBuf>,
+    /// Which parameters train.
+    #[serde(default)]
+    pub scope: TrainScope,
+    /// Run SHDR and the losses on a random `(width, height)` window of each view (the
+    /// trunk still sees the whole view); `None`: whole views.
+    #[serde(default)]
+    pub crop: Option<(usize, usize)>,
+}
+
+/// Which parameters an optimisation step updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum TrainScope {
+    /// Every parameter.
+    #[default]
+    All,
+    /// The heads after the token trunk (DPT depth head, Gaussian head and SHDR); SPGE,
+    /// GSRT and PTv3 are frozen (no gradients through them).
+    Heads,
+    /// SHDR only (alignment, fusion weights, residual and confidence); everything before
+    /// it is frozen. The cheapest step: no backward pass through the full-resolution DPT
+    /// head or the Gaussian head's rendering.
+    Shdr,
 }
 
 impl TrainConfig {
@@ -71,6 +98,9 @@ impl TrainConfig {
             gaussians: (6_000, 14_000),
             meshes: vec![],
             init: None,
+            scenes: vec![],
+            scope: TrainScope::All,
+            crop: None,
         }
     }
 
@@ -123,17 +153,26 @@ pub struct StepMetrics {
     pub step: u64,
     pub lr: f64,
     pub loss: f32,
+    /// Robust depth term of `D*` (0 exact, 1 far off).
     pub depth: f32,
+    pub confidence: f32,
     pub normal: f32,
     pub consistency: f32,
-    /// L1 (view-scale units) of the median prior on the same pixels: the baseline.
+    /// The same robust term for the median prior (invalid prior pixels count 1): the baseline.
     pub prior_depth: f32,
+    /// Share of ground-truth pixels the network keeps, and the share of kept pixels off by
+    /// more than `tau` (what fusion would integrate as outliers).
+    pub kept: f32,
+    pub kept_outliers: f32,
+    /// The same two for the median prior (its valid mask as "kept").
+    pub prior_kept: f32,
+    pub prior_outliers: f32,
     pub views: usize,
     pub pixels: usize,
     pub ms: f64,
 }
 
-const CSV_HEADER: &str = "step,lr,loss,depth,normal,consistency,prior_depth,views,pixels,ms";
+const CSV_HEADER: &str = "step,lr,loss,depth,confidence,normal,consistency,prior_depth,kept,kept_outliers,prior_kept,prior_outliers,views,pixels,ms";
 
 /// Checkpoint state beside the model and optimiser records.
 #[derive(Debug, Serialize, Deserialize)]
@@ -160,22 +199,34 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
             bail!("{} holds a run with another model config or seed; use a new --out", out.display());
         }
     }
-    std::fs::write(&cfg_path, serde_json::to_string_pretty(cfg)?)?;
+    crate::error::write_atomic(&cfg_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
     let data_cfg = cfg.data()?;
+    let fitted: Vec<fitted::FittedScene> = cfg.scenes.iter().map(|d| fitted::FittedScene::load(d)).collect::<Result<_>>()?;
+    if !fitted.is_empty() {
+        tracing::info!("training on {} fitted scenes", fitted.len());
+    }
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
     let mut net = Network::new(cfg.model.clone(), device.clone())?;
     let mut pretrained = vec![];
     if let Some(init) = &cfg.init {
-        let src = weights::load(init, device.clone()).with_context(|| format!("--init {}", init.display()))?;
+        let (src, reinit) = weights::load_upgrading(init, device.clone()).with_context(|| format!("--init {}", init.display()))?;
+        if !reinit.is_empty() {
+            tracing::warn!("--init {}: older weight format, {} changed parameter(s) start fresh: {reinit:?}", init.display(), reinit.len());
+        }
         if src.config != cfg.model {
             bail!("--init {}: its config differs from the training config", init.display());
         }
         net.net = src.net;
-        let mut ids = Ids { path: vec![], pretrained: vec![] };
-        net.net.visit(&mut ids);
-        pretrained = ids.pretrained;
+        // With a frozen trunk the heads train at the full rate (the trunk is what was
+        // pretrained); otherwise the pretrained layers get 0.1x.
+        if cfg.scope == TrainScope::All {
+            let mut ids = Ids { path: vec![], pretrained: vec![] };
+            net.net.visit(&mut ids);
+            pretrained = ids.pretrained;
+        }
     }
+    freeze(&mut net, cfg.scope);
     let mut optim = AdamWConfig::new()
         .with_weight_decay(cfg.weight_decay)
         .with_epsilon(cfg.epsilon)
@@ -187,6 +238,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         let st: State = serde_json::from_str(&std::fs::read_to_string(ck.join("state.json"))?)?;
         let rec = ModuleRecord::load(ck.join("model.bpk")).map_err(|e| anyhow::anyhow!("checkpoint model: {e:?}"))?;
         net.net = net.net.load_record(rec);
+        freeze(&mut net, cfg.scope);
         optim = optim.load(ck.join("optim.bpk")).map_err(|e| anyhow::anyhow!("checkpoint optimiser: {e:?}"))?;
         start = st.step;
         tracing::info!("resuming {} at step {start}", out.display());
@@ -208,7 +260,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let mut step = start;
     while step < cfg.steps && !stop.load(std::sync::atomic::Ordering::SeqCst) {
         let t0 = Instant::now();
-        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, step, &pretrained) {
+        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, &fitted, step, &pretrained) {
             Ok(m) => m,
             Err(e) => {
                 tracing::warn!("step {step}: skipped ({e})");
@@ -219,16 +271,42 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         let m = StepMetrics { ms: t0.elapsed().as_secs_f64() * 1e3, ..m };
         writeln!(
             csv,
-            "{},{:.3e},{:.6},{:.6},{:.6},{:.6},{:.6},{},{},{:.0}",
-            m.step, m.lr, m.loss, m.depth, m.normal, m.consistency, m.prior_depth, m.views, m.pixels, m.ms
+            "{},{:.3e},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.4},{:.4},{:.4},{:.4},{},{},{:.0}",
+            m.step,
+            m.lr,
+            m.loss,
+            m.depth,
+            m.confidence,
+            m.normal,
+            m.consistency,
+            m.prior_depth,
+            m.kept,
+            m.kept_outliers,
+            m.prior_kept,
+            m.prior_outliers,
+            m.views,
+            m.pixels,
+            m.ms
         )?;
         if let Some(r) = &rec {
             r.set_time_sequence("step", m.step as i64);
-            for (k, v) in [("loss", m.loss), ("depth", m.depth), ("normal", m.normal), ("consistency", m.consistency), ("prior_depth", m.prior_depth)] {
+            for (k, v) in [
+                ("loss", m.loss),
+                ("depth", m.depth),
+                ("confidence", m.confidence),
+                ("normal", m.normal),
+                ("consistency", m.consistency),
+                ("prior_depth", m.prior_depth),
+                ("kept_outliers", m.kept_outliers),
+                ("prior_outliers", m.prior_outliers),
+            ] {
                 let _ = r.log(format!("train/{k}"), &rerun::Scalars::single(v as f64));
             }
         }
-        bar.set_message(format!("loss {:.4} depth {:.4} (prior {:.4}) normal {:.3} cons {:.3}", m.loss, m.depth, m.prior_depth, m.normal, m.consistency));
+        bar.set_message(format!(
+            "loss {:.4} depth {:.4} (prior {:.4}) outliers {:.3} of {:.2} kept (prior {:.3} of {:.2})",
+            m.loss, m.depth, m.prior_depth, m.kept_outliers, m.kept, m.prior_outliers, m.prior_kept
+        ));
         bar.inc(1);
         step += 1;
         ran += 1;
@@ -253,9 +331,44 @@ fn save_checkpoint(net: &Network, optim: &burn::optim::ModuleOptimizer, ck: &Pat
     std::fs::write(tmp.join("state.json"), serde_json::to_string(&State { step })?)?;
     let _ = std::fs::remove_dir_all(ck);
     std::fs::rename(&tmp, ck)?;
-    let plain = Network { net: net.net.clone().valid(), config: net.config.clone(), device: Device::flex() };
+    let plain = Network { net: net.net.clone().valid(), config: net.config.clone(), device: Device::flex(), ablation: Default::default(), shdr_crop: None };
     weights::save(&plain, &out.join("weights.safetensors"))?;
     Ok(())
+}
+
+/// Stops gradients through the parts `scope` does not train.
+fn freeze(net: &mut Network, scope: TrainScope) {
+    if scope == TrainScope::All {
+        return;
+    }
+    net.net.spge = net.net.spge.clone().no_grad();
+    net.net.gsrt = net.net.gsrt.clone().no_grad();
+    net.net.ptv3 = net.net.ptv3.clone().no_grad();
+    if scope == TrainScope::Shdr {
+        net.net.depth_head = net.net.depth_head.clone().no_grad();
+        net.net.gauss_head = net.net.gauss_head.clone().no_grad();
+    }
+}
+
+/// One sample's Gaussians, cameras and ground truth.
+struct StepData<'a> {
+    scene: std::borrow::Cow<'a, crate::scene::GaussianScene>,
+    cameras: Vec<crate::camera::Camera>,
+    truth: Vec<raster::GroundTruth>,
+}
+
+fn step_data<'a>(cfg: &TrainConfig, data_cfg: &DataConfig, scenes: &'a [fitted::FittedScene], step: u64) -> StepData<'a> {
+    if scenes.is_empty() {
+        let s = data::sample(Split::Train, cfg.seed, step, data_cfg);
+        return StepData { scene: std::borrow::Cow::Owned(s.scene), cameras: s.cameras, truth: s.truth };
+    }
+    let p = fitted::pick(scenes, cfg.views, cfg.seed, step);
+    let fs = &scenes[p.scene];
+    StepData {
+        scene: std::borrow::Cow::Borrowed(&fs.scene),
+        cameras: p.views.iter().map(|&v| fs.cameras[v].clone()).collect(),
+        truth: p.views.iter().map(|&v| fitted::ground_truth(fs, v)).collect(),
+    }
 }
 
 /// One optimisation step on sample `step`.
@@ -264,10 +377,12 @@ fn train_step(
     optim: &mut burn::optim::ModuleOptimizer,
     cfg: &TrainConfig,
     data_cfg: &DataConfig,
+    scenes: &[fitted::FittedScene],
     step: u64,
     pretrained: &[(ParamId, usize)],
 ) -> Result<StepMetrics> {
-    let s = data::sample(Split::Train, cfg.seed, step, data_cfg);
+    let t0 = Instant::now();
+    let s = step_data(cfg, data_cfg, scenes, step);
     let settings = RenderSettings::default();
     let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
     let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
@@ -275,48 +390,64 @@ fn train_step(
         .cameras
         .iter()
         .enumerate()
-        .map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], normal: &priors[i].normal, mask: &priors[i].mask })
+        .map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask })
         .collect();
+    let t1 = Instant::now();
+    net.shdr_crop = cfg.crop.map(|(w, h)| crate::model::network::ShdrCrop { height: h, width: w, seed: cfg.seed.wrapping_mul(0x1_0000_01b3) ^ step });
     let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;
+    let t2 = Instant::now();
     let preds = net.forward_batch(&views, &ctx)?;
+    let t3 = Instant::now();
     let dev = net.device.clone();
     let mut lviews = vec![];
-    let mut prior_l1 = 0.0f64;
-    let mut pixels = 0usize;
+    let mut stats = PixelStats::default();
+    // the cameras, ground truth and priors of the windows the predictions cover
+    let windows: Vec<[usize; 4]> = preds.iter().zip(&s.cameras).map(|(p, c)| p.window.unwrap_or([0, 0, c.height as usize, c.width as usize])).collect();
+    let cams: Vec<crate::camera::Camera> = s.cameras.iter().zip(&windows).map(|(c, &win)| crop_camera(c, win)).collect();
     for (i, p) in preds.iter().enumerate() {
-        let c = &s.cameras[i];
+        let c = &cams[i];
         let (w, h) = (c.width as usize, c.height as usize);
-        let gt = &s.truth[i];
+        let full_w = s.cameras[i].width as usize;
+        let gt_depth = crop_plane(&s.truth[i].depth, full_w, 1, windows[i]);
+        let gt_normal = crop_plane(&s.truth[i].normal, full_w, 3, windows[i]);
+        let prior = crop_plane(&depths[i], full_w, 1, windows[i]);
         let mut normal = vec![0.0f32; 3 * w * h];
         for k in 0..w * h {
             for j in 0..3 {
-                normal[j * w * h + k] = gt.normal[3 * k + j];
+                normal[j * w * h + k] = gt_normal[3 * k + j];
             }
         }
-        let (mut e, mut n) = (0.0f64, 0usize);
-        for k in 0..w * h {
-            if depths[i][k] > 0.0 && gt.depth[k] > 0.0 {
-                e += ((depths[i][k] - gt.depth[k]).abs() / p.scale) as f64;
-                n += 1;
-            }
-        }
-        prior_l1 += e / n.max(1) as f64 / preds.len() as f64;
-        pixels += n;
+        let d_model = to_vec(p.depth.clone().detach());
+        let conf = to_vec(p.confidence.clone().detach());
+        stats.add(&prior, &d_model, &conf, &gt_depth, p.scale, preds.len());
+        let keep = p.confidence.clone().detach().greater_equal_elem(crate::model::KEEP_CONFIDENCE).float();
         lviews.push(LossView {
             camera: c,
             depth: p.depth.clone(),
-            valid: p.valid.clone(),
-            gt_depth: float(gt.depth.clone(), [h, w], &dev),
+            confidence: p.confidence.clone(),
+            valid: keep,
+            gt_depth: float(gt_depth, [h, w], &dev),
             gt_normal: float(normal, [3, h, w], &dev),
             scale: p.scale,
         });
     }
     let l = total_loss(&lviews, cfg.losses);
-    let vals = [l.total.clone(), l.depth.clone(), l.normal.clone(), l.consistency.clone()].map(|t| to_vec(t.detach())[0]);
+    let vals = [l.total.clone(), l.depth.clone(), l.confidence.clone(), l.normal.clone(), l.consistency.clone()].map(|t| to_vec(t.detach())[0]);
     if !vals[0].is_finite() {
         bail!("non-finite loss {vals:?}");
     }
+    let t4 = Instant::now();
     let mut grads = GradientsParams::from_grads(l.total.backward(), &net.net);
+    let t5 = Instant::now();
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    tracing::debug!(
+        "step {step}: data+priors {:.0} ms, scene tokens {:.0} ms, forward {:.0} ms, losses {:.0} ms, backward {:.0} ms",
+        ms(t0, t1),
+        ms(t1, t2),
+        ms(t2, t3),
+        ms(t3, t4),
+        ms(t4, t5)
+    );
     let lr = cfg.lr_at(step);
     let mut pre = GradientsParams::new();
     for &(id, rank) in pretrained {
@@ -331,13 +462,79 @@ fn train_step(
         lr,
         loss: vals[0],
         depth: vals[1],
-        normal: vals[2],
-        consistency: vals[3],
-        prior_depth: prior_l1 as f32,
+        confidence: vals[2],
+        normal: vals[3],
+        consistency: vals[4],
+        prior_depth: stats.prior_rho as f32,
+        kept: stats.kept as f32,
+        kept_outliers: stats.kept_outliers as f32,
+        prior_kept: stats.prior_kept as f32,
+        prior_outliers: stats.prior_outliers as f32,
         views: views.len(),
-        pixels,
+        pixels: stats.pixels,
         ms: 0.0,
     })
+}
+
+/// The camera of the window `[y0, x0, h, w]` of `c` (principal point shifted).
+fn crop_camera(c: &crate::camera::Camera, [y0, x0, h, w]: [usize; 4]) -> crate::camera::Camera {
+    let mut k = c.clone();
+    k.cx -= x0 as f32;
+    k.cy -= y0 as f32;
+    k.width = w as u32;
+    k.height = h as u32;
+    k
+}
+
+/// The window `[y0, x0, h, w]` of an interleaved `channels`-plane image `width` wide.
+fn crop_plane(v: &[f32], width: usize, channels: usize, [y0, x0, h, w]: [usize; 4]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(h * w * channels);
+    for y in y0..y0 + h {
+        out.extend_from_slice(&v[(y * width + x0) * channels..(y * width + x0 + w) * channels]);
+    }
+    out
+}
+
+/// Per-step pixel statistics of the prior and the prediction against the ground truth
+/// (means over views).
+#[derive(Debug, Default)]
+struct PixelStats {
+    prior_rho: f64,
+    kept: f64,
+    kept_outliers: f64,
+    prior_kept: f64,
+    prior_outliers: f64,
+    pixels: usize,
+}
+
+impl PixelStats {
+    fn add(&mut self, prior: &[f32], model: &[f32], conf: &[f32], gt: &[f32], scale: f32, views: usize) {
+        let tau = loss::TAU_REL * scale;
+        let (mut rho, mut n, mut kept, mut kout, mut pkept, mut pout) = (0f64, 0usize, 0usize, 0usize, 0usize, 0usize);
+        for k in 0..gt.len() {
+            if gt[k] <= 0.0 {
+                continue;
+            }
+            n += 1;
+            rho += if prior[k] > 0.0 { 1.0 - (-((prior[k] - gt[k]).abs() / tau) as f64).exp() } else { 1.0 };
+            if prior[k] > 0.0 {
+                pkept += 1;
+                pout += ((prior[k] - gt[k]).abs() > tau) as usize;
+            }
+            if conf[k] >= crate::model::KEEP_CONFIDENCE && model[k] > 0.0 {
+                kept += 1;
+                kout += ((model[k] - gt[k]).abs() > tau) as usize;
+            }
+        }
+        let v = views as f64;
+        let nn = n.max(1) as f64;
+        self.prior_rho += rho / nn / v;
+        self.kept += kept as f64 / nn / v;
+        self.kept_outliers += kout as f64 / kept.max(1) as f64 / v;
+        self.prior_kept += pkept as f64 / nn / v;
+        self.prior_outliers += pout as f64 / pkept.max(1) as f64 / v;
+        self.pixels += n;
+    }
 }
 
 /// Moves one parameter's gradient (of rank `rank`) between gradient sets.

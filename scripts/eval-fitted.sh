@@ -1,0 +1,77 @@
+#!/usr/bin/env bash
+# The network table of the README (issue 10): every evaluation scene of
+# gen-fitted-scenes.sh (fitted photometric 3DGS, shapes never trained on) meshed with each
+# depth source, everything else equal, scored cropped to the object (box + 5 %) with
+# Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
+# view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
+# only computes what is missing (delete $OUT/eval/*/net-* to redo).
+#   scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
+# INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
+OUT=${OUT:-$HOME/.cache/anygs2mesh-fitted}
+WEIGHTS=${1:?usage: eval-fitted.sh WEIGHTS [INIT_WEIGHTS]}
+INIT=${2:-}
+BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
+[ -x "$BIN" ] || cargo build --release -q
+MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
+tag=$(basename "$WEIGHTS" .safetensors)
+runs=(median expected consistent "model:$WEIGHTS:full" "model:$WEIGHTS:without3d" "model:$WEIGHTS:without-shdr")
+[ -n "$INIT" ] && runs+=("model:$INIT:full")
+rows=()
+for d in "$OUT"/eval/*/; do
+  d=${d%/}
+  [ -f "$d/scene.ply" ] || continue
+  name=$(basename "$d")
+  for run in "${runs[@]}"; do
+    IFS=: read -r depth w abl <<< "$run"
+    if [ "$depth" = model ]; then
+      label="model $(basename "$w" .safetensors) $abl"; key="net-$(basename "$w" .safetensors)-$abl"
+      extra=(--depth model --weights "$w" --ablation "$abl")
+    else
+      label=$depth; key=$depth; extra=(--depth "$depth")
+    fi
+    m="$d/eval-$key.ply"; s="$d/eval-$key.json"
+    if [ ! -f "$s" ]; then
+      t0=$(date +%s.%N)
+      "$BIN" mesh "$d/scene.ply" --cameras "$d/cameras.json" "${extra[@]}" "${MESH_OPTS[@]}" -o "$m" > "$d/eval-$key.log" 2>&1 \
+        || { echo "mesh $name $label failed: see $d/eval-$key.log" >&2; exit 1; }
+      t1=$(date +%s.%N)
+      views=$(python3 -c "import json; print(len(json.load(open('$d/cameras.json'))))" 2>/dev/null || echo 64)
+      a=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --threshold 0.005 --samples 100000 --json 2>/dev/null)
+      b=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --threshold 0.01 --samples 100000 --json 2>/dev/null)
+      python3 - "$a" "$b" "$t0" "$t1" "$views" > "$s.tmp" <<'PY'
+import json, sys
+a, b = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+t = (float(sys.argv[4]) - float(sys.argv[3])) / int(sys.argv[5])
+print(json.dumps({"chamfer": a["chamfer"], "f005": a["fscore"], "f01": b["fscore"], "s_per_view": t}))
+PY
+      mv "$s.tmp" "$s"
+    fi
+    rows+=("$name|$label|$(cat "$s")")
+  done
+done
+python3 - "${rows[@]}" <<'PY'
+import json, sys
+from collections import defaultdict
+rows = [r.split("|", 2) for r in sys.argv[1:]]
+by = defaultdict(dict)
+labels = []
+for scene, label, js in rows:
+    by[scene][label] = json.loads(js)
+    if label not in labels:
+        labels.append(label)
+print("| depth | " + " | ".join(f"{s} Chamfer | F@0.005 | F@0.01" for s in by) + " | mean Chamfer | mean F@0.005 | mean F@0.01 | s/view |")
+print("|---" * (2 + 3 * len(by) + 3) + "|")
+for l in labels:
+    cells, ch, f5, f1, t = [], [], [], [], []
+    for s in by:
+        r = by[s].get(l)
+        if r is None:
+            cells.append("- | - | -"); continue
+        cells.append(f"{r['chamfer']:.5f} | {r['f005']:.3f} | {r['f01']:.3f}")
+        ch.append(r["chamfer"]); f5.append(r["f005"]); f1.append(r["f01"]); t.append(r["s_per_view"])
+    m = lambda v: sum(v) / len(v) if v else float("nan")
+    print(f"| {l} | " + " | ".join(cells) + f" | {m(ch):.5f} | {m(f5):.3f} | {m(f1):.3f} | {m(t):.2f} |")
+PY
