@@ -6,6 +6,7 @@
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
 #   scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
+# WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,7 +18,8 @@ BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 [ -x "$BIN" ] || cargo build --release -q
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
-runs=(median expected consistent "model:$WEIGHTS:full" "model:$WEIGHTS:without3d" "model:$WEIGHTS:without-shdr")
+runs=(median expected consistent)
+[ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full" "model:$WEIGHTS:without3d" "model:$WEIGHTS:without-shdr")
 [ -n "$INIT" ] && runs+=("model:$INIT:full")
 rows=()
 for d in "$OUT"/eval/*/; do

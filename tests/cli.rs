@@ -89,7 +89,7 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     ok(&["sample", "-o", &s(&sample)]);
     let w = d.join("tiny.safetensors");
     let o = ok(&["weights", "init", "--config", "tiny", "-o", &s(&w)]);
-    assert!(String::from_utf8_lossy(&o.stdout).contains("3509581 parameters"));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("3510041 parameters"));
     let info = String::from_utf8_lossy(&ok(&["weights", "info", &s(&w)]).stdout).to_string();
     assert!(info.contains("\"preset\": \"tiny\"") && info.contains("KV cache"), "{info}");
     let mesh = d.join("m.ply");

@@ -190,7 +190,7 @@ fn gradients_reach_every_trainable_parameter() {
     let p = priors(&s, &cameras(&s, &[(42, 42), (56, 42)]));
     let views = inputs(&p);
     let preds = net.forward_batch(&views, &ctx).unwrap();
-    let loss = preds.iter().map(|p| (p.depth.clone() - p.d3d.clone().detach()).abs().mean() + p.d2d.clone().mean() * 0.0).reduce(|a, b| a + b).unwrap();
+    let loss = preds.iter().map(|p| (p.depth.clone() - p.d3d.clone().detach()).abs().mean() + p.confidence.clone().mean() + p.d2d.clone().mean() * 0.0).reduce(|a, b| a + b).unwrap();
     let grads = loss.backward();
     let mut v = GradCheck { grads: &grads, missing: vec![], zero: vec![], path: vec![], count: 0 };
     net.net.visit(&mut v);

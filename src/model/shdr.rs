@@ -54,6 +54,10 @@ pub struct FusionNet {
     pub enc: Vec<DoubleConv>,
     pub dec: Vec<DoubleConv>,
     pub out: Conv2d,
+    /// A 1x1 conv from the U-Net's inputs straight to the confidence logit (starts at
+    /// zero): a per-pixel logistic regression on the cues (agreement, |D3D - D2D|,
+    /// validity) that learns in few steps, beside the U-Net's context.
+    pub confidence_skip: Conv2d,
 }
 
 #[derive(Module, Debug)]
@@ -104,7 +108,10 @@ impl Shdr {
         // which starts at the prior), the confidence logit at the prior's validity offset
         out.weight = out.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
         out.bias = out.bias.map(|b| b.map(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0, 0.0], [3]), &t.device()))));
-        Shdr { align: AlignHead { convs, scale, shift }, fusion: FusionNet { enc, dec, out } }
+        let mut confidence_skip = conv(FUSION_INPUTS, 1, 1, 1, true, device);
+        confidence_skip.weight = confidence_skip.weight.map(|w| super::util::leaf(w.zeros_like()));
+        confidence_skip.bias = confidence_skip.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
+        Shdr { align: AlignHead { convs, scale, shift }, fusion: FusionNet { enc, dec, out, confidence_skip } }
     }
 
     /// `rgb` `[1,3,H,W]`, `d3d`, `d2d`, `valid3d` (1 where D3D exists) `[1,1,H,W]`,
@@ -138,6 +145,7 @@ impl Shdr {
         let diff = (d3f.clone() - aligned.clone()).abs();
         let valid0 = cues.clone().narrow(1, 0, 1);
         let inp = Tensor::cat(vec![rgb, d3f.clone(), aligned.clone(), diff, valid3d, cues], 1);
+        let skip = self.fusion.confidence_skip.forward(inp.clone());
         let mut skips = vec![];
         let mut y = inp;
         for (l, e) in self.fusion.enc.iter().enumerate() {
@@ -157,7 +165,7 @@ impl Shdr {
         let o = resize(o, h, w);
         let weight = sigmoid(o.clone().narrow(1, 0, 1));
         let delta = o.clone().narrow(1, 1, 1);
-        let confidence = sigmoid(o.narrow(1, 2, 1) + valid0.mul_scalar(2.0) - 1.0);
+        let confidence = sigmoid(o.narrow(1, 2, 1) + skip + valid0.mul_scalar(2.0) - 1.0);
         let refined = weight.clone() * aligned.clone() + (weight.clone().neg() + 1.0) * d3f + delta.clone();
         ShdrOutput { refined, confidence, weight, delta, aligned, a, b }
     }

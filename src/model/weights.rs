@@ -97,7 +97,7 @@ pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
 }
 
 /// Parameters whose shape changed from format 1 to 2 (SHDR's new inputs and output).
-pub const CHANGED_IN_FORMAT_2: &[&str] = &["shdr.fusion.enc.0.conv1.", "shdr.fusion.out."];
+pub const CHANGED_IN_FORMAT_2: &[&str] = &["shdr.fusion.enc.0.conv1.", "shdr.fusion.out.", "shdr.fusion.confidence_skip."];
 
 /// Loads an own weight file of this format or of format 1 (before the confidence
 /// output): format-1 files load every parameter except those in [`CHANGED_IN_FORMAT_2`],

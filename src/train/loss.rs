@@ -6,8 +6,8 @@
 //!   holes can be filled). A floater pixel far off costs at most 1 and pushes its
 //!   confidence down instead of dragging `D*` through the volume (the paper's L1 weighed a
 //!   floater pixel like any other while Chamfer after fusion is ruled by such outliers);
-//! * `L_conf`: binary cross-entropy of `C` against "this pixel's `D*` lies within `tau` of
-//!   the truth" (detached): a pixel fusion should reject has target 0;
+//! * `L_conf`: class-balanced binary cross-entropy of `C` against "this pixel's `D*` lies
+//!   within `tau` of the truth" (detached): a pixel fusion should reject has target 0;
 //! * `L_normal`: `1 - cos` between normals derived from `D*` (unprojected central
 //!   differences) and the ground-truth normals;
 //! * `L_cons`: PGSR's multi-view geometric consistency, the forward-backward reprojection
@@ -95,12 +95,22 @@ pub fn keep_target(v: &LossView) -> Tensor<2> {
     close * v.gt_depth.clone().greater_elem(0.0).float()
 }
 
-/// Binary cross-entropy of the confidence against [`keep_target`], over all pixels.
+/// Class-balanced binary cross-entropy of the confidence against [`keep_target`]: keep
+/// and reject pixels weigh half each whatever their share of the view, so `C >= 0.5`
+/// means "more like the pixels worth keeping than like the others". Plain BCE on fitted
+/// scenes (most room pixels are off by more than `tau`) learns the base rate and rejects
+/// everything.
 pub fn confidence_bce(v: &LossView) -> Tensor<1> {
     let t = keep_target(v);
+    let share = to_scalar(t.clone().mean()).clamp(0.01, 0.99);
     let c = v.confidence.clone().clamp(1e-6, 1.0 - 1e-6);
-    let ll = t.clone() * c.clone().log() + (t.neg() + 1.0) * (c.neg() + 1.0).log();
-    ll.mean().neg()
+    let keep = t.clone() * c.clone().log() * (0.5 / share);
+    let reject = (t.neg() + 1.0) * (c.neg() + 1.0).log() * (0.5 / (1.0 - share));
+    (keep + reject).mean().neg()
+}
+
+fn to_scalar(t: Tensor<1>) -> f32 {
+    crate::model::util::to_vec(t.detach())[0]
 }
 
 /// L1 depth in units of the view scale over pixels with prediction and ground truth.
@@ -337,6 +347,7 @@ mod tests {
         assert!((r - 0.5).abs() < 1e-3, "{r}");
         let t = crate::model::util::to_vec(keep_target(&v));
         assert!(t.iter().enumerate().all(|(i, &k)| k == if i % 2 == 0 { 1.0 } else { 0.0 }));
+        // C = 0.5 everywhere: ln 2 whatever the balance
         let b: f32 = confidence_bce(&v).into_scalar();
         assert!((b - std::f32::consts::LN_2).abs() < 1e-4, "{b}");
     }

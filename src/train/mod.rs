@@ -71,11 +71,11 @@ pub enum TrainScope {
     /// Every parameter.
     #[default]
     All,
-    /// The heads after the token trunk (DPT depth head, Gaussian head and SHDR); SPGE,
-    /// GSRT and PTv3 are frozen (no gradients through them).
+    /// The heads after the token trunk (DPT depth head, Gaussian head and SHDR without its
+    /// alignment head); SPGE, GSRT, PTv3 and SHDR's alignment are frozen.
     Heads,
-    /// SHDR only (alignment, fusion weights, residual and confidence); everything before
-    /// it is frozen. The cheapest step: no backward pass through the full-resolution DPT
+    /// SHDR's fusion U-Net only (blend weight, residual and confidence); everything
+    /// before it and SHDR's alignment are frozen. The cheapest step: no backward pass through the full-resolution DPT
     /// head or the Gaussian head's rendering.
     Shdr,
 }
@@ -123,6 +123,11 @@ impl TrainConfig {
     }
 }
 
+/// Module paths that train at [`FAST_LR`] x the learning rate: the confidence skip, a
+/// handful of weights that start at zero and must travel a logit unit or more.
+pub const FAST_PREFIXES: &[&str] = &["shdr.fusion.confidence_skip"];
+pub const FAST_LR: f64 = 10.0;
+
 /// Module paths initialised from VGGT/DINOv2 (the 0.1x learning-rate group).
 pub const PRETRAINED_PREFIXES: &[&str] =
     &["spge.rgb", "spge.camera_token", "spge.register_token", "gsrt.frame_blocks", "gsrt.global_blocks", "depth_head"];
@@ -130,6 +135,7 @@ pub const PRETRAINED_PREFIXES: &[&str] =
 struct Ids {
     path: Vec<String>,
     pretrained: Vec<(ParamId, usize)>,
+    fast: Vec<(ParamId, usize)>,
 }
 
 impl ModuleVisitor for Ids {
@@ -143,6 +149,9 @@ impl ModuleVisitor for Ids {
         let path = self.path.join(".");
         if PRETRAINED_PREFIXES.iter().any(|pre| path.starts_with(pre)) {
             self.pretrained.push((p.id, D));
+        }
+        if FAST_PREFIXES.iter().any(|pre| path.starts_with(pre)) {
+            self.fast.push((p.id, D));
         }
     }
 }
@@ -221,12 +230,17 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         // With a frozen trunk the heads train at the full rate (the trunk is what was
         // pretrained); otherwise the pretrained layers get 0.1x.
         if cfg.scope == TrainScope::All {
-            let mut ids = Ids { path: vec![], pretrained: vec![] };
+            let mut ids = Ids { path: vec![], pretrained: vec![], fast: vec![] };
             net.net.visit(&mut ids);
             pretrained = ids.pretrained;
         }
     }
     freeze(&mut net, cfg.scope);
+    let fast = {
+        let mut ids = Ids { path: vec![], pretrained: vec![], fast: vec![] };
+        net.net.visit(&mut ids);
+        ids.fast
+    };
     let mut optim = AdamWConfig::new()
         .with_weight_decay(cfg.weight_decay)
         .with_epsilon(cfg.epsilon)
@@ -260,7 +274,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let mut step = start;
     while step < cfg.steps && !stop.load(std::sync::atomic::Ordering::SeqCst) {
         let t0 = Instant::now();
-        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, &fitted, step, &pretrained) {
+        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, &fitted, step, &pretrained, &fast) {
             Ok(m) => m,
             Err(e) => {
                 tracing::warn!("step {step}: skipped ({e})");
@@ -344,6 +358,11 @@ fn freeze(net: &mut Network, scope: TrainScope) {
     net.net.spge = net.net.spge.clone().no_grad();
     net.net.gsrt = net.net.gsrt.clone().no_grad();
     net.net.ptv3 = net.net.ptv3.clone().no_grad();
+    // SHDR's alignment (one scale and shift per view from pooled features) stays as
+    // pretrained when fine-tuning: with a loss that saturates, a drifting global scale
+    // turns every pixel into an outlier at once, after which the depth term has no
+    // gradient and the confidence learns to reject everything (seen at lr 5e-3).
+    net.net.shdr.align = net.net.shdr.align.clone().no_grad();
     if scope == TrainScope::Shdr {
         net.net.depth_head = net.net.depth_head.clone().no_grad();
         net.net.gauss_head = net.net.gauss_head.clone().no_grad();
@@ -380,6 +399,7 @@ fn train_step(
     scenes: &[fitted::FittedScene],
     step: u64,
     pretrained: &[(ParamId, usize)],
+    fast: &[(ParamId, usize)],
 ) -> Result<StepMetrics> {
     let t0 = Instant::now();
     let s = step_data(cfg, data_cfg, scenes, step);
@@ -453,9 +473,16 @@ fn train_step(
     for &(id, rank) in pretrained {
         move_grad(&mut grads, &mut pre, id, rank);
     }
+    let mut quick = GradientsParams::new();
+    for &(id, rank) in fast {
+        move_grad(&mut grads, &mut quick, id, rank);
+    }
     net.net = optim.step(lr, net.net.clone(), grads);
     if !pre.is_empty() {
         net.net = optim.step(lr * 0.1, net.net.clone(), pre);
+    }
+    if !quick.is_empty() {
+        net.net = optim.step(lr * FAST_LR, net.net.clone(), quick);
     }
     Ok(StepMetrics {
         step,
