@@ -8,14 +8,14 @@
 # Splits (fixed; evaluation shapes are never used for training):
 #   eval:  cow, suzanne, fandisk                       (seeds 1000+)
 #   train: alligator, beetle, cheburashka, homer, rocker-arm, teapot, woody, sample (seeds 0+)
-#   scripts/gen-fitted-scenes.sh train|eval [SCENES_PER_SHAPE] [ITERATIONS]
+#   scripts/gen-fitted-scenes.sh train|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
 OUT=${OUT:-$HOME/.cache/anygs2mesh-fitted}
 SPLIT=${1:-train}
 PER=${2:-1}
-ITERS=${3:-3000}
+ITERS=${3:-1500}
 DATA=../shared/data/gt/train
 case "$SPLIT" in
   train) SHAPES=(alligator beetle cheburashka homer rocker-arm teapot woody sample); BASE=0 ;;
