@@ -385,3 +385,30 @@ fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_view
     // the streaming-vs-batched tolerance is 1e-4; the past views' influence is 100x that
     assert!(gap > 1e-2, "earlier views changed D* by only {gap}");
 }
+
+#[test]
+fn format_1_weights_are_refused_by_name_and_upgrade_for_training() {
+    let net = Network::new(micro(), Device::flex()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p2 = dir.path().join("v2.safetensors");
+    weights::save(&net, &p2).unwrap();
+    // the same file claiming format 1 (the header JSON keeps its length)
+    let mut bytes = std::fs::read(&p2).unwrap();
+    let key = b"anygs2mesh.format\":\"2\"";
+    let at = bytes.windows(key.len()).position(|w| w == key).expect("format key in the header");
+    bytes[at + key.len() - 2] = b'1';
+    let p1 = dir.path().join("v1.safetensors");
+    std::fs::write(&p1, &bytes).unwrap();
+    let e = weights::load(&p1, Device::flex()).unwrap_err().to_string();
+    assert!(e.contains("v1.safetensors") && e.contains("'1'") && e.contains("confidence"), "{e}");
+    let (up, reinit) = weights::load_upgrading(&p1, Device::flex()).unwrap();
+    assert!(reinit.iter().any(|k| k.starts_with("shdr.fusion.out.")), "{reinit:?}");
+    assert!(reinit.iter().all(|k| weights::CHANGED_IN_FORMAT_2.iter().any(|c| k.starts_with(c))), "{reinit:?}");
+    // every other layer carries over
+    let qkv = |n: &Network| to_vec(n.net.gsrt.global_blocks[1].attn.qkv.weight.val());
+    assert_eq!(qkv(&up), qkv(&net));
+    // a current file upgrades to itself with nothing re-initialised
+    let (same, none) = weights::load_upgrading(&p2, Device::flex()).unwrap();
+    assert!(none.is_empty());
+    assert_eq!(qkv(&same), qkv(&net));
+}

@@ -96,7 +96,7 @@ pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
     Ok(net)
 }
 
-/// Parameters whose shape changed from format 1 to 2 (SHDR's new inputs and output).
+/// Parameters that changed shape or are new in format 2 (SHDR's new inputs, outputs and the confidence skip).
 pub const CHANGED_IN_FORMAT_2: &[&str] = &["shdr.fusion.enc.0.conv1.", "shdr.fusion.out.", "shdr.fusion.confidence_skip."];
 
 /// Loads an own weight file of this format or of format 1 (before the confidence
@@ -121,7 +121,11 @@ pub fn load_upgrading(path: &Path, device: Device) -> Result<(Network, Vec<Strin
     if !r.errors.is_empty() {
         return Err(werr(path, format!("format 1 upgrade:{}", describe(&r))));
     }
-    let (reinit, missing): (Vec<String>, Vec<String>) = r.missing.iter().map(|(k, _)| k.clone()).partition(|k| changed(k));
+    // the changed layers are skipped by the filter (or absent from the file): fresh init
+    let (mut reinit, missing): (Vec<String>, Vec<String>) = r.missing.iter().map(|(k, _)| k.clone()).partition(|k| changed(k));
+    reinit.extend(r.skipped.iter().filter(|k| changed(k)).cloned());
+    reinit.sort();
+    reinit.dedup();
     if !missing.is_empty() {
         return Err(werr(path, format!("format 1 upgrade: missing {missing:?}")));
     }
