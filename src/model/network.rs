@@ -164,6 +164,9 @@ struct Prepared {
     valid0: Tensor<4>,
     /// `[1, 3, H, W]` prior validity, agreement fraction, history fraction.
     cues: Tensor<4>,
+    /// The prior depth as the agreement cue reads it (`H x W`, 0 = invalid), remembered
+    /// for the views that follow.
+    prior: Vec<f32>,
     win: WindowLayout,
     rope: RopeTables,
     assoc: PatchAssociation,
@@ -353,6 +356,7 @@ impl Network {
             log_d0: float(log_d0, [1, 1, h, w], dev),
             valid0: float(valid0, [1, 1, h, w], dev),
             cues: float(cues, [1, 3, h, w], dev),
+            prior: d0,
             win: WindowLayout::new(rows, cols, c.window, specials, c.head_dim(), c.rope_freq, dev),
             rope: view_rope(specials, rows, cols, c.head_dim(), c.rope_freq, dev),
             assoc,
@@ -492,7 +496,7 @@ impl Network {
             self.run(&views, &[pose], &[first], scene, &mut mode)
         };
         state.cache.commit(state.views, tokens);
-        state.cues.remember(view.camera, &prior_depth(view));
+        state.cues.remember(view.camera, &views[0].prior);
         state.anchor = Some(anchor);
         state.views += 1;
         Ok(out.pop().unwrap())
@@ -507,8 +511,9 @@ impl Network {
         let mut history = ConsistencyFilter::new(CUE_WINDOW, 1);
         let mut prepared = Vec::with_capacity(views.len());
         for v in views {
-            prepared.push(self.prepare(v, scene, &history)?);
-            history.remember(v.camera, &prior_depth(v));
+            let p = self.prepare(v, scene, &history)?;
+            history.remember(v.camera, &p.prior);
+            prepared.push(p);
         }
         let anchor = Anchor { rotation: views[0].camera.rotation, translation: views[0].camera.translation, scale: prepared[0].scale };
         let poses: Vec<[f32; 9]> = views.iter().map(|v| pose_encoding(v.camera, &anchor)).collect();
