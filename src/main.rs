@@ -5,8 +5,8 @@ mod cli;
 
 use anyhow::{Context, Result, bail};
 use anygs2mesh::camera::{Camera, OrbitSpec, load_cameras, orbit_cameras, write_cameras_json};
-use anygs2mesh::eval::{EvalSettings, MeshTransform, evaluate};
-use anygs2mesh::fusion::{DepthSampling, read_mesh, write_mesh};
+use anygs2mesh::eval::{EvalSettings, evaluate};
+use anygs2mesh::fusion::{DepthSampling, write_mesh};
 use anygs2mesh::render::{DepthChoice, GaussianDepth, render, write_render_outputs};
 use anygs2mesh::scene::{GaussianScene, InvalidPolicy, LoadOptions, load_scene, write_inria_ply};
 use anygs2mesh::stream::ipc::{ServeOptions, TrainerPublisher, serve};
@@ -35,7 +35,7 @@ enum Command {
     /// Render one view's priors (rgb.png, depth/normal/alpha .npy).
     Render(RenderArgs),
     /// Compare a mesh with ground truth: accuracy, completeness, Chamfer, F-score.
-    Eval(EvalArgs),
+    Eval(cli::eval::EvalArgs),
     /// Write the shipped sample scene (scene.ply, cameras.json, gt.obj) into a folder.
     Sample {
         #[arg(short, long, default_value = "out/sample")]
@@ -399,32 +399,6 @@ struct RenderArgs {
     out: PathBuf,
 }
 
-#[derive(Args)]
-struct EvalArgs {
-    /// The mesh to evaluate (PLY or OBJ).
-    pred: PathBuf,
-    /// Ground-truth mesh (PLY or OBJ).
-    #[arg(long)]
-    gt: PathBuf,
-    /// Transform applied to the ground truth, in order: unit-bbox, scale:S, diag:A,B,C,
-    /// translate:X,Y,Z, matrix:(16 numbers, row-major).
-    #[arg(long = "gt-transform")]
-    gt_transform: Vec<MeshTransform>,
-    /// F-score threshold, scene units.
-    #[arg(long, default_value_t = 0.01)]
-    threshold: f32,
-    /// Samples per mesh.
-    #[arg(long, default_value_t = 200_000)]
-    samples: usize,
-    /// Score only the prediction inside the ground truth's bounding box grown by MARGIN x
-    /// its longest side (DTU-style object mask; drops the backdrop of photometric scenes).
-    #[arg(long, value_name = "MARGIN")]
-    crop_to_gt: Option<f32>,
-    /// Print only the JSON line.
-    #[arg(long)]
-    json: bool,
-}
-
 fn parse_resolution(s: &str) -> Result<(u32, u32)> {
     let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("--resolution '{s}': expected WxH, e.g. 640x480"))?;
     let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
@@ -745,24 +719,7 @@ fn main() -> Result<()> {
             write_render_outputs(&out, &a.out)?;
             eprintln!("wrote rgb.png, depth_median.npy, depth_expected.npy, normal.npy, alpha.npy, mask.npy to {}", a.out.display());
         }
-        Command::Eval(a) => {
-            let mut pred = read_mesh(&a.pred)?;
-            let mut gt = read_mesh(&a.gt)?;
-            for t in &a.gt_transform {
-                t.apply(&mut gt);
-            }
-            if let Some(m) = a.crop_to_gt {
-                if !(m >= 0.0 && m.is_finite()) {
-                    bail!("--crop-to-gt {m}: the margin must be a finite fraction >= 0");
-                }
-                let (lo, hi) = anygs2mesh::eval::padded_bounds(&gt, m);
-                let before = pred.triangles.len();
-                pred = anygs2mesh::eval::crop_to_box(&pred, lo, hi);
-                eprintln!("cropped the prediction to the ground truth's box + {m}: {} of {before} triangles kept", pred.triangles.len());
-            }
-            let r = evaluate(&pred, &gt, &EvalSettings { samples: a.samples, threshold: a.threshold, seed: 7 });
-            print_eval(&r, a.json)?;
-        }
+        Command::Eval(a) => cli::eval::run_eval(&a)?,
         Command::Sample { out } => write_sample(&out)?,
         Command::Demo { out, recording, depth, weights } => {
             if !recording.is_file() {

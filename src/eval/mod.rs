@@ -7,14 +7,19 @@
 //! the candidates), i.e. a point-to-surface distance without the sampling bias of
 //! point-to-point Chamfer.
 
+mod align;
+mod error_mesh;
+mod surface_index;
 mod transform;
 
-pub use transform::MeshTransform;
+pub use align::{AlignMode, AlignSettings, Alignment, Similarity, align, principal_frame, umeyama};
+pub use error_mesh::{ErrorColormap, error_colored};
+pub use transform::{MeshTransform, TransformFile, apply_matrix};
 
 use crate::fusion::Mesh;
 use glam::Vec3;
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rand::{Rng, SeedableRng};
+use surface_index::SurfaceIndex;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -123,65 +128,6 @@ pub fn point_triangle_distance(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> f32 {
     (p - (a + ab * v + ac * w)).length()
 }
 
-/// A nearest-triangle index over a mesh: a k-d tree of its vertices and of surface
-/// samples, each pointing to the triangles to test exactly. Vertices catch the nearest
-/// triangle on finely tessellated meshes, samples on coarse ones (large triangles).
-struct SurfaceIndex<'a> {
-    mesh: &'a Mesh,
-    tree: ImmutableKdTree<f32, 3>,
-    /// For point `i`: `triangles[offsets[i]..offsets[i + 1]]`.
-    offsets: Vec<u32>,
-    triangles: Vec<u32>,
-}
-
-impl<'a> SurfaceIndex<'a> {
-    fn new(mesh: &'a Mesh, samples: &[(Vec3, u32)]) -> Self {
-        let nv = mesh.positions.len();
-        // Vertex -> incident triangles (CSR).
-        let mut count = vec![0u32; nv + 1];
-        for t in &mesh.triangles {
-            for &v in t {
-                count[v as usize + 1] += 1;
-            }
-        }
-        for i in 0..nv {
-            count[i + 1] += count[i];
-        }
-        let mut fill = count.clone();
-        let mut inc = vec![0u32; count[nv] as usize];
-        for (ti, t) in mesh.triangles.iter().enumerate() {
-            for &v in t {
-                inc[fill[v as usize] as usize] = ti as u32;
-                fill[v as usize] += 1;
-            }
-        }
-        let mut offsets = count;
-        let mut triangles = inc;
-        let mut pts: Vec<[f32; 3]> = mesh.positions.iter().map(|p| p.to_array()).collect();
-        for (p, t) in samples {
-            pts.push(p.to_array());
-            triangles.push(*t);
-            offsets.push(triangles.len() as u32);
-        }
-        SurfaceIndex { mesh, tree: ImmutableKdTree::new_from_slice(&pts), offsets, triangles }
-    }
-
-    /// Distance from `q` to the surface (exact to the best candidate triangle).
-    fn distance(&self, q: Vec3) -> f32 {
-        const K: usize = 8;
-        let nn = self.tree.nearest_n::<SquaredEuclidean>(&q.to_array(), std::num::NonZero::new(K).unwrap());
-        let mut best = f32::MAX;
-        for n in &nn {
-            let i = n.item as usize;
-            for &tri in &self.triangles[self.offsets[i] as usize..self.offsets[i + 1] as usize] {
-                let [a, b, c] = self.mesh.triangles[tri as usize].map(|v| self.mesh.positions[v as usize]);
-                best = best.min(point_triangle_distance(q, a, b, c));
-            }
-        }
-        best
-    }
-}
-
 /// Point-to-surface distances from `queries` to `target` (sampled as `target_samples`).
 fn distances(queries: &[(Vec3, u32)], target: &Mesh, target_samples: &[(Vec3, u32)]) -> Vec<f32> {
     let index = SurfaceIndex::new(target, target_samples);
@@ -202,44 +148,86 @@ fn median(v: &[f32]) -> f64 {
     *m as f64
 }
 
+/// One F-score threshold's precision, recall and F-score.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct FScore {
+    /// Distance threshold, scene units of the prediction.
+    pub threshold: f32,
+    /// Share of prediction samples within `threshold` of the ground truth.
+    pub precision: f64,
+    /// Share of ground-truth samples within `threshold` of the prediction.
+    pub recall: f64,
+    pub fscore: f64,
+}
+
+/// The sampled point-to-surface distances both ways, from which every metric follows
+/// (several thresholds cost one measurement).
+#[derive(Debug, Clone)]
+pub struct Distances {
+    /// Prediction samples to the ground-truth surface (accuracy side).
+    pub accuracy: Vec<f32>,
+    /// Ground-truth samples to the predicted surface (completeness side).
+    pub completeness: Vec<f32>,
+    pub pred_triangles: usize,
+    pub gt_triangles: usize,
+}
+
+impl Distances {
+    /// Samples `samples` points on each mesh (seeded) and measures them to the other one.
+    /// Either side is empty when its mesh has no area.
+    pub fn measure(pred: &Mesh, gt: &Mesh, samples: usize, seed: u64) -> Self {
+        let ps = sample_surface(pred, samples, seed);
+        let gs = sample_surface(gt, samples, seed.wrapping_add(1));
+        let (accuracy, completeness) =
+            if ps.is_empty() || gs.is_empty() { (vec![], vec![]) } else { (distances(&ps, gt, &gs), distances(&gs, pred, &ps)) };
+        Distances { accuracy, completeness, pred_triangles: pred.triangles.len(), gt_triangles: gt.triangles.len() }
+    }
+
+    /// Precision, recall and F-score at `threshold` (all 0 when a side is empty).
+    pub fn fscore(&self, threshold: f32) -> FScore {
+        if self.accuracy.is_empty() || self.completeness.is_empty() {
+            return FScore { threshold, precision: 0.0, recall: 0.0, fscore: 0.0 };
+        }
+        let within = |v: &[f32]| v.iter().filter(|&&d| d < threshold).count() as f64 / v.len() as f64;
+        let (precision, recall) = (within(&self.accuracy), within(&self.completeness));
+        let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
+        FScore { threshold, precision, recall, fscore }
+    }
+
+    /// The report at `threshold`; distances are infinite when a side is empty.
+    pub fn report(&self, threshold: f32) -> EvalReport {
+        let f = self.fscore(threshold);
+        let empty = self.accuracy.is_empty() || self.completeness.is_empty();
+        let inf_or = |x: f64| if empty { f64::INFINITY } else { x };
+        let (a, c) = (mean(&self.accuracy), mean(&self.completeness));
+        EvalReport {
+            accuracy: inf_or(a),
+            completeness: inf_or(c),
+            chamfer: inf_or(0.5 * (a + c)),
+            precision: f.precision,
+            recall: f.recall,
+            fscore: f.fscore,
+            threshold,
+            accuracy_median: inf_or(median(&self.accuracy)),
+            completeness_median: inf_or(median(&self.completeness)),
+            pred_triangles: self.pred_triangles,
+            gt_triangles: self.gt_triangles,
+        }
+    }
+}
+
 /// Compares `pred` against `gt`.
 pub fn evaluate(pred: &Mesh, gt: &Mesh, s: &EvalSettings) -> EvalReport {
-    let ps = sample_surface(pred, s.samples, s.seed);
-    let gs = sample_surface(gt, s.samples, s.seed.wrapping_add(1));
-    if ps.is_empty() || gs.is_empty() {
-        return EvalReport {
-            accuracy: f64::INFINITY,
-            completeness: f64::INFINITY,
-            chamfer: f64::INFINITY,
-            precision: 0.0,
-            recall: 0.0,
-            fscore: 0.0,
-            threshold: s.threshold,
-            accuracy_median: f64::INFINITY,
-            completeness_median: f64::INFINITY,
-            pred_triangles: pred.triangles.len(),
-            gt_triangles: gt.triangles.len(),
-        };
-    }
-    let acc = distances(&ps, gt, &gs);
-    let comp = distances(&gs, pred, &ps);
-    let precision = acc.iter().filter(|&&d| d < s.threshold).count() as f64 / acc.len() as f64;
-    let recall = comp.iter().filter(|&&d| d < s.threshold).count() as f64 / comp.len() as f64;
-    let fscore = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
-    let (a, c) = (mean(&acc), mean(&comp));
-    EvalReport {
-        accuracy: a,
-        completeness: c,
-        chamfer: 0.5 * (a + c),
-        precision,
-        recall,
-        fscore,
-        threshold: s.threshold,
-        accuracy_median: median(&acc),
-        completeness_median: median(&comp),
-        pred_triangles: pred.triangles.len(),
-        gt_triangles: gt.triangles.len(),
-    }
+    Distances::measure(pred, gt, s.samples, s.seed).report(s.threshold)
+}
+
+/// Distance from every vertex of `mesh` to the surface of `other` (exact to the nearest
+/// candidate triangle; `other` is indexed with `samples` seeded samples of its surface).
+/// `f32::MAX` everywhere when `other` has no triangles.
+pub fn vertex_distances(mesh: &Mesh, other: &Mesh, samples: usize, seed: u64) -> Vec<f32> {
+    let os = sample_surface(other, samples, seed);
+    let index = SurfaceIndex::new(other, &os);
+    mesh.positions.par_iter().map(|p| index.distance(*p)).collect()
 }
 
 #[cfg(test)]

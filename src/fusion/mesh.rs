@@ -80,7 +80,7 @@ pub fn write_mesh(mesh: &Mesh, path: &Path) -> Result<()> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     }
-    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+    crate::error::write_atomic(path, &bytes)
 }
 
 fn ext(path: &Path) -> String {

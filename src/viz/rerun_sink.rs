@@ -27,7 +27,7 @@ pub struct RerunSink {
     rec: rerun::RecordingStream,
 }
 
-fn rr(e: impl std::fmt::Display) -> Error {
+pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
     Error::Config(format!("rerun: {e}"))
 }
 
@@ -54,22 +54,7 @@ impl RerunSink {
     }
 
     fn mesh(&self, m: &Mesh) -> Result<()> {
-        let colors: Vec<rerun::Color> = m
-            .colors
-            .iter()
-            .map(|c| {
-                let [r, g, b] = c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
-                rerun::Color::from_rgb(r, g, b)
-            })
-            .collect();
-        let mut a = rerun::Mesh3D::new(m.positions.iter().map(|p| p.to_array())).with_triangle_indices(m.triangles.iter().copied());
-        if m.normals.len() == m.positions.len() {
-            a = a.with_vertex_normals(m.normals.iter().map(|n| n.to_array()));
-        }
-        if colors.len() == m.positions.len() {
-            a = a.with_vertex_colors(colors);
-        }
-        self.rec.log("world/mesh", &a).map_err(rr)
+        self.rec.log("world/mesh", &mesh3d(m)).map_err(rr)
     }
 }
 
@@ -109,4 +94,19 @@ impl Sink for RerunSink {
     fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
         self.rec.flush_blocking().map_err(rr)
     }
+}
+
+/// A `Mesh3D` of `m` with its vertex normals and 8-bit vertex colours where it has them.
+pub(crate) fn mesh3d(m: &Mesh) -> rerun::Mesh3D {
+    let mut a = rerun::Mesh3D::new(m.positions.iter().map(|p| p.to_array())).with_triangle_indices(m.triangles.iter().copied());
+    if m.normals.len() == m.positions.len() {
+        a = a.with_vertex_normals(m.normals.iter().map(|n| n.to_array()));
+    }
+    if !m.colors.is_empty() && m.colors.len() == m.positions.len() {
+        a = a.with_vertex_colors(m.colors.iter().map(|c| {
+            let [r, g, b] = c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8);
+            rerun::Color::from_rgb(r, g, b)
+        }));
+    }
+    a
 }

@@ -1,0 +1,189 @@
+//! A nearest-triangle index over a mesh, for point-to-surface distances (evaluation,
+//! error meshes) and closest points with their triangle normals (ICP).
+
+use crate::fusion::Mesh;
+use glam::{DVec3, Vec3};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+/// Candidate points looked up per query; each points to the triangles tested exactly.
+const CANDIDATES: usize = 8;
+
+/// A k-d tree of a mesh's vertices and of surface samples, each pointing to the triangles
+/// to test exactly. Vertices catch the nearest triangle on finely tessellated meshes,
+/// samples on coarse ones (large triangles).
+pub(crate) struct SurfaceIndex<'a> {
+    mesh: &'a Mesh,
+    /// `None` for a mesh without triangles.
+    tree: Option<ImmutableKdTree<f32, 3>>,
+    /// For point `i`: `triangles[offsets[i]..offsets[i + 1]]`.
+    offsets: Vec<u32>,
+    triangles: Vec<u32>,
+}
+
+/// The closest surface point to a query, in f64.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Closest {
+    pub point: DVec3,
+    /// Unit normal of the triangle the point lies on (its winding's side).
+    pub normal: DVec3,
+    pub distance: f64,
+}
+
+impl<'a> SurfaceIndex<'a> {
+    /// Indexes `mesh` with its vertices and `samples` (points on it with their triangle).
+    pub fn new(mesh: &'a Mesh, samples: &[(Vec3, u32)]) -> Self {
+        if mesh.triangles.is_empty() {
+            return SurfaceIndex { mesh, tree: None, offsets: vec![0], triangles: vec![] };
+        }
+        let nv = mesh.positions.len();
+        // Vertex -> incident triangles (CSR).
+        let mut count = vec![0u32; nv + 1];
+        for t in &mesh.triangles {
+            for &v in t {
+                count[v as usize + 1] += 1;
+            }
+        }
+        for i in 0..nv {
+            count[i + 1] += count[i];
+        }
+        let mut fill = count.clone();
+        let mut inc = vec![0u32; count[nv] as usize];
+        for (ti, t) in mesh.triangles.iter().enumerate() {
+            for &v in t {
+                inc[fill[v as usize] as usize] = ti as u32;
+                fill[v as usize] += 1;
+            }
+        }
+        // Only vertices that own triangles are indexed: an unreferenced vertex among a
+        // query's nearest points would hide the real candidates.
+        let mut offsets = vec![0u32];
+        let mut triangles = Vec::with_capacity(inc.len() + samples.len());
+        let mut pts: Vec<[f32; 3]> = Vec::with_capacity(nv + samples.len());
+        for v in 0..nv {
+            let (a, b) = (count[v] as usize, count[v + 1] as usize);
+            if a == b {
+                continue;
+            }
+            triangles.extend_from_slice(&inc[a..b]);
+            offsets.push(triangles.len() as u32);
+            pts.push(mesh.positions[v].to_array());
+        }
+        for (p, t) in samples {
+            pts.push(p.to_array());
+            triangles.push(*t);
+            offsets.push(triangles.len() as u32);
+        }
+        SurfaceIndex { mesh, tree: Some(ImmutableKdTree::new_from_slice(&pts)), offsets, triangles }
+    }
+
+    /// Calls `f` with each candidate triangle for `q` (possibly repeated).
+    fn for_candidates(&self, q: Vec3, mut f: impl FnMut(u32)) {
+        let Some(tree) = &self.tree else { return };
+        let nn = tree.nearest_n::<SquaredEuclidean>(&q.to_array(), std::num::NonZero::new(CANDIDATES).unwrap());
+        for n in &nn {
+            let i = n.item as usize;
+            for &tri in &self.triangles[self.offsets[i] as usize..self.offsets[i + 1] as usize] {
+                f(tri);
+            }
+        }
+    }
+
+    /// Distance from `q` to the surface (exact to the best candidate triangle); `f32::MAX`
+    /// on a mesh without triangles.
+    pub fn distance(&self, q: Vec3) -> f32 {
+        let mut best = f32::MAX;
+        self.for_candidates(q, |tri| {
+            let [a, b, c] = self.mesh.triangles[tri as usize].map(|v| self.mesh.positions[v as usize]);
+            best = best.min(super::point_triangle_distance(q, a, b, c));
+        });
+        best
+    }
+
+    /// The closest point to `q` on the best candidate triangle, computed in f64 (ICP needs
+    /// residuals far below f32 rounding of the distance). `None` without triangles.
+    pub fn closest(&self, q: DVec3) -> Option<Closest> {
+        let mut best: Option<Closest> = None;
+        self.for_candidates(q.as_vec3(), |tri| {
+            let [a, b, c] = self.mesh.triangles[tri as usize].map(|v| self.mesh.positions[v as usize].as_dvec3());
+            let p = closest_point_on_triangle(q, a, b, c);
+            let d = (q - p).length();
+            if best.is_none_or(|b| d < b.distance) {
+                let n = (b - a).cross(c - a);
+                let normal = if n.length_squared() > 0.0 { n.normalize() } else { (q - p).normalize_or_zero() };
+                best = Some(Closest { point: p, normal, distance: d });
+            }
+        });
+        best
+    }
+}
+
+/// The point of triangle `abc` closest to `p` (Ericson, Real-Time Collision Detection
+/// 5.1.5), in f64.
+pub(crate) fn closest_point_on_triangle(p: DVec3, a: DVec3, b: DVec3, c: DVec3) -> DVec3 {
+    let ab = b - a;
+    let ac = c - a;
+    let ap = p - a;
+    let d1 = ab.dot(ap);
+    let d2 = ac.dot(ap);
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return a;
+    }
+    let bp = p - b;
+    let d3 = ab.dot(bp);
+    let d4 = ac.dot(bp);
+    if d3 >= 0.0 && d4 <= d3 {
+        return b;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        return a + ab * (d1 / (d1 - d3));
+    }
+    let cp = p - c;
+    let d5 = ab.dot(cp);
+    let d6 = ac.dot(cp);
+    if d6 >= 0.0 && d5 <= d6 {
+        return c;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        return a + ac * (d2 / (d2 - d6));
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        return b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)));
+    }
+    let sum = va + vb + vc;
+    if sum == 0.0 {
+        return a; // degenerate (zero-area) triangle
+    }
+    let denom = 1.0 / sum;
+    a + ab * (vb * denom) + ac * (vc * denom)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn closest_point_agrees_with_the_f32_distance() {
+        let (a, b, c) = (DVec3::ZERO, DVec3::X, DVec3::Y);
+        for p in [DVec3::new(0.2, 0.2, 0.5), DVec3::new(-1.0, 0.0, 0.0), DVec3::new(1.0, 1.0, 0.0), DVec3::new(0.5, -2.0, 1.0)] {
+            let d64 = (p - closest_point_on_triangle(p, a, b, c)).length();
+            let d32 = super::super::point_triangle_distance(p.as_vec3(), a.as_vec3(), b.as_vec3(), c.as_vec3());
+            assert!((d64 - d32 as f64).abs() < 1e-6, "{p}: {d64} vs {d32}");
+        }
+    }
+
+    #[test]
+    fn unreferenced_vertices_do_not_hide_the_surface() {
+        // One triangle far away, and a cloud of vertices no triangle uses right at the query.
+        let mut positions = vec![Vec3::new(10.0, 0.0, 0.0), Vec3::new(11.0, 0.0, 0.0), Vec3::new(10.0, 1.0, 0.0)];
+        positions.extend((0..50).map(|i| Vec3::new(0.0, i as f32 * 0.01, 0.0)));
+        let mesh = Mesh { positions, triangles: vec![[0, 1, 2]], ..Default::default() };
+        let index = SurfaceIndex::new(&mesh, &[]);
+        assert!((index.distance(Vec3::ZERO) - 10.0).abs() < 1e-5);
+        assert!(index.closest(DVec3::ZERO).is_some());
+        let empty = Mesh { positions: vec![Vec3::ZERO], ..Default::default() };
+        assert_eq!(SurfaceIndex::new(&empty, &[]).distance(Vec3::ZERO), f32::MAX);
+    }
+}
