@@ -293,8 +293,8 @@ struct CameraArgs {
     /// Image size WxH (orbit cameras; loaded cameras are rescaled to it).
     #[arg(long)]
     resolution: Option<String>,
-    /// Vertical field of view of orbit cameras, degrees.
-    #[arg(long, default_value_t = 45.0)]
+    /// Vertical field of view of orbit cameras, degrees (1..=170).
+    #[arg(long, default_value_t = 45.0, allow_hyphen_values = true)]
     fov: f32,
 }
 
@@ -401,7 +401,8 @@ struct RenderArgs {
 
 fn parse_resolution(s: &str) -> Result<(u32, u32)> {
     let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("--resolution '{s}': expected WxH, e.g. 640x480"))?;
-    let (w, h): (u32, u32) = (w.trim().parse()?, h.trim().parse()?);
+    let num = |t: &str| t.trim().parse::<u32>().with_context(|| format!("--resolution '{s}': '{}' is not a whole number of pixels", t.trim()));
+    let (w, h) = (num(w)?, num(h)?);
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
         bail!("--resolution '{s}': sizes must be 1..=16384");
     }
@@ -429,6 +430,9 @@ fn load(args: &SceneArgs) -> Result<GaussianScene> {
     Ok(scene)
 }
 
+/// The most orbit cameras `--orbit` generates (each is rendered and fused: more is a typo).
+const MAX_ORBIT: usize = 100_000;
+
 fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
     let res = args.resolution.as_deref().map(parse_resolution).transpose()?;
     let cams = match (&args.cameras, args.orbit) {
@@ -442,6 +446,12 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
         (None, Some(n)) => {
             if n == 0 {
                 bail!("--orbit needs at least one camera");
+            }
+            if n > MAX_ORBIT {
+                bail!("--orbit {n}: at most {MAX_ORBIT} cameras");
+            }
+            if !(args.fov >= 1.0 && args.fov <= 170.0) {
+                bail!("--fov {}: the vertical field of view must be 1..=170 degrees", args.fov);
             }
             let (w, h) = res.unwrap_or((512, 512));
             let (lo, hi) = scene.robust_bounds(0.005);
@@ -570,6 +580,10 @@ fn run_pipeline(
     sinks_args: &SinkArgs,
     total: Option<u64>,
 ) -> Result<anygs2mesh::fusion::Mesh> {
+    // An unwritable output is found now, not after the whole run.
+    for p in [Some(&sinks_args.out), sinks_args.rrd.as_ref(), sinks_args.record.as_ref()].into_iter().flatten() {
+        check_writable(p)?;
+    }
     let mut sinks = make_sinks(sinks_args, total)?;
     let mut config = config;
     if let Some(p) = &sinks_args.record {
@@ -583,9 +597,14 @@ fn run_pipeline(
         Err(e) => bail!("{e}"),
     };
     drop(sinks);
+    let n = report.views_integrated;
+    print_rejections(&report.rejected);
+    if n == 0 {
+        // A run that integrated nothing fails and leaves an existing output untouched.
+        bail!("{}", nothing_integrated(&report, &sinks_args.out));
+    }
     write_mesh(&mesh, &sinks_args.out)?;
     let secs = t.elapsed().as_secs_f64();
-    let n = report.views_integrated;
     eprintln!(
         "{n} views in {secs:.2} s ({:.0} ms/view); mesh {} vertices, {} triangles -> {}",
         secs * 1e3 / n.max(1) as f64,
@@ -593,22 +612,73 @@ fn run_pipeline(
         mesh.triangles.len(),
         sinks_args.out.display()
     );
-    if !report.rejected.is_empty() {
-        eprintln!("{} inputs rejected:", report.rejected.len());
-        for (seq, r) in report.rejected.iter().take(20) {
-            eprintln!("  {seq}: {r}");
-        }
-    }
     if mesh.triangles.is_empty() {
-        eprintln!("warning: the mesh is empty; check that the cameras see the scene and --depth-max");
+        eprintln!("warning: the mesh is empty although {n} views were integrated; check that the cameras see the scene and --depth-max");
     }
     if let Some(p) = &sinks_args.rrd {
         eprintln!("Rerun recording: {} (open it with `rerun {}`, from PyPI rerun-sdk==0.36.3)", p.display(), p.display());
     }
+    if let Some(e) = report.session_error {
+        bail!("{e}\n(the {n} views before it were integrated and written to {})", sinks_args.out.display());
+    }
     if let Some(e) = report.source_error {
         bail!("the input stopped early: {e}\n(the {n} views before it were integrated and written to {})", sinks_args.out.display());
     }
+    if stop.load(Ordering::SeqCst) {
+        eprintln!("interrupted: the {n} views before the stop were integrated and written to {}", sinks_args.out.display());
+        std::process::exit(130);
+    }
     Ok(mesh)
+}
+
+/// Fails now when `path` cannot be written (its folder is created if missing, and a probe
+/// file is created and removed there), so a long run does not end in an I/O error.
+fn check_writable(path: &Path) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the folder {}", path.display(), dir.display()))?;
+    if path.is_dir() {
+        bail!("{}: is a folder, not a file", path.display());
+    }
+    let probe = dir.join(format!(".anygs2mesh-probe-{}", std::process::id()));
+    std::fs::File::create(&probe).with_context(|| format!("{}: the folder {} is not writable", path.display(), dir.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// The first rejections, and how many more there were.
+fn print_rejections(rejected: &[(u64, String)]) {
+    const SHOWN: usize = 20;
+    if rejected.is_empty() {
+        return;
+    }
+    eprintln!("{} inputs rejected:", rejected.len());
+    for (seq, r) in rejected.iter().take(SHOWN) {
+        eprintln!("  {seq}: {r}");
+    }
+    if rejected.len() > SHOWN {
+        eprintln!("  ... and {} more (every one is logged as a warning with RUST_LOG=warn)", rejected.len() - SHOWN);
+    }
+}
+
+/// Why a run integrated no view, naming the real cause: the session's or the source's
+/// error, or the most common rejection reason.
+fn nothing_integrated(report: &pipeline::PipelineReport, out: &Path) -> String {
+    let mut why = String::from("no view was integrated");
+    if let Some(e) = &report.session_error {
+        why += &format!(": {e}");
+    } else if let Some(e) = &report.source_error {
+        why += &format!(": the input stopped: {e}");
+    } else if !report.rejected.is_empty() {
+        let mut counts: std::collections::BTreeMap<&str, usize> = Default::default();
+        for (_, r) in &report.rejected {
+            *counts.entry(r.as_str()).or_default() += 1;
+        }
+        let (reason, k) = counts.iter().max_by_key(|(_, k)| **k).map(|(r, k)| (*r, *k)).unwrap_or(("", 0));
+        why += &format!(": all {} inputs were rejected ({k} of them: {reason})", report.rejected.len());
+    } else {
+        why += ": the input held no views";
+    }
+    format!("{why}; {} was not written", out.display())
 }
 
 /// The internal-renderer source: the scene, then one view per camera.

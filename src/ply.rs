@@ -251,6 +251,9 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
                 if count > MAX_ROWS {
                     return Err(at("element count is implausibly large"));
                 }
+                if elements.iter().any(|e| e.name == name) {
+                    return Err(at(&format!("element '{name}' is declared twice")));
+                }
                 elements.push(ElementDecl { name: name.into(), count, properties: vec![] });
             }
             Some("property") => {
@@ -267,6 +270,9 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
                     PropertyKind::Scalar(ScalarType::parse(t).ok_or_else(|| at("unknown property type"))?)
                 };
                 let name = tok.next().ok_or_else(|| at("property without a name"))?;
+                if el.properties.iter().any(|p| p.name == name) {
+                    return Err(at(&format!("property '{name}' is declared twice in element '{}'", el.name)));
+                }
                 el.properties.push(PropertyDecl { name: name.into(), kind });
             }
             Some(other) => return Err(at(&format!("unknown header keyword '{other}'"))),
@@ -294,11 +300,15 @@ pub fn decode_ply(file: &Path, bytes: &[u8]) -> Result<PlyData> {
     Ok(PlyData { header, elements })
 }
 
-fn empty_columns(decl: &ElementDecl) -> Vec<Column> {
+/// Empty columns for `decl`, with room reserved for at most `max_rows` rows: a header's
+/// row count is not trusted for allocation before the body is known to hold that many
+/// (every row takes at least one byte, so the body's length bounds them).
+fn empty_columns(decl: &ElementDecl, max_rows: usize) -> Vec<Column> {
+    let rows = decl.count.min(max_rows);
     decl.properties
         .iter()
         .map(|p| match p.kind {
-            PropertyKind::Scalar(_) => Column::Scalar(Vec::with_capacity(decl.count)),
+            PropertyKind::Scalar(_) => Column::Scalar(Vec::with_capacity(rows)),
             PropertyKind::List { .. } => Column::List { offsets: vec![0], items: Vec::new() },
         })
         .collect()
@@ -309,7 +319,7 @@ fn decode_binary(file: &Path, header: &PlyHeader, body: &[u8], be: bool) -> Resu
     let base = header.body_offset;
     let mut out = Vec::with_capacity(header.elements.len());
     for decl in &header.elements {
-        let mut columns = empty_columns(decl);
+        let mut columns = empty_columns(decl, body.len().saturating_sub(at));
         if let Some(row) = decl.fixed_row_size() {
             let need = row.checked_mul(decl.count).ok_or_else(|| Error::input(file, "element size overflows"))?;
             let have = body.len().saturating_sub(at);
@@ -413,7 +423,7 @@ fn decode_ascii(file: &Path, header: &PlyHeader, body: &[u8]) -> Result<Vec<Elem
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let mut out = Vec::new();
     for decl in &header.elements {
-        let mut columns = empty_columns(decl);
+        let mut columns = empty_columns(decl, body.len() / 2 + 1);
         for r in 0..decl.count {
             let (ln, line) = lines.next().ok_or_else(|| {
                 Error::input(
@@ -540,5 +550,25 @@ element face 1\nproperty list uchar int vertex_indices\nend_header\n1 2\n3 4\n5 
         ] {
             assert!(decode_ply(p(), src).is_err());
         }
+    }
+
+    #[test]
+    fn duplicates_and_absurd_counts_fail_before_allocating() {
+        let e = decode_ply(p(), b"ply\nformat ascii 1.0\nelement v 1\nproperty float a\nproperty float a\nend_header\n1 2\n").unwrap_err().to_string();
+        assert!(e.contains("'a' is declared twice") && e.contains("header line 5"), "{e}");
+        let e = decode_ply(p(), b"ply\nformat ascii 1.0\nelement v 1\nproperty float a\nelement v 1\nproperty float b\nend_header\n1\n2\n").unwrap_err().to_string();
+        assert!(e.contains("element 'v' is declared twice"), "{e}");
+        // A 2^31 - 1 row header on a tiny file: a truncation error, not a 17 GiB reservation.
+        let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 2147483647\n".to_vec();
+        for n in ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"] {
+            b.extend(format!("property float {n}\n").bytes());
+        }
+        b.extend(b"end_header\n");
+        b.extend([0u8; 64]);
+        let e = decode_ply(p(), &b).unwrap_err().to_string();
+        assert!(e.contains("truncated"), "{e}");
+        let mut a = b"ply\nformat ascii 1.0\nelement vertex 2147483647\nproperty float x\nend_header\n".to_vec();
+        a.extend(b"1\n2\n");
+        assert!(decode_ply(p(), &a).unwrap_err().to_string().contains("truncated"));
     }
 }

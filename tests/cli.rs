@@ -78,6 +78,23 @@ fn errors_are_clear_and_fail_the_command() {
     assert!(!o.status.success());
     let o = run(&["eval", missing.to_str().unwrap(), "--gt", missing.to_str().unwrap()]);
     assert!(!o.status.success());
+
+    // Numbers a user can get wrong are checked before anything runs.
+    let sample = dir.path().join("sample");
+    ok(&["sample", "-o", sample.to_str().unwrap()]);
+    let scene = sample.join("scene.ply");
+    for (args, needle) in [
+        (vec!["--orbit", "4", "--fov", "180"], "--fov 180"),
+        (vec!["--orbit", "4", "--fov", "-5"], "--fov -5"),
+        (vec!["--orbit", "100000000"], "--orbit 100000000"),
+        (vec!["--orbit", "4", "--resolution", "64xabc"], "'abc' is not a whole number"),
+    ] {
+        let mut a = vec!["render", scene.to_str().unwrap()];
+        a.extend(args.iter());
+        let o = run(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
+    }
 }
 
 #[test]
@@ -109,4 +126,43 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &scene, "-o", &s(&mesh)]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("scene.ply"), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn failed_runs_leave_existing_outputs_untouched_and_fail() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let sample = d.join("sample");
+    ok(&["sample", "-o", sample.to_str().unwrap()]);
+    let scene = sample.join("scene.ply");
+    let out = d.join("m.ply");
+    std::fs::write(&out, b"a good mesh from an earlier run").unwrap();
+    let before = std::fs::read(&out).unwrap();
+
+    // Every view exceeds the block budget: the budget is the error, nothing is written.
+    let rrd = d.join("r.rrd");
+    std::fs::write(&rrd, b"an earlier recording").unwrap();
+    let o = run(&["mesh", scene.to_str().unwrap(), "--orbit", "4", "--resolution", "64x64", "--max-blocks", "1", "-o", out.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no view was integrated") && err.contains("block budget exceeded"), "{err}");
+    assert_eq!(std::fs::read(&out).unwrap(), before, "the earlier output survives");
+    assert_eq!(std::fs::read(&rrd).unwrap(), b"an earlier recording");
+
+    // Replaying a file that is not an MCAP recording.
+    let bogus = d.join("bogus.mcap");
+    std::fs::write(&bogus, b"this is not an MCAP file at all").unwrap();
+    let o = run(&["replay", bogus.to_str().unwrap(), "-o", out.to_str().unwrap()]);
+    assert!(!o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&out).unwrap(), before);
+
+    // An output that cannot be written is found before the run, not after it.
+    let blocker = d.join("file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let o = run(&["mesh", scene.to_str().unwrap(), "--orbit", "4", "-o", blocker.join("m.ply").to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("cannot create the folder"), "{err}");
+    assert!(!err.contains("views in"), "no view should have been processed: {err}");
+    // No temporary files are left behind by the runs above.
+    let leftovers: Vec<_> = std::fs::read_dir(d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
 }

@@ -188,7 +188,8 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     })
     .unwrap();
     assert!(st.damaged.is_some() || st.rejected > 0, "{st:?}");
-    assert!(n >= 1);
+    // Damage in one chunk loses that view only: the views after it still arrive.
+    assert!(n >= 8, "{n} of 10 views delivered: {st:?}");
     // Not an MCAP file at all.
     let bad = dir.path().join("bad.mcap");
     std::fs::write(&bad, b"hello").unwrap();
@@ -395,7 +396,7 @@ fn serve_survives_a_restarting_publisher_and_holds_views_sent_before_the_scene()
 }
 
 #[test]
-fn ctrl_c_stops_serve_cleanly_and_writes_the_mesh() {
+fn ctrl_c_stops_serve_writes_the_mesh_and_exits_130() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("m.ply");
     let name = service_name("ctrlc");
@@ -412,7 +413,8 @@ fn ctrl_c_stops_serve_cleanly_and_writes_the_mesh() {
     // No end of stream: the user presses Ctrl-C.
     assert!(Command::new("kill").args(["-INT", &server.id().to_string()]).status().unwrap().success());
     let st = server.wait().unwrap();
-    assert!(st.success(), "{st:?}");
+    // Interrupted is not success: the partial mesh is written, the status says 130.
+    assert_eq!(st.code(), Some(130), "{st:?}");
     let m = read_mesh(&out).unwrap();
     assert!(m.triangles.len() > 100);
 }

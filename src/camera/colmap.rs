@@ -120,35 +120,50 @@ fn cameras_txt(file: &Path, bytes: &[u8]) -> Result<HashMap<i64, Intrinsics>> {
     Ok(out)
 }
 
+/// `images.txt`: two lines per image, `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` and
+/// its POINTS2D line (`X Y POINT3D_ID` triples, possibly empty). A POINTS2D line that is
+/// not triples of numbers (a file written without them, where every second image would be
+/// taken for points) is an error naming the line.
 fn images_txt(file: &Path, bytes: &[u8]) -> Result<Vec<Image>> {
     let text = std::str::from_utf8(bytes).map_err(|_| Error::input(file, "not UTF-8 text"))?;
     let mut out = Vec::new();
-    let mut expect_points = false;
+    let mut ids = std::collections::HashSet::new();
+    let mut expect_points: Option<usize> = None; // the line number of the image line
     for (ln, line) in text.lines().enumerate() {
         if line.trim_start().starts_with('#') {
             continue;
         }
-        if expect_points {
+        let at = |m: &str| Error::input(file, format!("line {}: {m}", ln + 1));
+        if let Some(image_line) = expect_points.take() {
             // The 2D-point line (possibly empty) that follows each image line.
-            expect_points = false;
+            let tok: Vec<&str> = line.split_whitespace().collect();
+            if tok.len() % 3 != 0 || tok.iter().any(|t| t.parse::<f64>().is_err()) {
+                return Err(at(&format!(
+                    "expected the POINTS2D line of the image on line {} (X Y POINT3D_ID triples, or an empty line); images.txt holds two lines per image",
+                    image_line + 1
+                )));
+            }
             continue;
         }
         if line.trim().is_empty() {
             continue;
         }
-        let at = |m: &str| Error::input(file, format!("line {}: {m}", ln + 1));
         let tok: Vec<&str> = line.split_whitespace().collect();
         if tok.len() < 10 {
             return Err(at("expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME"));
+        }
+        let id: i64 = tok[0].parse().map_err(|_| at(&format!("image id '{}' is not an integer", tok[0])))?;
+        if !ids.insert(id) {
+            return Err(at(&format!("image id {id} appears twice")));
         }
         let f = |i: usize| tok[i].parse::<f32>().map_err(|_| at(&format!("field {} '{}' is not a number", i + 1, tok[i])));
         out.push(Image {
             q: [f(1)?, f(2)?, f(3)?, f(4)?],
             t: [f(5)?, f(6)?, f(7)?],
-            camera_id: tok[8].parse().map_err(|_| at("camera id is not an integer"))?,
+            camera_id: tok[8].parse().map_err(|_| at(&format!("camera id '{}' is not an integer", tok[8])))?,
             name: tok[9..].join(" "),
         });
-        expect_points = true;
+        expect_points = Some(ln);
     }
     Ok(out)
 }
@@ -297,5 +312,22 @@ mod tests {
         std::fs::write(dir.path().join("images.txt"), "1 1 0 0 0 0 0 0 1 a.png\n\n").unwrap();
         let e = load(dir.path()).unwrap_err().to_string();
         assert!(e.contains("OPENCV") && e.contains("undistort"), "{e}");
+    }
+
+    #[test]
+    fn images_txt_without_points2d_lines_or_with_bad_ids_is_an_error() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("cameras.txt"), "1 PINHOLE 640 480 500 500 320 240\n").unwrap();
+        let write = |t: &str| std::fs::write(dir.path().join("images.txt"), t).unwrap();
+        write("1 1 0 0 0 0 0 0 1 a.png\n2 1 0 0 0 0 0 1 1 b.png\n3 1 0 0 0 0 0 2 1 c.png\n");
+        let e = load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("line 2") && e.contains("POINTS2D"), "{e}");
+        write("x1 1 0 0 0 0 0 0 1 a.png\n\n");
+        assert!(load(dir.path()).unwrap_err().to_string().contains("image id 'x1'"));
+        write("1 1 0 0 0 0 0 0 1 a.png\n\n1 1 0 0 0 0 0 1 1 b.png\n\n");
+        assert!(load(dir.path()).unwrap_err().to_string().contains("appears twice"));
+        // Two lines per image, points present or empty: both cameras load.
+        write("1 1 0 0 0 0 0 0 1 a.png\n10.5 20 -1 30 40 7\n2 1 0 0 0 0 0 1 1 b.png\n\n");
+        assert_eq!(load(dir.path()).unwrap().len(), 2);
     }
 }

@@ -65,7 +65,7 @@ pub struct EvalArgs {
     /// recording.
     #[arg(long, value_name = "OUT.rrd")]
     pub rrd: Option<PathBuf>,
-    /// Print only the JSON line.
+    /// Print only the JSON line on stdout (no metrics table on stderr; progress notes stay).
     #[arg(long)]
     pub json: bool,
 }
@@ -145,9 +145,7 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
         let m = al.transform.to_mat4();
         apply_matrix(&mut gt, &m);
         total = m * total;
-        if !a.json {
-            describe_alignment(&al);
-        }
+        describe_alignment(&al);
         Some(al)
     } else {
         None
@@ -161,17 +159,13 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
             f.rms = Some(al.rms);
         }
         f.write(path)?;
-        if !a.json {
-            eprintln!("wrote the ground-truth transform to {} (read it back with --gt-transform {})", path.display(), path.display());
-        }
+        eprintln!("wrote the ground-truth transform to {} (read it back with --gt-transform {})", path.display(), path.display());
     }
     if let Some(m) = a.crop_to_gt {
         let (lo, hi) = padded_bounds(&gt, m);
         let before = pred.triangles.len();
         pred = crop_to_box(&pred, lo, hi);
-        if !a.json {
-            eprintln!("cropped the prediction to the ground truth's box + {m}: {} of {before} triangles kept", pred.triangles.len());
-        }
+        eprintln!("cropped the prediction to the ground truth's box + {m}: {} of {before} triangles kept", pred.triangles.len());
     }
     let d = Distances::measure(&pred, &gt, a.samples, 7);
     let report = d.report(a.threshold);
@@ -244,16 +238,12 @@ fn write_error_pictures(a: &EvalArgs, pred: &Mesh, gt: &Mesh, report: &anygs2mes
         let gt_out = gt_error_path(out);
         write_mesh(&precision, out)?;
         write_mesh(&recall, &gt_out)?;
-        if !a.json {
-            eprintln!("wrote {} (prediction by distance to the ground truth) and {} (ground truth by distance to the prediction)", out.display(), gt_out.display());
-        }
+        eprintln!("wrote {} (prediction by distance to the ground truth) and {} (ground truth by distance to the prediction)", out.display(), gt_out.display());
     }
     if let Some(rrd) = &a.rrd {
         let bytes = anygs2mesh::viz::error_recording(&precision, &recall, &map, &metrics_markdown(report))?;
         write_atomic(rrd, &bytes)?;
-        if !a.json {
-            eprintln!("wrote {} (open it with `rerun {}`)", rrd.display(), rrd.display());
-        }
+        eprintln!("wrote {} (open it with `rerun {}`)", rrd.display(), rrd.display());
     }
     Ok(())
 }

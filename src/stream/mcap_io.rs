@@ -155,119 +155,124 @@ fn priors_from_images(camera: &Camera, rgb: Option<Vec<u8>>, depth: Vec<f32>) ->
 
 /// Replays `path`, sending every scene and view to `emit` in recording order; a view that
 /// cannot be decoded is sent as [`Input::Rejected`]. Stops early (returning what it
-/// delivered) if `emit` returns false. A damaged file ends the replay with
-/// `stats.damaged` set; a file that is not MCAP at all is an error.
+/// delivered) if `emit` returns false. A damaged file is read around its damage (a damaged
+/// chunk is skipped, reading resumes at the next intact record; `stats.damaged` says
+/// where); a file that is not MCAP at all is an error.
 pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<ReplayStats> {
     let bytes = crate::error::read_file(path)?;
-    if !bytes.starts_with(b"\x89MCAP0\r\n") {
-        return Err(Error::input(path, "not an MCAP file (it does not start with the MCAP magic)"));
-    }
-    // A file cut off mid-write has no end magic: read what is there.
-    let opts = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
-    let stream = mcap::MessageStream::new_with_options(&bytes, opts)
-        .map_err(|e| Error::input(path, format!("not a readable MCAP file: {e}")))?;
     let mut st = ReplayStats::default();
     let mut pending: BTreeMap<u64, PendingView> = BTreeMap::new();
     let name = path.display().to_string();
-    for msg in stream {
-        let msg = match msg {
-            Ok(m) => m,
-            Err(e) => {
-                st.damaged = Some(format!(
-                    "{name}: damaged or truncated after {} messages ({} views delivered): {e}",
-                    st.messages, st.views
-                ));
-                break;
-            }
-        };
-        st.messages += 1;
-        let seq = msg.sequence as u64;
-        let topic = msg.channel.topic.as_str();
-        let reject = |reason: String| Input::Rejected { sequence: seq, reason: format!("{name}: {topic} sequence {seq}: {reason}") };
-        if topic == TOPIC_SCENE {
-            match decode_scene(&msg.data, &name) {
-                Ok(s) => {
-                    st.scenes += 1;
-                    if !emit(Input::Scene(s)) {
-                        return Ok(st);
-                    }
-                }
-                Err(r) => {
-                    st.rejected += 1;
-                    if !emit(reject(r)) {
-                        return Ok(st);
-                    }
-                }
-            }
-            continue;
-        }
-        let pv = pending.entry(seq).or_default();
-        let res: Result<(), String> = match topic {
-            TOPIC_VIEW => decode_view_info(&msg.data, format!("view_{seq:05}")).map(|c| pv.exact = Some(c)),
-            TOPIC_POSE => decode_pose(&msg.data).map(|p| pv.pose = Some(p)),
-            TOPIC_CALIBRATION => decode_calibration(&msg.data).map(|k| pv.intr = Some(k)),
-            TOPIC_RGB => decode_image(&msg.data).and_then(|im| {
-                if im.encoding != "rgb8" {
-                    return Err(format!("expected rgb8, got {}", im.encoding));
-                }
-                pv.rgb = Some(im.data.to_vec());
-                Ok(())
-            }),
-            TOPIC_DEPTH => decode_image(&msg.data).and_then(|im| {
-                if im.encoding != "32FC1" {
-                    return Err(format!("expected 32FC1, got {}", im.encoding));
-                }
-                pv.depth = Some(im.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect());
-                Ok(())
-            }),
-            _ => Ok(()), // other topics (our /mesh output, foreign channels) are not inputs
-        };
-        if let Err(r) = res {
-            pending.remove(&seq);
-            st.rejected += 1;
-            if !emit(reject(r)) {
-                return Ok(st);
-            }
-            continue;
-        }
-        let complete = pending.get(&seq).is_some_and(|p| p.pose.is_some() && p.intr.is_some());
-        if complete {
-            let p = pending.remove(&seq).unwrap();
-            let ((rot, centre), (w, h, k)) = (p.pose.unwrap(), p.intr.unwrap());
-            // The exact camera when the recording has it (ours do), else pose + calibration.
-            let camera = match p.exact {
-                Some(c) if c.width == w && c.height == h => c,
-                _ => Camera::from_cam_to_world(format!("view_{seq:05}"), w, h, k, rot, centre),
-            };
-            if let Err(m) = camera.validate() {
-                st.rejected += 1;
-                if !emit(reject(format!("invalid camera: {m}"))) {
-                    return Ok(st);
-                }
-                continue;
-            }
-            let priors = match p.depth {
-                Some(d) if d.len() == (w * h) as usize && p.rgb.as_ref().is_none_or(|r| r.len() == (w * h * 3) as usize) => {
-                    Some(priors_from_images(&camera, p.rgb, d))
-                }
-                Some(_) => {
-                    st.rejected += 1;
-                    if !emit(reject(format!("image size does not match the calibration ({w}x{h})"))) {
-                        return Ok(st);
-                    }
-                    continue;
-                }
-                None => None,
-            };
-            st.views += 1;
-            if !emit(Input::View(ViewFrame { sequence: seq, camera, priors })) {
-                return Ok(st);
-            }
-        }
+    let mut stopped = false;
+    // Damage-tolerant: a damaged chunk is skipped, the views after it still arrive.
+    let read = super::mcap_read::read_messages(&bytes, |msg| {
+        let go_on = on_message(msg, &mut st, &mut pending, &name, &mut emit);
+        stopped |= !go_on;
+        go_on
+    })
+    .map_err(|m| Error::input(path, m))?;
+    if stopped {
+        return Ok(st);
+    }
+    if let Some(first) = read.damage.first() {
+        let more = if read.damage.len() > 1 { format!(" and {} more damaged spots", read.damage.len() - 1) } else { String::new() };
+        st.damaged = Some(format!("{name}: damaged: {first}{more} ({} messages, {} views delivered; every intact view was read)", st.messages, st.views));
+    } else if read.truncated {
+        st.damaged = Some(format!("{name}: the file ends without its footer: cut off mid-write? ({} messages, {} views delivered)", st.messages, st.views));
     }
     for (seq, _) in pending {
         st.rejected += 1;
         emit(Input::Rejected { sequence: seq, reason: format!("{name}: view {seq} is incomplete (needs a pose and a calibration)") });
     }
     Ok(st)
+}
+
+/// One message of a replay: decodes it, completes views and hands scenes, views and
+/// rejections to `emit`. Returns false when `emit` wants no more.
+fn on_message(msg: super::mcap_read::RawMessage<'_>, st: &mut ReplayStats, pending: &mut BTreeMap<u64, PendingView>, name: &str, emit: &mut impl FnMut(Input) -> bool) -> bool {
+    st.messages += 1;
+    let seq = msg.sequence as u64;
+    let topic = msg.topic;
+    let reject = |reason: String| Input::Rejected { sequence: seq, reason: format!("{name}: {topic} sequence {seq}: {reason}") };
+    if topic == TOPIC_SCENE {
+        match decode_scene(&msg.data, &name) {
+            Ok(s) => {
+                st.scenes += 1;
+                if !emit(Input::Scene(s)) {
+                    return false;
+                }
+            }
+            Err(r) => {
+                st.rejected += 1;
+                if !emit(reject(r)) {
+                    return false;
+                }
+            }
+        }
+        return true;
+    }
+    let pv = pending.entry(seq).or_default();
+    let res: Result<(), String> = match topic {
+        TOPIC_VIEW => decode_view_info(&msg.data, format!("view_{seq:05}")).map(|c| pv.exact = Some(c)),
+        TOPIC_POSE => decode_pose(&msg.data).map(|p| pv.pose = Some(p)),
+        TOPIC_CALIBRATION => decode_calibration(&msg.data).map(|k| pv.intr = Some(k)),
+        TOPIC_RGB => decode_image(&msg.data).and_then(|im| {
+            if im.encoding != "rgb8" {
+                return Err(format!("expected rgb8, got {}", im.encoding));
+            }
+            pv.rgb = Some(im.data.to_vec());
+            Ok(())
+        }),
+        TOPIC_DEPTH => decode_image(&msg.data).and_then(|im| {
+            if im.encoding != "32FC1" {
+                return Err(format!("expected 32FC1, got {}", im.encoding));
+            }
+            pv.depth = Some(im.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect());
+            Ok(())
+        }),
+        _ => Ok(()), // other topics (our /mesh output, foreign channels) are not inputs
+    };
+    if let Err(r) = res {
+        pending.remove(&seq);
+        st.rejected += 1;
+        if !emit(reject(r)) {
+            return false;
+        }
+        return true;
+    }
+    let complete = pending.get(&seq).is_some_and(|p| p.pose.is_some() && p.intr.is_some());
+    if complete {
+        let p = pending.remove(&seq).unwrap();
+        let ((rot, centre), (w, h, k)) = (p.pose.unwrap(), p.intr.unwrap());
+        // The exact camera when the recording has it (ours do), else pose + calibration.
+        let camera = match p.exact {
+            Some(c) if c.width == w && c.height == h => c,
+            _ => Camera::from_cam_to_world(format!("view_{seq:05}"), w, h, k, rot, centre),
+        };
+        if let Err(m) = camera.validate() {
+            st.rejected += 1;
+            if !emit(reject(format!("invalid camera: {m}"))) {
+                return false;
+            }
+            return true;
+        }
+        let priors = match p.depth {
+            Some(d) if d.len() == (w * h) as usize && p.rgb.as_ref().is_none_or(|r| r.len() == (w * h * 3) as usize) => {
+                Some(priors_from_images(&camera, p.rgb, d))
+            }
+            Some(_) => {
+                st.rejected += 1;
+                if !emit(reject(format!("image size does not match the calibration ({w}x{h})"))) {
+                    return false;
+                }
+                return true;
+            }
+            None => None,
+        };
+        st.views += 1;
+        if !emit(Input::View(ViewFrame { sequence: seq, camera, priors })) {
+            return false;
+        }
+    }
+    true
 }

@@ -4,6 +4,7 @@
 
 pub mod ipc;
 pub mod mcap_io;
+pub mod mcap_read;
 pub mod messages;
 pub mod pipeline;
 pub mod proto;

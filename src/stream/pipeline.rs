@@ -41,7 +41,8 @@ pub trait Sink {
     /// Whether `on_step` needs the assembled mesh.
     fn needs_mesh(&self) -> bool;
     fn on_step(&mut self, step: &Step) -> Result<()>;
-    /// Called once at the end of the stream with the final mesh.
+    /// Called once at the end of the stream with the final mesh, when at least one view
+    /// was integrated.
     fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
         Ok(())
     }
@@ -58,6 +59,9 @@ pub struct PipelineReport {
     /// Why the source stopped early (a damaged file, a lost connection), if it did.
     /// Everything before it was integrated and handed to the sinks.
     pub source_error: Option<String>,
+    /// Why the session stopped taking views (the TSDF block budget), if it did. The views
+    /// before it were integrated and the final mesh holds them; the run failed.
+    pub session_error: Option<String>,
 }
 
 /// Pipeline settings.
@@ -131,11 +135,19 @@ pub fn run(
         }
         let src_res = src.join().map_err(|_| Error::Config("the source thread panicked".into()))?;
         let scenes = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
-        let session = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
+        let (session, fatal) = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
         report.scenes = scenes;
+        if let Some(e) = fatal {
+            tracing::error!("session stopped: {e}");
+            report.session_error = Some(e.to_string());
+        }
         let mesh = session.map(|s| s.mesh()).unwrap_or_default();
-        for s in sinks.iter_mut() {
-            s.finish(&mesh)?;
+        // A run that integrated nothing has nothing to finish: sinks that write files
+        // (the Rerun file) then leave an existing output untouched.
+        if report.views_integrated > 0 {
+            for s in sinks.iter_mut() {
+                s.finish(&mesh)?;
+            }
         }
         if let Some(e) = sink_err {
             return Err(e);
@@ -217,13 +229,16 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     Ok(scenes)
 }
 
+/// The session, and the error that made it stop taking views (the block budget), if any.
+type FusionOutcome = (Option<Reconstructor>, Option<Error>);
+
 fn fusion_stage(
     rx: Receiver<Fused>,
     tx: Sender<std::result::Result<FusedStep, (u64, String)>>,
     mut config: Option<SessionConfig>,
     adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
     want_mesh: bool,
-) -> Result<Option<Reconstructor>> {
+) -> Result<FusionOutcome> {
     let mut session: Option<Reconstructor> = None;
     for item in rx.iter() {
         match item {
@@ -260,13 +275,16 @@ fn fusion_stage(
                     adjust(&mut c);
                     session = Some(Reconstructor::new(c)?);
                     let sess = session.as_mut().unwrap();
-                    if !push(sess, v, render_ms, &tx, want_mesh) {
-                        break;
+                    match push(sess, v, render_ms, &tx, want_mesh) {
+                        Ok(true) => continue,
+                        Ok(false) => break,
+                        Err(e) => return Ok((session, Some(e))),
                     }
-                    continue;
                 };
-                if !push(sess, v, render_ms, &tx, want_mesh) {
-                    break;
+                match push(sess, v, render_ms, &tx, want_mesh) {
+                    Ok(true) => {}
+                    Ok(false) => break,
+                    Err(e) => return Ok((session, Some(e))),
                 }
             }
             Fused::Rejected(seq, r) => {
@@ -274,7 +292,7 @@ fn fusion_stage(
             }
         }
     }
-    Ok(session)
+    Ok((session, None))
 }
 
 /// Settings for a stream without a scene: sized from the first view's depth range.
@@ -293,7 +311,10 @@ fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
     }
 }
 
-fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>, want_mesh: bool) -> bool {
+/// Integrates one view and hands the step on. `Ok(false)` when the consumer is gone;
+/// `Err` for an error that ends the session (the block budget: every later view would
+/// need more blocks too); any other failure rejects just this view.
+fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>, want_mesh: bool) -> Result<bool> {
     let camera = v.camera.clone();
     let seq = v.sequence;
     let priors = v.priors.clone().expect("priors stage fills priors");
@@ -303,9 +324,10 @@ fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std:
             report.timings.priors_ms += render_ms;
             let fused_depth = sess.last_fused_depth().to_vec();
             let snapshot = want_mesh.then(|| sess.mesher().snapshot());
-            tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot })).is_ok()
+            Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot })).is_ok())
         }
-        Err(e) => tx.send(Err((seq, e.to_string()))).is_ok(),
+        Err(e @ Error::BlockBudget { .. }) => Err(e),
+        Err(e) => Ok(tx.send(Err((seq, e.to_string()))).is_ok()),
     }
 }
 

@@ -25,6 +25,9 @@ pub enum RerunTarget {
 /// Logs every step to Rerun.
 pub struct RerunSink {
     rec: rerun::RecordingStream,
+    /// For a file target: the temporary file being written and the final name it is
+    /// renamed to by `finish` (a run that fails leaves an existing recording untouched).
+    file: Option<(PathBuf, PathBuf)>,
 }
 
 pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
@@ -34,8 +37,16 @@ pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
 impl RerunSink {
     pub fn new(target: &RerunTarget) -> Result<Self> {
         let b = rerun::RecordingStreamBuilder::new("anygs2mesh");
+        let mut file = None;
         let rec = match target {
-            RerunTarget::File(p) => b.save(p).map_err(rr)?,
+            RerunTarget::File(p) => {
+                let dir = p.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+                let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "recording.rrd".into());
+                let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+                let rec = b.save(&tmp).map_err(rr)?;
+                file = Some((tmp, p.clone()));
+                rec
+            }
             RerunTarget::Connect(url) => match url {
                 Some(u) => b.connect_grpc_opts(u.clone()).map_err(rr)?,
                 None => b.connect_grpc().map_err(rr)?,
@@ -43,7 +54,7 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rr)?,
         };
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_DOWN()).map_err(rr)?;
-        Ok(RerunSink { rec })
+        Ok(RerunSink { rec, file })
     }
 
     fn depth(&self, path: &str, d: &[f32], w: u32, h: u32) -> Result<()> {
@@ -92,7 +103,22 @@ impl Sink for RerunSink {
     }
 
     fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
-        self.rec.flush_blocking().map_err(rr)
+        self.rec.flush_blocking().map_err(rr)?;
+        if let Some((tmp, path)) = self.file.take() {
+            self.rec.disconnect();
+            std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for RerunSink {
+    /// A recording that was never finished (the run failed) is removed.
+    fn drop(&mut self) {
+        if let Some((tmp, _)) = self.file.take() {
+            self.rec.disconnect();
+            let _ = std::fs::remove_file(tmp);
+        }
     }
 }
 
