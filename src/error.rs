@@ -53,8 +53,10 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>> {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write as _;
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    let Some(tmp) = staging_path(path) else {
+        // A pipe or a device: written in place.
+        return std::fs::write(path, bytes).map_err(|e| Error::io(path, e));
+    };
     let res = std::fs::File::create(&tmp)
         .and_then(|mut f| {
             f.write_all(bytes)?;
@@ -73,4 +75,15 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         return Err(Error::io(path, e));
     }
     Ok(())
+}
+
+/// The temporary name beside `path` to write it under before a rename, or `None` when
+/// `path` exists and is not a regular file (a pipe or a device is written in place).
+pub fn staging_path(path: &Path) -> Option<std::path::PathBuf> {
+    if std::fs::metadata(path).is_ok_and(|m| !m.is_file()) {
+        return None;
+    }
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "out".into());
+    Some(dir.join(format!(".{name}.tmp-{}", std::process::id())))
 }

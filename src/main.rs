@@ -621,6 +621,9 @@ fn run_pipeline(
     if let Some(e) = report.session_error {
         bail!("{e}\n(the {n} views before it were integrated and written to {})", sinks_args.out.display());
     }
+    if let Some(e) = report.record_error {
+        bail!("the session log failed: {e}\n(the session went on: all {n} views were integrated and written to {})", sinks_args.out.display());
+    }
     if let Some(e) = report.source_error {
         bail!("the input stopped early: {e}\n(the {n} views before it were integrated and written to {})", sinks_args.out.display());
     }
@@ -939,15 +942,32 @@ fn main() -> Result<()> {
         Command::Record(a) => {
             let scene = load(&a.scene)?;
             let cams = cameras(&a.cameras, &scene)?;
-            let mut r = Recorder::create(&a.out)?;
-            r.write_scene(&scene, 0, 0)?;
-            let settings = anygs2mesh::render::RenderSettings::default();
-            for (i, camera) in cams.into_iter().enumerate() {
-                let priors = (!a.no_priors).then(|| render(&scene, &camera, &settings));
-                // 100 ms apart on the log timeline.
-                r.write_view(&ViewFrame { sequence: i as u64, camera, priors }, (i as u64 + 1) * 100_000_000)?;
+            // Written under a temporary name and renamed when complete (a special file such
+            // as a pipe is written in place).
+            let staging = anygs2mesh::error::staging_path(&a.out);
+            let target = staging.clone().unwrap_or_else(|| a.out.clone());
+            let write = || -> Result<()> {
+                let mut r = Recorder::create(&target)?;
+                r.write_scene(&scene, 0, 0)?;
+                let settings = anygs2mesh::render::RenderSettings::default();
+                for (i, camera) in cams.into_iter().enumerate() {
+                    let priors = (!a.no_priors).then(|| render(&scene, &camera, &settings));
+                    // 100 ms apart on the log timeline.
+                    r.write_view(&ViewFrame { sequence: i as u64, camera, priors }, (i as u64 + 1) * 100_000_000)?;
+                }
+                r.finish()?;
+                Ok(())
+            };
+            let res = write().and_then(|_| match &staging {
+                Some(tmp) => std::fs::rename(tmp, &a.out).with_context(|| format!("renaming {} to {}", tmp.display(), a.out.display())),
+                None => Ok(()),
+            });
+            if let Err(e) = res {
+                if let Some(tmp) = &staging {
+                    let _ = std::fs::remove_file(tmp);
+                }
+                return Err(e);
             }
-            r.finish()?;
             let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
             eprintln!("wrote {} ({:.2} MB)", a.out.display(), size as f64 / 1e6);
         }

@@ -162,6 +162,15 @@ fn failed_runs_leave_existing_outputs_untouched_and_fail() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("cannot create the folder"), "{err}");
     assert!(!err.contains("views in"), "no view should have been processed: {err}");
+    // A full disk (Linux's /dev/full) is an error naming the file, never a panic.
+    if Path::new("/dev/full").exists() {
+        for args in [vec!["record", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/dev/full"], vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", out.to_str().unwrap(), "--record", "/dev/full"]] {
+            let o = run(&args);
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success() && err.contains("/dev/full") && !err.contains("panicked"), "{args:?}: {err}");
+        }
+        assert_eq!(std::fs::read(&out).unwrap(), before);
+    }
     // No temporary files are left behind by the runs above.
     let leftovers: Vec<_> = std::fs::read_dir(d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");

@@ -34,7 +34,9 @@ pub const TOPIC_VIEW: &str = "/camera/view";
 /// Writes an MCAP recording.
 pub struct Recorder {
     path: PathBuf,
-    w: mcap::Writer<BufWriter<File>>,
+    /// `None` after a write error: the mcap writer is then forgotten, not dropped (its
+    /// `Drop` finishes the file and panics on a writer left broken by the failed write).
+    w: Option<mcap::Writer<BufWriter<File>>>,
     channels: HashMap<&'static str, u16>,
 }
 
@@ -50,7 +52,8 @@ impl Recorder {
             .create(BufWriter::new(file))
             .map_err(mcap_err)?;
         let mut channels = HashMap::new();
-        for (topic, schema) in [
+        let mut declare = |w: &mut mcap::Writer<BufWriter<File>>| -> mcap::McapResult<()> {
+            for (topic, schema) in [
             (TOPIC_SCENE, "anygs2mesh.GaussianScene"),
             (TOPIC_POSE, "foxglove.FrameTransform"),
             (TOPIC_RGB, "foxglove.RawImage"),
@@ -59,20 +62,39 @@ impl Recorder {
             (TOPIC_MESH, "foxglove.SceneUpdate"),
             (TOPIC_VIEW, "anygs2mesh.ViewInfo"),
         ] {
-            let sid = w.add_schema(schema, "protobuf", &descriptor_set_for(schema)).map_err(mcap_err)?;
-            let cid = w.add_channel(sid, topic, "protobuf", &BTreeMap::new()).map_err(mcap_err)?;
-            channels.insert(topic, cid);
+                let sid = w.add_schema(schema, "protobuf", &descriptor_set_for(schema))?;
+                let cid = w.add_channel(sid, topic, "protobuf", &BTreeMap::new())?;
+                channels.insert(topic, cid);
+            }
+            Ok(())
+        };
+        if let Err(e) = declare(&mut w) {
+            // Not dropped: the mcap writer's Drop panics once a write has failed.
+            std::mem::forget(w);
+            return Err(mcap_err(e));
         }
-        Ok(Recorder { path: path.to_path_buf(), w, channels })
+        Ok(Recorder { path: path.to_path_buf(), w: Some(w), channels })
+    }
+
+    /// Runs `f` on the writer; a failure (a full disk) disables the recorder for good.
+    fn with_writer(&mut self, f: impl FnOnce(&mut mcap::Writer<BufWriter<File>>) -> mcap::McapResult<()>) -> Result<()> {
+        let Some(w) = self.w.as_mut() else {
+            return Err(Error::input(&self.path, "the recording stopped after an earlier write error"));
+        };
+        if let Err(e) = f(w) {
+            std::mem::forget(self.w.take());
+            return Err(Error::input(&self.path, format!("MCAP write error: {e}")));
+        }
+        Ok(())
     }
 
     fn put(&mut self, topic: &str, sequence: u64, t_ns: u64, data: &[u8]) -> Result<()> {
         let header = mcap::records::MessageHeader { channel_id: self.channels[topic], sequence: sequence as u32, log_time: t_ns, publish_time: t_ns };
-        self.w.write_to_known_channel(&header, data).map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))
+        self.with_writer(|w| w.write_to_known_channel(&header, data))
     }
 
     fn end_chunk(&mut self) -> Result<()> {
-        self.w.flush().map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))
+        self.with_writer(|w| w.flush())
     }
 
     pub fn write_scene(&mut self, scene: &GaussianScene, sequence: u64, t_ns: u64) -> Result<()> {
@@ -101,7 +123,11 @@ impl Recorder {
 
     /// Writes the summary and closes the file.
     pub fn finish(mut self) -> Result<()> {
-        self.w.finish().map_err(|e| Error::input(&self.path, format!("MCAP write error: {e}")))?;
+        self.with_writer(|w| w.finish().map(|_| ()))?;
+        // Make the log durable: it is the crash-recovery record of the session.
+        if let Some(w) = self.w.take() {
+            w.into_inner().into_inner().map_err(|e| Error::io(&self.path, e.into_error()))?.sync_all().map_err(|e| Error::io(&self.path, e))?;
+        }
         Ok(())
     }
 }

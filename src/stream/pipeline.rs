@@ -62,6 +62,9 @@ pub struct PipelineReport {
     /// Why the session stopped taking views (the TSDF block budget), if it did. The views
     /// before it were integrated and the final mesh holds them; the run failed.
     pub session_error: Option<String>,
+    /// Why the session log (`--record`) stopped being written, if it did (a full disk);
+    /// the session itself went on.
+    pub record_error: Option<String>,
 }
 
 /// Pipeline settings.
@@ -134,7 +137,8 @@ pub fn run(
             }
         }
         let src_res = src.join().map_err(|_| Error::Config("the source thread panicked".into()))?;
-        let scenes = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
+        let (scenes, record_error) = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
+        report.record_error = record_error;
         let (session, fatal) = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
         report.scenes = scenes;
         if let Some(e) = fatal {
@@ -162,7 +166,20 @@ pub fn run(
     })
 }
 
-fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold: usize, mut record: Option<Recorder>) -> Result<u64> {
+/// The priors stage: records every input (when asked), holds views until a scene, renders
+/// priors. Returns the scenes seen and the recording's failure, if it failed: a failed
+/// recording (a full disk) stops recording, never the session.
+fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold: usize, mut record: Option<Recorder>) -> Result<(u64, Option<String>)> {
+    let mut record_error: Option<String> = None;
+    let mut log = |record: &mut Option<Recorder>, f: &mut dyn FnMut(&mut Recorder) -> Result<()>| {
+        if let Some(r) = record.as_mut()
+            && let Err(e) = f(r)
+        {
+            tracing::error!("recording stopped: {e}");
+            record_error.get_or_insert(e.to_string());
+            *record = None;
+        }
+    };
     let mut scene: Option<Arc<GaussianScene>> = None;
     let mut held: Vec<ViewFrame> = vec![];
     let mut scenes = 0;
@@ -180,9 +197,7 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     for input in rx.iter() {
         match input {
             Input::Scene(s) => {
-                if let Some(r) = record.as_mut() {
-                    r.write_scene(&s, scenes, now())?;
-                }
+                log(&mut record, &mut |r| r.write_scene(&s, scenes, now()));
                 scenes += 1;
                 let s = Arc::new(s);
                 scene = Some(s.clone());
@@ -196,9 +211,7 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
                 }
             }
             Input::View(v) => {
-                if let Some(r) = record.as_mut() {
-                    r.write_view(&v, now())?;
-                }
+                log(&mut record, &mut |r| r.write_view(&v, now()));
                 if scene.is_none() && v.priors.is_none() {
                     if held.len() < hold {
                         tracing::info!("view {} arrived before any scene: held until the scene arrives", v.sequence);
@@ -223,10 +236,12 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     for v in held {
         let _ = tx.send(Fused::Rejected(v.sequence, "the stream ended before any scene arrived".into()));
     }
-    if let Some(r) = record {
-        r.finish()?;
+    if let Some(r) = record
+        && let Err(e) = r.finish()
+    {
+        record_error.get_or_insert(e.to_string());
     }
-    Ok(scenes)
+    Ok((scenes, record_error))
 }
 
 /// The session, and the error that made it stop taking views (the block budget), if any.
