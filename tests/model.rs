@@ -225,6 +225,34 @@ fn weights_round_trip_with_their_config() {
     // a file written with another config does not load into a mismatched tree silently
     let e = weights::load(&dir.path().join("missing"), Device::flex()).unwrap_err().to_string();
     assert!(e.contains("cannot open"), "{e}");
+
+    // An absurd width in the config is refused before a network is built from it, and a
+    // non-finite weight is named.
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let rewrite = |header: &serde_json::Value, data: &[u8], name: &str| {
+        let h = serde_json::to_vec(header).unwrap();
+        let mut out = (h.len() as u64).to_le_bytes().to_vec();
+        out.extend(h);
+        out.extend(data);
+        let p = dir.path().join(name);
+        std::fs::write(&p, out).unwrap();
+        p
+    };
+    let mut wide = header.clone();
+    let cfg = wide["__metadata__"][weights::CONFIG_KEY].as_str().unwrap().to_string();
+    let mut c: serde_json::Value = serde_json::from_str(&cfg).unwrap();
+    c["dim"] = serde_json::json!(1 << 20);
+    c["heads"] = serde_json::json!(1 << 10);
+    wide["__metadata__"][weights::CONFIG_KEY] = serde_json::Value::String(c.to_string());
+    let e = weights::load(&rewrite(&wide, &bytes[8 + n..], "wide"), Device::flex()).unwrap_err().to_string();
+    assert!(e.contains("wide") && e.contains("config says dim 1048576"), "{e}");
+    let (name, t) = header.as_object().unwrap().iter().find(|(k, t)| *k != "__metadata__" && t["dtype"] == "F32").unwrap();
+    let at = t["data_offsets"][0].as_u64().unwrap() as usize;
+    let mut data = bytes[8 + n..].to_vec();
+    data[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let e = weights::load(&rewrite(&header, &data, "nan"), Device::flex()).unwrap_err().to_string();
+    assert!(e.contains(&format!("tensor '{name}' holds a non-finite value at element 0")), "{e}");
 }
 
 /// Writes `net`'s parameters as a PyTorch-layout checkpoint with the public key names.

@@ -55,6 +55,37 @@ pub fn read_metadata(path: &Path) -> Result<serde_json::Map<String, serde_json::
     Ok(v.get("__metadata__").and_then(|m| m.as_object()).cloned().unwrap_or_default())
 }
 
+/// Checks a weight file's tensors before a network is built from its config: the data
+/// section must hold at least the GSRT's attention weights the config implies (so an
+/// absurd width in the config is an error here, not an allocation), and every F32 tensor
+/// must be finite (the first non-finite value is named by tensor and element).
+pub fn check_tensors(path: &Path, config: &ModelConfig) -> Result<(), ModelError> {
+    let bytes = std::fs::read(path).map_err(|e| werr(path, format!("cannot read: {e}")))?;
+    let n = u64::from_le_bytes(bytes.get(..8).and_then(|b| b.try_into().ok()).ok_or_else(|| werr(path, "truncated header"))?) as usize;
+    let data = bytes.get(8 + n..).ok_or_else(|| werr(path, "header length does not fit the file"))?;
+    // Each of the 2 x gsrt_depth transformer blocks holds qkv (3 dim^2) and proj (dim^2).
+    let floor = 4.0 * 4.0 * (config.dim as f64).powi(2) * 2.0 * config.gsrt_depth as f64;
+    if (data.len() as f64) < floor {
+        return Err(werr(
+            path,
+            format!("config says dim {} and gsrt_depth {}: at least {floor:.0} bytes of tensors, the file holds {}", config.dim, config.gsrt_depth, data.len()),
+        ));
+    }
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).map_err(|e| werr(path, format!("header JSON at offset 8: {e}")))?;
+    for (name, t) in header.as_object().into_iter().flatten() {
+        if name == "__metadata__" || t.get("dtype").and_then(|d| d.as_str()) != Some("F32") {
+            continue;
+        }
+        let off: Vec<usize> = t.get("data_offsets").and_then(|o| o.as_array()).map(|a| a.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect()).unwrap_or_default();
+        let [a, b] = off[..] else { return Err(werr(path, format!("tensor '{name}': no data_offsets"))) };
+        let slice = data.get(a..b).ok_or_else(|| werr(path, format!("tensor '{name}': data_offsets {a}..{b} outside the {}-byte data section", data.len())))?;
+        if let Some(i) = slice.chunks_exact(4).position(|c| !f32::from_le_bytes(c.try_into().unwrap()).is_finite()) {
+            return Err(werr(path, format!("tensor '{name}' holds a non-finite value at element {i}")));
+        }
+    }
+    Ok(())
+}
+
 /// The config stored in an own weight file.
 pub fn read_config(path: &Path) -> Result<ModelConfig, ModelError> {
     let meta = read_metadata(path)?;
@@ -86,6 +117,7 @@ fn describe(r: &ApplyResult) -> String {
 /// Loads an own weight file onto `device`.
 pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
     let config = read_config(path)?;
+    check_tensors(path, &config)?;
     let mut net = Network::new(config, device)?;
     let mut store = SafetensorsStore::from_file(path).allow_partial(true).map_indices_contiguous(false);
     let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e:?}")))?;
