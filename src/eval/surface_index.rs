@@ -165,13 +165,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn closest_point_agrees_with_the_f32_distance() {
-        let (a, b, c) = (DVec3::ZERO, DVec3::X, DVec3::Y);
-        for p in [DVec3::new(0.2, 0.2, 0.5), DVec3::new(-1.0, 0.0, 0.0), DVec3::new(1.0, 1.0, 0.0), DVec3::new(0.5, -2.0, 1.0)] {
-            let d64 = (p - closest_point_on_triangle(p, a, b, c)).length();
-            let d32 = super::super::point_triangle_distance(p.as_vec3(), a.as_vec3(), b.as_vec3(), c.as_vec3());
-            assert!((d64 - d32 as f64).abs() < 1e-6, "{p}: {d64} vs {d32}");
+    fn closest_point_matches_a_brute_force_search() {
+        let (a, b, c) = (DVec3::new(0.1, -0.2, 0.3), DVec3::new(1.2, 0.1, -0.1), DVec3::new(0.3, 0.9, 0.4));
+        let n = 300;
+        let grid: Vec<DVec3> = (0..=n).flat_map(|i| (0..=n - i).map(move |j| a + (b - a) * (i as f64 / n as f64) + (c - a) * (j as f64 / n as f64))).collect();
+        // Points over the face, beyond every edge and every vertex.
+        for p in [DVec3::new(0.5, 0.3, 0.8), DVec3::new(-1.0, -1.0, 0.0), DVec3::new(2.0, 0.0, 0.0), DVec3::new(0.2, 2.0, 0.5), DVec3::new(0.7, -1.0, 0.2), DVec3::new(1.0, 1.0, 1.0)] {
+            let q = closest_point_on_triangle(p, a, b, c);
+            let brute = grid.iter().map(|g| (p - *g).length()).fold(f64::MAX, f64::min);
+            let d = (p - q).length();
+            // Never farther than the best grid point, never closer than it by more than a cell.
+            assert!(d <= brute + 1e-12 && d >= brute - 0.01, "{p}: {d} vs brute force {brute}");
+            assert!((super::super::point_triangle_distance(p.as_vec3(), a.as_vec3(), b.as_vec3(), c.as_vec3()) as f64 - d).abs() < 1e-6);
         }
+        // A degenerate triangle gives a point on it, not NaN.
+        assert!(closest_point_on_triangle(DVec3::ONE, DVec3::ZERO, DVec3::ZERO, DVec3::ZERO).is_finite());
     }
 
     #[test]
