@@ -16,7 +16,7 @@ use anygs2mesh::stream::{Input, SessionConfig, ViewFrame, describe_settings};
 use anygs2mesh::viz::{RerunSink, RerunTarget};
 use std::sync::atomic::{AtomicBool, Ordering};
 use anygs2mesh::synth;
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, CommandFactory, FromArgMatches, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -760,7 +760,11 @@ fn main() -> Result<()> {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
         .init();
-    let cli = Cli::parse();
+    // Negative numbers are values, not flags (`--threshold -1` reaches its check and gets
+    // a message about the value instead of "unexpected argument").
+    let negative_ok = |c: clap::Command| c.mut_args(|a| if a.get_action().takes_values() { a.allow_negative_numbers(true) } else { a });
+    let matches = Cli::command().mut_subcommands(negative_ok).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     match cli.command {
         Command::Mesh(a) => {
             let scene = load(&a.scene)?;

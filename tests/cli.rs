@@ -88,12 +88,24 @@ fn errors_are_clear_and_fail_the_command() {
         (vec!["--orbit", "4", "--fov", "-5"], "--fov -5"),
         (vec!["--orbit", "100000000"], "--orbit 100000000"),
         (vec!["--orbit", "4", "--resolution", "64xabc"], "'abc' is not a whole number"),
+
     ] {
         let mut a = vec!["render", scene.to_str().unwrap()];
         a.extend(args.iter());
         let o = run(&a);
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
+    }
+    // Fusion settings name the flag and the value (negative numbers parse without '=').
+    for (args, needle) in [
+        (vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"),
+        (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001"),
+    ] {
+        let mut a = vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/tmp/never-written.ply"];
+        a.extend(args.iter());
+        let o = run(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle) && !err.contains("TsdfConfig"), "{args:?}: {err}");
     }
 }
 

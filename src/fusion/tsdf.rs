@@ -70,23 +70,29 @@ impl TsdfConfig {
         }
     }
 
-    /// Checks the values are usable.
+    /// Checks the values are usable; the error names the setting (by its command-line
+    /// flag) and the value.
     pub fn validate(&self) -> Result<()> {
-        let ok = self.voxel_size.is_finite()
-            && self.voxel_size > 0.0
-            && self.truncation.is_finite()
-            && self.truncation >= self.voxel_size
-            && self.max_weight >= 1.0
-            && self.depth_min >= 0.0
-            && self.depth_max > self.depth_min
-            && self.max_blocks > 0;
-        if ok {
-            Ok(())
-        } else {
-            Err(Error::Config(format!(
-                "TSDF settings {self:?}: need voxel > 0, truncation >= voxel, max weight >= 1, 0 <= depth_min < depth_max, max_blocks > 0"
-            )))
+        let bad = |flag: &str, v: String, need: &str| Err(Error::Config(format!("{flag} {v}: {need}")));
+        if !(self.voxel_size.is_finite() && self.voxel_size > 0.0) {
+            return bad("--voxel-size", self.voxel_size.to_string(), "must be a finite size > 0 (scene units)");
         }
+        if !(self.truncation.is_finite() && self.truncation >= self.voxel_size) {
+            return bad("--truncation", self.truncation.to_string(), &format!("must be finite and at least the voxel size {}", self.voxel_size));
+        }
+        if !(self.max_weight >= 1.0) {
+            return bad("--max-weight", self.max_weight.to_string(), "must be at least 1");
+        }
+        if !(self.depth_min >= 0.0 && self.depth_min.is_finite()) {
+            return bad("depth_min", self.depth_min.to_string(), "must be a finite depth >= 0");
+        }
+        if !(self.depth_max > self.depth_min) {
+            return bad("--depth-max", self.depth_max.to_string(), &format!("must be above the near limit {}", self.depth_min));
+        }
+        if self.max_blocks == 0 {
+            return bad("--max-blocks", "0".into(), "at least one block is needed");
+        }
+        Ok(())
     }
 }
 

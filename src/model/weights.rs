@@ -34,7 +34,7 @@ pub fn save(net: &Network, path: &Path) -> Result<(), ModelError> {
         std::fs::create_dir_all(dir).map_err(|e| werr(path, e.to_string()))?;
     }
     let mut store = SafetensorsStore::from_file(path).metadata(CONFIG_KEY, json).metadata(FORMAT_KEY, FORMAT_VERSION).overwrite(true);
-    net.net.clone().valid().save_into(&mut store).map_err(|e| werr(path, format!("{e:?}")))
+    net.net.clone().valid().save_into(&mut store).map_err(|e| werr(path, format!("{e}")))
 }
 
 /// The `__metadata__` map of a safetensors file (the header is parsed here, so a bad file
@@ -120,7 +120,7 @@ pub fn load(path: &Path, device: Device) -> Result<Network, ModelError> {
     check_tensors(path, &config)?;
     let mut net = Network::new(config, device)?;
     let mut store = SafetensorsStore::from_file(path).allow_partial(true).map_indices_contiguous(false);
-    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e:?}")))?;
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e}")))?;
     if !r.errors.is_empty() || !r.missing.is_empty() {
         let missing: Vec<&str> = r.missing.iter().map(|(k, _)| k.as_str()).collect();
         return Err(werr(path, format!("does not match its own config: missing {missing:?}{}", describe(&r))));
@@ -149,7 +149,7 @@ pub fn load_upgrading(path: &Path, device: Device) -> Result<(Network, Vec<Strin
         .allow_partial(true)
         .map_indices_contiguous(false)
         .with_predicate(|p, _| !CHANGED_IN_FORMAT_2.iter().any(|c| p.starts_with(c)));
-    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("format 1 upgrade: {e:?}")))?;
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("format 1 upgrade: {e}")))?;
     if !r.errors.is_empty() {
         return Err(werr(path, format!("format 1 upgrade:{}", describe(&r))));
     }
@@ -211,7 +211,7 @@ pub fn import(net: &mut Network, path: &Path, kind: Checkpoint) -> Result<Import
     for (from, to) in remapping(kind) {
         store = store.with_key_remapping(from, to);
     }
-    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e:?}")))?;
+    let r = net.net.load_from(&mut store).map_err(|e| werr(path, format!("{e}")))?;
     if !r.errors.is_empty() {
         return Err(werr(path, format!("{} tensor(s) do not fit this config (check `--config`):{}", r.errors.len(), describe(&r))));
     }
