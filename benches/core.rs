@@ -31,9 +31,7 @@ fn bench_render(c: &mut Criterion) {
     g.sample_size(10).measurement_time(Duration::from_secs(6));
     for (w, h) in [(640u32, 480u32), (1600, 1200)] {
         let cam = cams(&s, 8, w, h).swap_remove(3);
-        g.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &cam, |b, cam| {
-            b.iter(|| render(&s, cam, &RenderSettings::default()))
-        });
+        g.bench_with_input(BenchmarkId::from_parameter(format!("{w}x{h}")), &cam, |b, cam| b.iter(|| render(&s, cam, &RenderSettings::default())));
     }
     g.finish();
 }
@@ -72,9 +70,7 @@ fn bench_fusion(c: &mut Criterion) {
             b.iter_batched_ref(|| tsdf.clone(), |t| t.integrate(&cam, &depth, Some(&rgb)).unwrap(), criterion::BatchSize::LargeInput)
         });
         let mut warm = tsdf.clone();
-        g.bench_function(BenchmarkId::new("integrate_view_cache_warm", format!("{w}x{h}")), |b| {
-            b.iter(|| warm.integrate(&cam, &depth, Some(&rgb)).unwrap())
-        });
+        g.bench_function(BenchmarkId::new("integrate_view_cache_warm", format!("{w}x{h}")), |b| b.iter(|| warm.integrate(&cam, &depth, Some(&rgb)).unwrap()));
         let mut t2 = tsdf.clone();
         let rep = t2.integrate(&cam, &depth, Some(&rgb)).unwrap();
         g.bench_function(BenchmarkId::new("remesh_dirty_blocks", format!("{w}x{h}")), |b| {

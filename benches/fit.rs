@@ -17,8 +17,8 @@
 use anygs2mesh::fit::dataset::FitView;
 use anygs2mesh::fit::{FitConfig, Fitter, init};
 use anygs2mesh::render::grad::GaussianParams;
-use rand::SeedableRng;
 use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
+use rand::SeedableRng;
 use std::time::Instant;
 
 fn views() -> Vec<FitView> {
@@ -26,7 +26,8 @@ fn views() -> Vec<FitView> {
     photo::normalize_mesh(&mut object);
     let room = photo::room_mesh();
     let (to, tr) = photo::scene_textures(3);
-    let surfaces = [Surface { mesh: &object, texture: to, specular: 0.35, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
+    let surfaces =
+        [Surface { mesh: &object, texture: to, specular: 0.35, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
     photo::photo_cameras(&PhotoSpec { views: 16, width: 256, height: 256, ..Default::default() })
         .into_iter()
         .map(|camera| {

@@ -57,49 +57,49 @@ fn main() {
     println!("| resolution | mode | views | views/s | latency median (ms) | latency p90 (ms) | render | fusion | meshing (ms, median) |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for &(w, h) in sizes {
-      for closed_loop in [true, false] {
-        let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, ..Default::default() });
-        let sent = Arc::new(Mutex::new(HashMap::new()));
-        let name = format!("a2m-bench-{}-{w}", std::process::id());
-        let (done_tx, done_rx) = crossbeam::channel::unbounded();
-        let mut timed = Timed { sent: sent.clone(), done: done_tx, publisher: MeshPublisher::new(&name).unwrap(), latencies: vec![], stages: vec![] };
-        let stop = AtomicBool::new(false);
-        let sc = scene.clone();
-        let t = Instant::now();
-        {
-            let mut sinks: Vec<Box<dyn Sink + '_>> = vec![Box::new(&mut timed)];
-            pipeline::run(
-                move |tx, stop| {
-                    tx.send(Input::Scene(sc)).ok();
-                    for (i, c) in cams.into_iter().enumerate() {
-                        if stop.load(Ordering::SeqCst) {
-                            break;
+        for closed_loop in [true, false] {
+            let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, ..Default::default() });
+            let sent = Arc::new(Mutex::new(HashMap::new()));
+            let name = format!("a2m-bench-{}-{w}", std::process::id());
+            let (done_tx, done_rx) = crossbeam::channel::unbounded();
+            let mut timed = Timed { sent: sent.clone(), done: done_tx, publisher: MeshPublisher::new(&name).unwrap(), latencies: vec![], stages: vec![] };
+            let stop = AtomicBool::new(false);
+            let sc = scene.clone();
+            let t = Instant::now();
+            {
+                let mut sinks: Vec<Box<dyn Sink + '_>> = vec![Box::new(&mut timed)];
+                pipeline::run(
+                    move |tx, stop| {
+                        tx.send(Input::Scene(sc)).ok();
+                        for (i, c) in cams.into_iter().enumerate() {
+                            if stop.load(Ordering::SeqCst) {
+                                break;
+                            }
+                            sent.lock().unwrap().insert(i as u64, Instant::now());
+                            tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
+                            // Closed loop: one view in flight, so latency has no queueing in it.
+                            if closed_loop {
+                                let _ = done_rx.recv();
+                            }
                         }
-                        sent.lock().unwrap().insert(i as u64, Instant::now());
-                        tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
-                        // Closed loop: one view in flight, so latency has no queueing in it.
-                        if closed_loop {
-                            let _ = done_rx.recv();
-                        }
-                    }
-                    Ok(())
-                },
-                PipelineConfig::default(),
-                &mut sinks,
-                &stop,
-            )
-            .unwrap();
+                        Ok(())
+                    },
+                    PipelineConfig::default(),
+                    &mut sinks,
+                    &stop,
+                )
+                .unwrap();
+            }
+            let secs = t.elapsed().as_secs_f64();
+            let n = timed.latencies.len();
+            let mut lat = timed.latencies.clone();
+            let med = median(&mut lat);
+            let p90 = lat[(lat.len() * 9 / 10).min(lat.len() - 1)];
+            let col = |k: usize| median(&mut timed.stages.iter().map(|s| s[k]).collect::<Vec<_>>());
+            let (pr, fu, me) = (col(0), col(2), col(3));
+            let mode = if closed_loop { "one view in flight" } else { "all views queued" };
+            println!("| {w}x{h} | {mode} | {n} | {:.2} | {med:.0} | {p90:.0} | {pr:.0} | {fu:.0} | {me:.0} |", n as f64 / secs);
         }
-        let secs = t.elapsed().as_secs_f64();
-        let n = timed.latencies.len();
-        let mut lat = timed.latencies.clone();
-        let med = median(&mut lat);
-        let p90 = lat[(lat.len() * 9 / 10).min(lat.len() - 1)];
-        let col = |k: usize| median(&mut timed.stages.iter().map(|s| s[k]).collect::<Vec<_>>());
-        let (pr, fu, me) = (col(0), col(2), col(3));
-        let mode = if closed_loop { "one view in flight" } else { "all views queued" };
-        println!("| {w}x{h} | {mode} | {n} | {:.2} | {med:.0} | {p90:.0} | {pr:.0} | {fu:.0} | {me:.0} |", n as f64 / secs);
-      }
     }
 }
 

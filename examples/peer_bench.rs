@@ -39,12 +39,7 @@ fn main() -> anyhow::Result<()> {
         let d = r.masked_depth(DepthChoice::Median);
         write_npy_f32(&out.join(format!("depth_{i:03}.npy")), &[h as usize, w as usize], &d)?;
         write_npy_f32(&out.join(format!("color_{i:03}.npy")), &[h as usize, w as usize, 3], &r.rgb)?;
-        let m = glam::Mat4::from_cols(
-            c.rotation.x_axis.extend(0.0),
-            c.rotation.y_axis.extend(0.0),
-            c.rotation.z_axis.extend(0.0),
-            c.translation.extend(1.0),
-        );
+        let m = glam::Mat4::from_cols(c.rotation.x_axis.extend(0.0), c.rotation.y_axis.extend(0.0), c.rotation.z_axis.extend(0.0), c.translation.extend(1.0));
         let rows: Vec<[f32; 4]> = (0..4).map(|k| m.row(k).to_array()).collect();
         cam_json.push(serde_json::json!({"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy, "width": w, "height": h, "world_to_camera": rows}));
         views.push((c.clone(), d, r.rgb));
@@ -115,6 +110,12 @@ fn main() -> anyhow::Result<()> {
         "dense": dense_info,
     });
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&res)?)?;
-    eprintln!("ours: integrate {:.1} ms/view (median), incremental mesh {:.1} ms/view, full mesh {:.0} ms ({} triangles)", med(&integ_ms), med(&mesh_ms), full_ms, full_tris);
+    eprintln!(
+        "ours: integrate {:.1} ms/view (median), incremental mesh {:.1} ms/view, full mesh {:.0} ms ({} triangles)",
+        med(&integ_ms),
+        med(&mesh_ms),
+        full_ms,
+        full_tris
+    );
     Ok(())
 }

@@ -3,7 +3,6 @@
 
 mod cli;
 
-use anyhow::{Context, Result, bail};
 use anygs2mesh::camera::{Camera, OrbitSpec, load_cameras, orbit_cameras, write_cameras_json};
 use anygs2mesh::eval::{EvalSettings, evaluate};
 use anygs2mesh::fusion::{DepthSampling, write_mesh};
@@ -13,12 +12,13 @@ use anygs2mesh::stream::ipc::{ServeOptions, TrainerPublisher, serve};
 use anygs2mesh::stream::mcap_io::{Recorder, replay};
 use anygs2mesh::stream::pipeline::{self, PipelineConfig, Sink, Step, install_ctrlc};
 use anygs2mesh::stream::{Input, SessionConfig, ViewFrame, describe_settings};
-use anygs2mesh::viz::{RerunSink, RerunTarget};
-use std::sync::atomic::{AtomicBool, Ordering};
 use anygs2mesh::synth;
+use anygs2mesh::viz::{RerunSink, RerunTarget};
+use anyhow::{Context, Result, bail};
 use clap::{Args, CommandFactory, FromArgMatches, Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -422,10 +422,7 @@ fn load(args: &SceneArgs) -> Result<GaussianScene> {
         t.elapsed().as_secs_f64() * 1e3
     );
     if rep.dropped_non_finite + rep.dropped_zero_quaternion > 0 {
-        eprintln!(
-            "dropped {} Gaussians with non-finite values and {} with zero quaternions",
-            rep.dropped_non_finite, rep.dropped_zero_quaternion
-        );
+        eprintln!("dropped {} Gaussians with non-finite values and {} with zero quaternions", rep.dropped_non_finite, rep.dropped_zero_quaternion);
     }
     Ok(scene)
 }
@@ -711,7 +708,12 @@ fn replay_source(path: PathBuf) -> impl FnOnce(crossbeam::channel::Sender<Input>
 }
 
 /// The session's depth source for a `--depth` choice (`weights` defaults to the shipped ones).
-fn depth_mode(depth: DepthArg, weights: Option<&Path>, device: anygs2mesh::model::ModelDevice, ablation: anygs2mesh::model::Ablation) -> anygs2mesh::depth::DepthMode {
+fn depth_mode(
+    depth: DepthArg,
+    weights: Option<&Path>,
+    device: anygs2mesh::model::ModelDevice,
+    ablation: anygs2mesh::model::Ablation,
+) -> anygs2mesh::depth::DepthMode {
     use anygs2mesh::depth::DepthMode;
     match depth {
         DepthArg::Median => DepthMode::Prior(DepthChoice::Median),

@@ -216,8 +216,7 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
     } else {
         return Err(err(format!("'end_header' at byte {pos} is not followed by a newline")));
     }
-    let text = std::str::from_utf8(&bytes[..pos])
-        .map_err(|e| err(format!("PLY header is not UTF-8 (byte {})", e.valid_up_to())))?;
+    let text = std::str::from_utf8(&bytes[..pos]).map_err(|e| err(format!("PLY header is not UTF-8 (byte {})", e.valid_up_to())))?;
     let mut format = None;
     let mut elements: Vec<ElementDecl> = Vec::new();
     let mut comments = Vec::new();
@@ -227,9 +226,7 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
         let at = |m: &str| err(format!("header line {}: {m}: '{line}'", lineno + 1));
         match tok.next() {
             None => {}
-            Some("comment") | Some("obj_info") => {
-                comments.push(line.splitn(2, ' ').nth(1).unwrap_or("").to_string())
-            }
+            Some("comment") | Some("obj_info") => comments.push(line.splitn(2, ' ').nth(1).unwrap_or("").to_string()),
             Some("format") => {
                 format = Some(match tok.next() {
                     Some("ascii") => PlyFormat::Ascii,
@@ -244,10 +241,7 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
             }
             Some("element") => {
                 let name = tok.next().ok_or_else(|| at("element without a name"))?;
-                let count: usize = tok
-                    .next()
-                    .and_then(|c| c.parse().ok())
-                    .ok_or_else(|| at("element count is not a non-negative integer"))?;
+                let count: usize = tok.next().and_then(|c| c.parse().ok()).ok_or_else(|| at("element count is not a non-negative integer"))?;
                 if count > MAX_ROWS {
                     return Err(at("element count is implausibly large"));
                 }
@@ -377,12 +371,7 @@ fn decode_binary(file: &Path, header: &PlyHeader, body: &[u8], be: bool) -> Resu
                             if !(0.0..=1e6).contains(&n) || n.fract() != 0.0 {
                                 return Err(Error::input(
                                     file,
-                                    format!(
-                                        "element '{}' row {r} property '{}': invalid list length {n} at byte offset {}",
-                                        decl.name,
-                                        p.name,
-                                        base + at
-                                    ),
+                                    format!("element '{}' row {r} property '{}': invalid list length {n} at byte offset {}", decl.name, p.name, base + at),
                                 ));
                             }
                             at += count.size();
@@ -408,36 +397,24 @@ fn decode_binary(file: &Path, header: &PlyHeader, body: &[u8], be: bool) -> Resu
 
 fn list_index(file: &Path, decl: &ElementDecl, p: &PropertyDecl, row: usize, v: f64) -> Result<u32> {
     if v < 0.0 || v > u32::MAX as f64 || v.fract() != 0.0 {
-        return Err(Error::input(
-            file,
-            format!("element '{}' row {row} property '{}': list item {v} is not a valid index", decl.name, p.name),
-        ));
+        return Err(Error::input(file, format!("element '{}' row {row} property '{}': list item {v} is not a valid index", decl.name, p.name)));
     }
     Ok(v as u32)
 }
 
 fn decode_ascii(file: &Path, header: &PlyHeader, body: &[u8]) -> Result<Vec<ElementData>> {
-    let text = std::str::from_utf8(body).map_err(|e| {
-        Error::input(file, format!("ASCII PLY body is not UTF-8 at byte offset {}", header.body_offset + e.valid_up_to()))
-    })?;
+    let text = std::str::from_utf8(body)
+        .map_err(|e| Error::input(file, format!("ASCII PLY body is not UTF-8 at byte offset {}", header.body_offset + e.valid_up_to())))?;
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let mut out = Vec::new();
     for decl in &header.elements {
         let mut columns = empty_columns(decl, body.len() / 2 + 1);
         for r in 0..decl.count {
-            let (ln, line) = lines.next().ok_or_else(|| {
-                Error::input(
-                    file,
-                    format!("truncated ASCII data: element '{}' declares {} rows, only {r} present", decl.name, decl.count),
-                )
-            })?;
+            let (ln, line) = lines
+                .next()
+                .ok_or_else(|| Error::input(file, format!("truncated ASCII data: element '{}' declares {} rows, only {r} present", decl.name, decl.count)))?;
             let mut tok = line.split_whitespace();
-            let bad = |what: &str| {
-                Error::input(
-                    file,
-                    format!("ASCII body line {} (element '{}' row {r}): {what}", ln + 1, decl.name),
-                )
-            };
+            let bad = |what: &str| Error::input(file, format!("ASCII body line {} (element '{}' row {r}): {what}", ln + 1, decl.name));
             for (pi, p) in decl.properties.iter().enumerate() {
                 let mut next = |name: &str| -> Result<f64> {
                     let t = tok.next().ok_or_else(|| bad(&format!("missing value for property '{name}'")))?;
@@ -556,7 +533,9 @@ element face 1\nproperty list uchar int vertex_indices\nend_header\n1 2\n3 4\n5 
     fn duplicates_and_absurd_counts_fail_before_allocating() {
         let e = decode_ply(p(), b"ply\nformat ascii 1.0\nelement v 1\nproperty float a\nproperty float a\nend_header\n1 2\n").unwrap_err().to_string();
         assert!(e.contains("'a' is declared twice") && e.contains("header line 5"), "{e}");
-        let e = decode_ply(p(), b"ply\nformat ascii 1.0\nelement v 1\nproperty float a\nelement v 1\nproperty float b\nend_header\n1\n2\n").unwrap_err().to_string();
+        let e = decode_ply(p(), b"ply\nformat ascii 1.0\nelement v 1\nproperty float a\nelement v 1\nproperty float b\nend_header\n1\n2\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("element 'v' is declared twice"), "{e}");
         // A 2^31 - 1 row header on a tiny file: a truncation error, not a 17 GiB reservation.
         let mut b = b"ply\nformat binary_little_endian 1.0\nelement vertex 2147483647\n".to_vec();

@@ -28,7 +28,8 @@ fn inria_json_without_principal_point_uses_the_centre() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("cameras.json");
     // Camera at z = -3 looking down +z (identity camera-to-world).
-    std::fs::write(&p, r#"[{"id":0,"img_name":"a","width":100,"height":50,"position":[0,0,-3],"rotation":[[1,0,0],[0,1,0],[0,0,1]],"fx":80,"fy":80}]"#).unwrap();
+    std::fs::write(&p, r#"[{"id":0,"img_name":"a","width":100,"height":50,"position":[0,0,-3],"rotation":[[1,0,0],[0,1,0],[0,0,1]],"fx":80,"fy":80}]"#)
+        .unwrap();
     let c = &load_cameras(&p).unwrap()[0];
     let (u, v, z) = project(c, Vec3::ZERO);
     assert!((u - 50.0).abs() < 1e-4 && (v - 25.0).abs() < 1e-4 && (z - 3.0).abs() < 1e-5);

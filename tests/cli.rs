@@ -39,7 +39,18 @@ fn sample_render_mesh_eval() {
     }
     // render with loaded cameras, rescaled
     let r = d.join("r");
-    ok(&["render", scene.to_str().unwrap(), "--cameras", sample.join("cameras.json").to_str().unwrap(), "--resolution", "96x64", "--view", "2", "-o", r.to_str().unwrap()]);
+    ok(&[
+        "render",
+        scene.to_str().unwrap(),
+        "--cameras",
+        sample.join("cameras.json").to_str().unwrap(),
+        "--resolution",
+        "96x64",
+        "--view",
+        "2",
+        "-o",
+        r.to_str().unwrap(),
+    ]);
     assert_eq!(npy_shape(&r.join("depth_median.npy")), vec![64, 96]);
     assert_eq!(npy_shape(&r.join("depth_expected.npy")), vec![64, 96]);
     assert_eq!(npy_shape(&r.join("alpha.npy")), vec![64, 96]);
@@ -88,7 +99,6 @@ fn errors_are_clear_and_fail_the_command() {
         (vec!["--orbit", "4", "--fov", "-5"], "--fov -5"),
         (vec!["--orbit", "100000000"], "--orbit 100000000"),
         (vec!["--orbit", "4", "--resolution", "64xabc"], "'abc' is not a whole number"),
-
     ] {
         let mut a = vec!["render", scene.to_str().unwrap()];
         a.extend(args.iter());
@@ -97,10 +107,8 @@ fn errors_are_clear_and_fail_the_command() {
         assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
     }
     // Fusion settings name the flag and the value (negative numbers parse without '=').
-    for (args, needle) in [
-        (vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"),
-        (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001"),
-    ] {
+    for (args, needle) in [(vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"), (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001")]
+    {
         let mut a = vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/tmp/never-written.ply"];
         a.extend(args.iter());
         let o = run(&a);
@@ -154,7 +162,20 @@ fn failed_runs_leave_existing_outputs_untouched_and_fail() {
     // Every view exceeds the block budget: the budget is the error, nothing is written.
     let rrd = d.join("r.rrd");
     std::fs::write(&rrd, b"an earlier recording").unwrap();
-    let o = run(&["mesh", scene.to_str().unwrap(), "--orbit", "4", "--resolution", "64x64", "--max-blocks", "1", "-o", out.to_str().unwrap(), "--rrd", rrd.to_str().unwrap()]);
+    let o = run(&[
+        "mesh",
+        scene.to_str().unwrap(),
+        "--orbit",
+        "4",
+        "--resolution",
+        "64x64",
+        "--max-blocks",
+        "1",
+        "-o",
+        out.to_str().unwrap(),
+        "--rrd",
+        rrd.to_str().unwrap(),
+    ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("no view was integrated") && err.contains("block budget exceeded"), "{err}");
     assert_eq!(std::fs::read(&out).unwrap(), before, "the earlier output survives");
@@ -176,7 +197,10 @@ fn failed_runs_leave_existing_outputs_untouched_and_fail() {
     assert!(!err.contains("views in"), "no view should have been processed: {err}");
     // A full disk (Linux's /dev/full) is an error naming the file, never a panic.
     if Path::new("/dev/full").exists() {
-        for args in [vec!["record", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/dev/full"], vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", out.to_str().unwrap(), "--record", "/dev/full"]] {
+        for args in [
+            vec!["record", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/dev/full"],
+            vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", out.to_str().unwrap(), "--record", "/dev/full"],
+        ] {
             let o = run(&args);
             let err = String::from_utf8_lossy(&o.stderr);
             assert!(!o.status.success() && err.contains("/dev/full") && !err.contains("panicked"), "{args:?}: {err}");
@@ -184,6 +208,7 @@ fn failed_runs_leave_existing_outputs_untouched_and_fail() {
         assert_eq!(std::fs::read(&out).unwrap(), before);
     }
     // No temporary files are left behind by the runs above.
-    let leftovers: Vec<_> = std::fs::read_dir(d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect();
+    let leftovers: Vec<_> =
+        std::fs::read_dir(d).unwrap().filter_map(|e| e.ok()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect();
     assert!(leftovers.is_empty(), "{leftovers:?}");
 }

@@ -167,8 +167,29 @@ fn photo_scene_fit_mesh_eval_end_to_end() {
 
     // Mesh it and score it cropped to the object.
     let mesh = dir.path().join("mesh.ply");
-    ok(&["mesh", d.join("scene.ply").to_str().unwrap(), "--cameras", d.join("cameras.json").to_str().unwrap(), "--depth", "median", "-o", mesh.to_str().unwrap()]);
-    let o = ok(&["eval", mesh.to_str().unwrap(), "--gt", d.join("gt.obj").to_str().unwrap(), "--crop-to-gt", "0.05", "--threshold", "0.02", "--samples", "20000", "--json"]);
+    ok(&[
+        "mesh",
+        d.join("scene.ply").to_str().unwrap(),
+        "--cameras",
+        d.join("cameras.json").to_str().unwrap(),
+        "--depth",
+        "median",
+        "-o",
+        mesh.to_str().unwrap(),
+    ]);
+    let o = ok(&[
+        "eval",
+        mesh.to_str().unwrap(),
+        "--gt",
+        d.join("gt.obj").to_str().unwrap(),
+        "--crop-to-gt",
+        "0.05",
+        "--threshold",
+        "0.02",
+        "--samples",
+        "20000",
+        "--json",
+    ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("cropped the prediction"), "{err}");
     // The consistency-filtered depth (the default) keeps fewer pixels but still meshes.

@@ -168,7 +168,11 @@ fn fd_check(seed: u64, opaque: bool, sh_degree: u32) {
             let fm = grad::forward(&minus, &cam, &settings);
             // The tile sets, culling and pixel spans are piecewise constant: only compare
             // where the perturbation left the discrete structure alone.
-            if fp.intersections() != fwd.intersections() || fm.intersections() != fwd.intersections() || fp.splats.len() != visible || fm.splats.len() != visible {
+            if fp.intersections() != fwd.intersections()
+                || fm.intersections() != fwd.intersections()
+                || fp.splats.len() != visible
+                || fm.splats.len() != visible
+            {
                 continue;
             }
             let numeric = (loss(&fp, &w_rgb, &w_a) - loss(&fm, &w_rgb, &w_a)) / (2.0 * h);
@@ -176,7 +180,10 @@ fn fd_check(seed: u64, opaque: bool, sh_degree: u32) {
             worst = worst.max(err);
             checked += 1;
             moved += (analytic.abs() > 1e-3) as usize;
-            assert!(err < 2e-3, "seed {seed} (opaque {opaque}, SH {sh_degree}): d/d {kind}[{a}] of Gaussian {i}: analytic {analytic:.6e} vs numeric {numeric:.6e}");
+            assert!(
+                err < 2e-3,
+                "seed {seed} (opaque {opaque}, SH {sh_degree}): d/d {kind}[{a}] of Gaussian {i}: analytic {analytic:.6e} vs numeric {numeric:.6e}"
+            );
         }
     }
     eprintln!("seed {seed} opaque {opaque} sh {sh_degree}: {checked} derivatives checked ({moved} non-trivial), worst rel err {worst:.2e}");

@@ -90,7 +90,15 @@ fn closed_surfaces_mesh_watertight() {
     // Integrate an analytic sphere seen from all around.
     let cams = orbit_cameras(glam::Vec3::splat(-0.5), glam::Vec3::splat(0.5), &OrbitSpec { count: 40, width: 96, height: 96, ..Default::default() });
     let voxel = 0.02;
-    let cfg = TsdfConfig { voxel_size: voxel, truncation: 4.0 * voxel, max_weight: 64.0, depth_min: 0.0, depth_max: 10.0, max_blocks: 1 << 20, sampling: DepthSampling::Bilinear };
+    let cfg = TsdfConfig {
+        voxel_size: voxel,
+        truncation: 4.0 * voxel,
+        max_weight: 64.0,
+        depth_min: 0.0,
+        depth_max: 10.0,
+        max_blocks: 1 << 20,
+        sampling: DepthSampling::Bilinear,
+    };
     let mut tsdf = Tsdf::new(cfg).unwrap();
     let radius = 0.4f32;
     for c in &cams {
@@ -105,7 +113,7 @@ fn closed_surfaces_mesh_watertight() {
                 let disc = b * b - (o.length_squared() - radius * radius);
                 if disc > 0.0 {
                     let t = -b - disc.sqrt();
-                    depth[y * 96 + x] = t * dw.dot(c.rotation.row(2)) ;
+                    depth[y * 96 + x] = t * dw.dot(c.rotation.row(2));
                 }
             }
         }

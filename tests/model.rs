@@ -101,7 +101,10 @@ fn streaming_equals_batched_block_causal_pass_with_mixed_resolutions() {
     let mut fresh = StreamState::new(&net.config);
     let alone = to_vec(net.forward_view(&views[2], &ctx, &mut fresh).unwrap().depth);
     let gap = max_rel_diff(&alone, &to_vec(batch[2].depth.clone()));
-    assert!(gap > 1e-3 && gap > 100.0 * worst, "earlier views changed view 2 by {gap}: not 10x the streaming-vs-batched tolerance (1e-4) and 100x its measured gap ({worst})");
+    assert!(
+        gap > 1e-3 && gap > 100.0 * worst,
+        "earlier views changed view 2 by {gap}: not 10x the streaming-vs-batched tolerance (1e-4) and 100x its measured gap ({worst})"
+    );
 }
 
 #[test]
@@ -190,7 +193,11 @@ fn gradients_reach_every_trainable_parameter() {
     let p = priors(&s, &cameras(&s, &[(42, 42), (56, 42)]));
     let views = inputs(&p);
     let preds = net.forward_batch(&views, &ctx).unwrap();
-    let loss = preds.iter().map(|p| (p.depth.clone() - p.d3d.clone().detach()).abs().mean() + p.confidence.clone().mean() + p.d2d.clone().mean() * 0.0).reduce(|a, b| a + b).unwrap();
+    let loss = preds
+        .iter()
+        .map(|p| (p.depth.clone() - p.d3d.clone().detach()).abs().mean() + p.confidence.clone().mean() + p.d2d.clone().mean() * 0.0)
+        .reduce(|a, b| a + b)
+        .unwrap();
     let grads = loss.backward();
     let mut v = GradCheck { grads: &grads, missing: vec![], zero: vec![], path: vec![], count: 0 };
     net.net.visit(&mut v);
@@ -371,7 +378,11 @@ fn shipped_tiny_weights_load_and_fit_the_size_limit() {
     assert!(size <= 25 << 20, "{size} bytes");
     let net = weights::load(&p, Device::flex()).unwrap();
     assert_eq!(net.config.preset, "tiny");
-    assert_eq!(net.config, { let mut c = ModelConfig::tiny(); c.kv = net.config.kv; c });
+    assert_eq!(net.config, {
+        let mut c = ModelConfig::tiny();
+        c.kv = net.config.kv;
+        c
+    });
 }
 
 /// A session on the micro network with its depth head made to respond to its inputs (the

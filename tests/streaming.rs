@@ -322,7 +322,12 @@ fn iceoryx2_across_processes_gives_the_same_mesh_as_mcap() {
     let a = read_mesh(&served).unwrap();
     let b = read_mesh(&replayed).unwrap();
     assert!(a.triangles.len() > 1000);
-    assert!(a.positions == b.positions && a.triangles == b.triangles, "iceoryx2 and MCAP meshes differ ({} vs {} triangles)", a.triangles.len(), b.triangles.len());
+    assert!(
+        a.positions == b.positions && a.triangles == b.triangles,
+        "iceoryx2 and MCAP meshes differ ({} vs {} triangles)",
+        a.triangles.len(),
+        b.triangles.len()
+    );
     // The server's session log replays to the same mesh (the write-ahead log after a crash).
     let relog = d.join("relog.ply");
     let o = Command::new(bin()).args(["replay", log.to_str().unwrap(), "-o", relog.to_str().unwrap()]).output().unwrap();

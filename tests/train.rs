@@ -52,7 +52,8 @@ fn same_seed_same_run_and_resume_equals_uninterrupted() {
     let after_one = params(&c.path().join("weights.safetensors"));
     let rc = train(&cfg(2), c.path(), None, false, &stop).unwrap();
     assert_eq!(rc.steps_run, 1, "resume continues at step 1");
-    let (pa, pb, pc) = (params(&a.path().join("weights.safetensors")), params(&b.path().join("weights.safetensors")), params(&c.path().join("weights.safetensors")));
+    let (pa, pb, pc) =
+        (params(&a.path().join("weights.safetensors")), params(&b.path().join("weights.safetensors")), params(&c.path().join("weights.safetensors")));
     assert_eq!(pa, pb, "same seed, different runs");
     assert_eq!(pa, pc, "resumed run differs");
     let moved = after_one.iter().zip(&pc).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);

@@ -177,9 +177,10 @@ struct Cursor<'a> {
 
 impl<'a> Cursor<'a> {
     fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8]> {
-        let s = self.b.get(self.at..self.at + n).ok_or_else(|| {
-            Error::input(self.file, format!("truncated: need {n} bytes for {what} at byte offset {}, file has {}", self.at, self.b.len()))
-        })?;
+        let s = self
+            .b
+            .get(self.at..self.at + n)
+            .ok_or_else(|| Error::input(self.file, format!("truncated: need {n} bytes for {what} at byte offset {}, file has {}", self.at, self.b.len())))?;
         self.at += n;
         Ok(s)
     }
@@ -231,15 +232,17 @@ fn images_bin(file: &Path, bytes: &[u8]) -> Result<Vec<Image>> {
         let t = [c.f64("tx")?, c.f64("ty")?, c.f64("tz")?].map(|v| v as f32);
         let camera_id = c.i32("camera_id")? as i64;
         let start = c.at;
-        let len = bytes[start..].iter().position(|&b| b == 0).ok_or_else(|| {
-            Error::input(file, format!("truncated: unterminated image name at byte offset {start}"))
-        })?;
+        let len = bytes[start..]
+            .iter()
+            .position(|&b| b == 0)
+            .ok_or_else(|| Error::input(file, format!("truncated: unterminated image name at byte offset {start}")))?;
         let name = String::from_utf8_lossy(&bytes[start..start + len]).into_owned();
         c.at += len + 1;
         let np = c.u64("num_points2D")?;
-        let skip = np.checked_mul(24).filter(|&s| s <= bytes.len() as u64).ok_or_else(|| {
-            Error::input(file, format!("image '{name}': implausible point count {np} at byte offset {}", c.at - 8))
-        })?;
+        let skip = np
+            .checked_mul(24)
+            .filter(|&s| s <= bytes.len() as u64)
+            .ok_or_else(|| Error::input(file, format!("image '{name}': implausible point count {np} at byte offset {}", c.at - 8)))?;
         c.take(skip as usize, "points2D")?;
         out.push(Image { name, camera_id, q, t });
     }
@@ -255,11 +258,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();
         std::fs::write(d.join("cameras.txt"), "# c\n1 PINHOLE 640 480 500 510 320 240\n2 SIMPLE_PINHOLE 100 80 90 50 40\n").unwrap();
-        std::fs::write(
-            d.join("images.txt"),
-            "# i\n1 0.9238795 0 0.3826834 0 0.1 0.2 0.3 1 b.png\n10 20 -1\n2 1 0 0 0 0 0 1 2 a.png\n\n",
-        )
-        .unwrap();
+        std::fs::write(d.join("images.txt"), "# i\n1 0.9238795 0 0.3826834 0 0.1 0.2 0.3 1 b.png\n10 20 -1\n2 1 0 0 0 0 0 1 2 a.png\n\n").unwrap();
         let t = load(d).unwrap();
         assert_eq!(t.len(), 2);
         assert_eq!(t[0].name, "a.png");
@@ -277,10 +276,9 @@ mod tests {
         }
         let mut ib = vec![];
         ib.extend(2u64.to_le_bytes());
-        for (id, q, tr, cam, name, np) in [
-            (1i32, [0.9238795f64, 0.0, 0.3826834, 0.0], [0.1f64, 0.2, 0.3], 1i32, "b.png", 1u64),
-            (2, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 2, "a.png", 0),
-        ] {
+        for (id, q, tr, cam, name, np) in
+            [(1i32, [0.9238795f64, 0.0, 0.3826834, 0.0], [0.1f64, 0.2, 0.3], 1i32, "b.png", 1u64), (2, [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 2, "a.png", 0)]
+        {
             ib.extend(id.to_le_bytes());
             q.iter().chain(tr.iter()).for_each(|v| ib.extend(v.to_le_bytes()));
             ib.extend(cam.to_le_bytes());

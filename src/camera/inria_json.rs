@@ -32,14 +32,9 @@ pub(super) fn parse(file: &Path, v: &serde_json::Value) -> Result<Vec<Camera>> {
     arr.iter()
         .enumerate()
         .map(|(i, e)| {
-            let e: Entry = serde_json::from_value(e.clone())
-                .map_err(|err| Error::input(file, format!("camera entry {i}: {err}")))?;
+            let e: Entry = serde_json::from_value(e.clone()).map_err(|err| Error::input(file, format!("camera entry {i}: {err}")))?;
             let r = e.rotation;
-            let c2w = Mat3::from_cols(
-                Vec3::new(r[0][0], r[1][0], r[2][0]),
-                Vec3::new(r[0][1], r[1][1], r[2][1]),
-                Vec3::new(r[0][2], r[1][2], r[2][2]),
-            );
+            let c2w = Mat3::from_cols(Vec3::new(r[0][0], r[1][0], r[2][0]), Vec3::new(r[0][1], r[1][1], r[2][1]), Vec3::new(r[0][2], r[1][2], r[2][2]));
             let name = e.img_name.unwrap_or_else(|| format!("camera_{}", e.id.unwrap_or(i as i64)));
             let cx = e.cx.unwrap_or(e.width as f32 / 2.0);
             let cy = e.cy.unwrap_or(e.height as f32 / 2.0);

@@ -44,17 +44,7 @@ impl Camera {
     /// Builds a camera from a camera-to-world rotation and the camera centre.
     pub fn from_cam_to_world(name: String, width: u32, height: u32, intr: [f32; 4], c2w_rot: Mat3, centre: Vec3) -> Self {
         let rotation = c2w_rot.transpose();
-        Camera {
-            name,
-            width,
-            height,
-            fx: intr[0],
-            fy: intr[1],
-            cx: intr[2],
-            cy: intr[3],
-            rotation,
-            translation: -(rotation * centre),
-        }
+        Camera { name, width, height, fx: intr[0], fy: intr[1], cx: intr[2], cy: intr[3], rotation, translation: -(rotation * centre) }
     }
 
     /// The camera centre in world coordinates.
@@ -144,17 +134,14 @@ pub fn load_cameras(path: &Path) -> Result<Vec<Camera>> {
             colmap::load(path.parent().unwrap_or(Path::new(".")))?
         } else {
             let bytes = crate::error::read_file(path)?;
-            let v: serde_json::Value = serde_json::from_slice(&bytes)
-                .map_err(|e| Error::input(path, format!("invalid JSON at line {} column {}: {e}", e.line(), e.column())))?;
+            let v: serde_json::Value =
+                serde_json::from_slice(&bytes).map_err(|e| Error::input(path, format!("invalid JSON at line {} column {}: {e}", e.line(), e.column())))?;
             if v.is_array() {
                 inria_json::parse(path, &v)?
             } else if v.get("frames").is_some() {
                 transforms_json::parse(path, &v)?
             } else {
-                return Err(Error::input(
-                    path,
-                    "unrecognised camera JSON: expected an INRIA cameras.json array or a transforms.json object with 'frames'",
-                ));
+                return Err(Error::input(path, "unrecognised camera JSON: expected an INRIA cameras.json array or a transforms.json object with 'frames'"));
             }
         }
     };

@@ -54,14 +54,7 @@ pub fn orbit_cameras(lo: Vec3, hi: Vec3, spec: &OrbitSpec) -> Vec<Camera> {
             let down = down.normalize();
             let right = down.cross(forward);
             let c2w = Mat3::from_cols(right, down, forward);
-            Camera::from_cam_to_world(
-                format!("orbit_{i:04}"),
-                spec.width,
-                spec.height,
-                [fx, fy, spec.width as f32 * 0.5, spec.height as f32 * 0.5],
-                c2w,
-                eye,
-            )
+            Camera::from_cam_to_world(format!("orbit_{i:04}"), spec.width, spec.height, [fx, fy, spec.width as f32 * 0.5, spec.height as f32 * 0.5], c2w, eye)
         })
         .collect()
 }
@@ -78,11 +71,7 @@ mod tests {
         for c in &cams {
             assert!(c.validate().is_ok(), "{}", c.name);
             for k in 0..8 {
-                let p = Vec3::new(
-                    if k & 1 == 0 { lo.x } else { hi.x },
-                    if k & 2 == 0 { lo.y } else { hi.y },
-                    if k & 4 == 0 { lo.z } else { hi.z },
-                );
+                let p = Vec3::new(if k & 1 == 0 { lo.x } else { hi.x }, if k & 2 == 0 { lo.y } else { hi.y }, if k & 4 == 0 { lo.z } else { hi.z });
                 let q = c.to_camera(p);
                 assert!(q.z > 0.0);
                 let (u, v) = (c.fx * q.x / q.z + c.cx, c.fy * q.y / q.z + c.cy);

@@ -26,9 +26,7 @@ pub(super) fn parse(file: &Path, root: &Value) -> Result<Vec<Camera>> {
         for k in ["k1", "k2", "k3", "k4", "p1", "p2"] {
             if let Some(d) = get(k) {
                 if d != 0.0 {
-                    return Err(at(format!(
-                        "distortion coefficient '{k}' = {d}: distorted cameras are not supported; undistort first"
-                    )));
+                    return Err(at(format!("distortion coefficient '{k}' = {d}: distorted cameras are not supported; undistort first")));
                 }
             }
         }
@@ -45,10 +43,7 @@ pub(super) fn parse(file: &Path, root: &Value) -> Result<Vec<Camera>> {
         };
         let cx = get("cx").unwrap_or(w / 2.0);
         let cy = get("cy").unwrap_or(h / 2.0);
-        let m = f
-            .get("transform_matrix")
-            .and_then(Value::as_array)
-            .ok_or_else(|| at("missing 'transform_matrix'".into()))?;
+        let m = f.get("transform_matrix").and_then(Value::as_array).ok_or_else(|| at("missing 'transform_matrix'".into()))?;
         let mut t = [[0f32; 4]; 4];
         if m.len() < 3 {
             return Err(at("'transform_matrix' must be 4x4 (or 3x4)".into()));
@@ -63,14 +58,7 @@ pub(super) fn parse(file: &Path, root: &Value) -> Result<Vec<Camera>> {
         let col = |c: usize, s: f32| Vec3::new(t[0][c], t[1][c], t[2][c]) * s;
         let c2w = Mat3::from_cols(col(0, 1.0), col(1, -1.0), col(2, -1.0));
         let centre = col(3, 1.0);
-        cams.push(Camera::from_cam_to_world(
-            name,
-            w.round() as u32,
-            h.round() as u32,
-            [fx as f32, fy as f32, cx as f32, cy as f32],
-            c2w,
-            centre,
-        ));
+        cams.push(Camera::from_cam_to_world(name, w.round() as u32, h.round() as u32, [fx as f32, fy as f32, cx as f32, cy as f32], c2w, centre));
     }
     Ok(cams)
 }

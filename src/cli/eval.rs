@@ -2,13 +2,13 @@
 //! prediction's frame by hand-written steps, a saved transform file or an estimated
 //! alignment; F-scores at several thresholds; error meshes and a Rerun recording of them.
 
-use anyhow::{Context, Result, bail};
 use anygs2mesh::error::write_atomic;
 use anygs2mesh::eval::{
-    AlignMode, AlignSettings, Alignment, Distances, ErrorColormap, FScore, MeshTransform, TransformFile, align, crop_to_box, error_colored,
-    apply_matrix, padded_bounds, vertex_distances,
+    AlignMode, AlignSettings, Alignment, Distances, ErrorColormap, FScore, MeshTransform, TransformFile, align, apply_matrix, crop_to_box, error_colored,
+    padded_bounds, vertex_distances,
 };
 use anygs2mesh::fusion::{Mesh, read_mesh, write_mesh};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use glam::DMat4;
 use serde::Serialize;

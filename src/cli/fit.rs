@@ -1,7 +1,6 @@
 //! `fit` (a CPU 3DGS trainer on images + cameras) and `photo-scene` (a photometric scene
 //! with known geometry: textured mesh in a room, rendered, then fitted).
 
-use anyhow::{Context, Result, bail};
 use anygs2mesh::camera::{Camera, load_cameras, write_cameras_json};
 use anygs2mesh::fit::dataset::{FitView, load_views};
 use anygs2mesh::fit::{self, FitConfig, Fitter, StepReport, init};
@@ -12,6 +11,7 @@ use anygs2mesh::scene::{LoadOptions, load_scene, write_inria_ply};
 use anygs2mesh::stream::ViewFrame;
 use anygs2mesh::stream::ipc::TrainerPublisher;
 use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
+use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
@@ -107,7 +107,8 @@ pub struct PhotoSceneArgs {
 }
 
 fn parse_rgb(s: &str) -> Result<[f32; 3]> {
-    let v: Vec<f32> = s.split(',').map(|x| x.trim().parse::<f32>()).collect::<std::result::Result<_, _>>().with_context(|| format!("--background '{s}': expected r,g,b"))?;
+    let v: Vec<f32> =
+        s.split(',').map(|x| x.trim().parse::<f32>()).collect::<std::result::Result<_, _>>().with_context(|| format!("--background '{s}': expected r,g,b"))?;
     if v.len() != 3 || v.iter().any(|x| !(0.0..=1.0).contains(x)) {
         bail!("--background '{s}': expected three values in [0, 1]");
     }
@@ -121,7 +122,15 @@ fn fit_config(t: &TrainOptions) -> Result<FitConfig> {
     if t.max_gaussians == Some(0) {
         bail!("--max-gaussians must be at least 1");
     }
-    Ok(FitConfig { iterations: t.iterations, max_gaussians: t.max_gaussians, background: parse_rgb(&t.background)?, test_every: t.test_every, seed: t.seed, max_sh_degree: t.sh_degree, ..Default::default() })
+    Ok(FitConfig {
+        iterations: t.iterations,
+        max_gaussians: t.max_gaussians,
+        background: parse_rgb(&t.background)?,
+        test_every: t.test_every,
+        seed: t.seed,
+        max_sh_degree: t.sh_degree,
+        ..Default::default()
+    })
 }
 
 /// The COLMAP model folder of a cameras path, if it is one.
@@ -251,7 +260,11 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
             Ok(r) => r,
             Err(e) => {
                 bar.abandon();
-                let kept = if ck.is_file() { format!("the last checkpoint (iteration {last_ck}) is kept at {}", ck.display()) } else { "no checkpoint was written yet".into() };
+                let kept = if ck.is_file() {
+                    format!("the last checkpoint (iteration {last_ck}) is kept at {}", ck.display())
+                } else {
+                    "no checkpoint was written yet".into()
+                };
                 bail!("{e}; {kept}");
             }
         };
@@ -355,7 +368,9 @@ pub fn run_photo_scene(a: &PhotoSceneArgs) -> Result<()> {
     std::fs::create_dir_all(&images).with_context(|| format!("creating {}", images.display()))?;
     std::fs::create_dir_all(&depth_dir)?;
     // A stamp of what was rendered: rerunning with the same settings skips rendering.
-    let stamp = serde_json::json!({"mesh": a.mesh, "views": a.views, "width": width, "height": height, "seed": a.train.seed, "backdrop": spec.backdrop, "version": 1}).to_string();
+    let stamp =
+        serde_json::json!({"mesh": a.mesh, "views": a.views, "width": width, "height": height, "seed": a.train.seed, "backdrop": spec.backdrop, "version": 1})
+            .to_string();
     let stamp_path = out.join("render.json");
     let rendered = std::fs::read_to_string(&stamp_path).ok().as_deref() == Some(stamp.as_str());
     if !rendered {

@@ -25,8 +25,8 @@ use super::sample_surface;
 use super::surface_index::SurfaceIndex;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
-use glam::{DMat3, DMat4, DQuat, DVec3};
 use faer::prelude::*;
+use glam::{DMat3, DMat4, DQuat, DVec3};
 use rayon::prelude::*;
 
 /// Which transform `eval` estimates between the ground truth and the prediction.
@@ -96,11 +96,7 @@ fn faer3(f: impl Fn(usize, usize) -> f64) -> faer::Mat<f64> {
 }
 
 fn dmat3_from_faer(m: faer::MatRef<'_, f64>) -> DMat3 {
-    DMat3::from_cols(
-        DVec3::new(m[(0, 0)], m[(1, 0)], m[(2, 0)]),
-        DVec3::new(m[(0, 1)], m[(1, 1)], m[(2, 1)]),
-        DVec3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]),
-    )
+    DMat3::from_cols(DVec3::new(m[(0, 0)], m[(1, 0)], m[(2, 0)]), DVec3::new(m[(0, 1)], m[(1, 1)], m[(2, 1)]), DVec3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]))
 }
 
 /// Umeyama's closed form: the similarity (or, with `with_scale` false, the rigid motion)
@@ -436,7 +432,14 @@ fn pose_score(src: &[DVec3], tgt: &[DVec3], t: &Similarity, index: &SurfaceIndex
 /// has to land in the basin of the right pose (point-to-plane ICP converges from there
 /// in a few iterations). Returns the transform, the candidates tried, the iterations of
 /// the last refinement and whether it converged.
-fn coarse(src: &[DVec3], tgt: &[DVec3], index: &SurfaceIndex, src_index: &SurfaceIndex, with_scale: bool, max_iterations: usize) -> Option<(Similarity, usize, usize, bool)> {
+fn coarse(
+    src: &[DVec3],
+    tgt: &[DVec3],
+    index: &SurfaceIndex,
+    src_index: &SurfaceIndex,
+    with_scale: bool,
+    max_iterations: usize,
+) -> Option<(Similarity, usize, usize, bool)> {
     let (mu_s, axes_s, ev_s) = principal_frame(src)?;
     let (mu_t, axes_t, ev_t) = principal_frame(tgt)?;
     let (rs, rt) = (ev_s.element_sum().sqrt(), ev_t.element_sum().sqrt());
@@ -501,7 +504,9 @@ fn coarse(src: &[DVec3], tgt: &[DVec3], index: &SurfaceIndex, src_index: &Surfac
         iterations += 1;
         let Some(next) = point_to_point_step(&fine_pts, &t, index, with_scale, trim) else { break };
         let step = next.rotation.transpose().mul_mat3(&t.rotation);
-        let size = Similarity { rotation: step, ..Similarity::IDENTITY }.angle() + (next.translation - t.translation).length() / rt + (next.scale / t.scale - 1.0).abs();
+        let size = Similarity { rotation: step, ..Similarity::IDENTITY }.angle()
+            + (next.translation - t.translation).length() / rt
+            + (next.scale / t.scale - 1.0).abs();
         t = next;
         if size < 1e-9 {
             converged = true;
@@ -574,7 +579,13 @@ mod tests {
 
     /// An axis-aligned box with outward winding.
     fn cuboid(lo: DVec3, hi: DVec3) -> Mesh {
-        let c = |i: usize| glam::Vec3::new(if i & 1 != 0 { hi.x } else { lo.x } as f32, if i & 2 != 0 { hi.y } else { lo.y } as f32, if i & 4 != 0 { hi.z } else { lo.z } as f32);
+        let c = |i: usize| {
+            glam::Vec3::new(
+                if i & 1 != 0 { hi.x } else { lo.x } as f32,
+                if i & 2 != 0 { hi.y } else { lo.y } as f32,
+                if i & 4 != 0 { hi.z } else { lo.z } as f32,
+            )
+        };
         let positions = (0..8).map(c).collect();
         let quads = [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]];
         let triangles = quads.iter().flat_map(|q: &[u32; 4]| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
@@ -629,7 +640,11 @@ mod tests {
     #[test]
     fn icp_alone_refines_a_nearby_start_and_rigid_keeps_scale() {
         let shape = bumped_slab();
-        let small = Similarity { rotation: DMat3::from_axis_angle(DVec3::new(1.0, 2.0, 0.5).normalize(), 0.08), translation: DVec3::new(0.05, -0.03, 0.02), scale: 1.0 };
+        let small = Similarity {
+            rotation: DMat3::from_axis_angle(DVec3::new(1.0, 2.0, 0.5).normalize(), 0.08),
+            translation: DVec3::new(0.05, -0.03, 0.02),
+            scale: 1.0,
+        };
         let gt = transformed(&shape, &small);
         let al = align(&gt, &shape, &AlignSettings { mode: AlignMode::None, icp: true, samples: 8000, ..Default::default() }).unwrap();
         assert_eq!(al.candidates, 0);

@@ -19,9 +19,9 @@ pub use transform::{MeshTransform, TransformFile, apply_matrix};
 use crate::fusion::Mesh;
 use glam::Vec3;
 use rand::{Rng, SeedableRng};
-use surface_index::SurfaceIndex;
 use rayon::prelude::*;
 use serde::Serialize;
+use surface_index::SurfaceIndex;
 
 /// Evaluation settings.
 #[derive(Debug, Clone, Copy)]
@@ -141,8 +141,7 @@ impl Distances {
     pub fn measure(pred: &Mesh, gt: &Mesh, samples: usize, seed: u64) -> Self {
         let ps = sample_surface(pred, samples, seed);
         let gs = sample_surface(gt, samples, seed.wrapping_add(1));
-        let (accuracy, completeness) =
-            if ps.is_empty() || gs.is_empty() { (vec![], vec![]) } else { (distances(&ps, gt, &gs), distances(&gs, pred, &ps)) };
+        let (accuracy, completeness) = if ps.is_empty() || gs.is_empty() { (vec![], vec![]) } else { (distances(&ps, gt, &gs), distances(&gs, pred, &ps)) };
         Distances { accuracy, completeness, pred_triangles: pred.triangles.len(), gt_triangles: gt.triangles.len() }
     }
 

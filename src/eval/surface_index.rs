@@ -170,7 +170,14 @@ mod tests {
         let n = 300;
         let grid: Vec<DVec3> = (0..=n).flat_map(|i| (0..=n - i).map(move |j| a + (b - a) * (i as f64 / n as f64) + (c - a) * (j as f64 / n as f64))).collect();
         // Points over the face, beyond every edge and every vertex.
-        for p in [DVec3::new(0.5, 0.3, 0.8), DVec3::new(-1.0, -1.0, 0.0), DVec3::new(2.0, 0.0, 0.0), DVec3::new(0.2, 2.0, 0.5), DVec3::new(0.7, -1.0, 0.2), DVec3::new(1.0, 1.0, 1.0)] {
+        for p in [
+            DVec3::new(0.5, 0.3, 0.8),
+            DVec3::new(-1.0, -1.0, 0.0),
+            DVec3::new(2.0, 0.0, 0.0),
+            DVec3::new(0.2, 2.0, 0.5),
+            DVec3::new(0.7, -1.0, 0.2),
+            DVec3::new(1.0, 1.0, 1.0),
+        ] {
             let q = closest_point_on_triangle(p, a, b, c);
             let brute = grid.iter().map(|g| (p - *g).length()).fold(f64::MAX, f64::min);
             let d = (p - q).length();

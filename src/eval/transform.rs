@@ -33,7 +33,8 @@ impl FromStr for MeshTransform {
     fn from_str(s: &str) -> Result<Self, String> {
         let (op, arg) = s.split_once(':').unwrap_or((s, ""));
         let nums = |n: usize| -> Result<Vec<f32>, String> {
-            let v: Vec<f32> = arg.split(',').map(|t| t.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| format!("'{s}': arguments must be numbers"))?;
+            let v: Vec<f32> =
+                arg.split(',').map(|t| t.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| format!("'{s}': arguments must be numbers"))?;
             if v.len() != n || v.iter().any(|x| !x.is_finite()) {
                 return Err(format!("'{s}': expected {n} finite numbers"));
             }

@@ -32,7 +32,11 @@ pub struct Adam {
 fn update<const N: usize>(p: &mut [[f32; N]], m: &mut [[f32; N]], v: &mut [[f32; N]], g: &[[f32; N]], lr: f32, c: &Coeffs) {
     use rayon::prelude::*;
     const CHUNK: usize = 8192;
-    p.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK)).zip(v.par_chunks_mut(CHUNK)).zip(g.par_chunks(CHUNK)).for_each(|(((p, m), v), g)| update_serial(p, m, v, g, lr, c));
+    p.par_chunks_mut(CHUNK)
+        .zip(m.par_chunks_mut(CHUNK))
+        .zip(v.par_chunks_mut(CHUNK))
+        .zip(g.par_chunks(CHUNK))
+        .for_each(|(((p, m), v), g)| update_serial(p, m, v, g, lr, c));
 }
 
 #[inline]
@@ -81,14 +85,16 @@ impl Adam {
         {
             use rayon::prelude::*;
             const G: usize = 512 * SH_STORED;
-            params.sh.par_chunks_mut(G).zip(self.m.sh.par_chunks_mut(G)).zip(self.v.sh.par_chunks_mut(G)).zip(grads.sh.par_chunks(G)).for_each(|(((p, m), v), g)| {
-                for i in 0..p.len() / SH_STORED {
-                    let r = i * SH_STORED..(i + 1) * SH_STORED;
-                    let (p, m, v, g) = (&mut p[r.clone()], &mut m[r.clone()], &mut v[r.clone()], &g[r]);
-                    update_serial(&mut p[..1], &mut m[..1], &mut v[..1], &g[..1], lr.sh_dc, &c);
-                    update_serial(&mut p[1..], &mut m[1..], &mut v[1..], &g[1..], lr.sh_rest, &c);
-                }
-            });
+            params.sh.par_chunks_mut(G).zip(self.m.sh.par_chunks_mut(G)).zip(self.v.sh.par_chunks_mut(G)).zip(grads.sh.par_chunks(G)).for_each(
+                |(((p, m), v), g)| {
+                    for i in 0..p.len() / SH_STORED {
+                        let r = i * SH_STORED..(i + 1) * SH_STORED;
+                        let (p, m, v, g) = (&mut p[r.clone()], &mut m[r.clone()], &mut v[r.clone()], &g[r]);
+                        update_serial(&mut p[..1], &mut m[..1], &mut v[..1], &g[..1], lr.sh_dc, &c);
+                        update_serial(&mut p[1..], &mut m[1..], &mut v[1..], &g[1..], lr.sh_rest, &c);
+                    }
+                },
+            );
         }
     }
 

@@ -41,7 +41,10 @@ struct Reader<'a> {
 impl Reader<'_> {
     fn take(&mut self, n: usize, what: &str) -> Result<&[u8]> {
         if self.off + n > self.b.len() {
-            return Err(Error::input(self.path, format!("checkpoint truncated at byte {} reading {what} ({n} bytes needed, {} left)", self.off, self.b.len() - self.off)));
+            return Err(Error::input(
+                self.path,
+                format!("checkpoint truncated at byte {} reading {what} ({n} bytes needed, {} left)", self.off, self.b.len() - self.off),
+            ));
         }
         let s = &self.b[self.off..self.off + n];
         self.off += n;
@@ -70,7 +73,14 @@ impl Reader<'_> {
 impl Fitter {
     /// Writes the state to `path` (temporary file + rename).
     pub fn save_checkpoint(&self, path: &Path, views: usize) -> Result<()> {
-        let header = Header { config: self.config.clone(), iteration: self.iteration, adam_step: self.adam.step, gaussians: self.params.len(), views, extent: self.extent };
+        let header = Header {
+            config: self.config.clone(),
+            iteration: self.iteration,
+            adam_step: self.adam.step,
+            gaussians: self.params.len(),
+            views,
+            extent: self.extent,
+        };
         let json = serde_json::to_vec(&header).expect("serialisable");
         let mut out = Vec::with_capacity(self.params.len() * 4 * 3 * 64 + json.len() + 16);
         out.extend_from_slice(MAGIC);
@@ -101,7 +111,10 @@ impl Fitter {
         let len = u32::from_le_bytes(r.take(4, "header length")?.try_into().unwrap()) as usize;
         let header: Header = serde_json::from_slice(r.take(len, "header")?).map_err(|e| Error::input(path, format!("checkpoint header: {e}")))?;
         if header.config != self.config {
-            return Err(Error::input(path, "checkpoint was written with other fit settings; delete it to start over, or rerun with the settings it was made with"));
+            return Err(Error::input(
+                path,
+                "checkpoint was written with other fit settings; delete it to start over, or rerun with the settings it was made with",
+            ));
         }
         if header.views != views {
             return Err(Error::input(path, format!("checkpoint was written for {} views, this run has {views}", header.views)));

@@ -69,15 +69,11 @@ pub fn load_views(dir: &Path, cameras: &[Camera], background: [f32; 3]) -> Resul
     }
     let mut views = Vec::with_capacity(cameras.len());
     for cam in cameras {
-        let path = find_image(dir, &cam.name).ok_or_else(|| {
-            Error::input(dir, format!("no image for camera '{}' (tried the name with and without .png/.jpg/.jpeg)", cam.name))
-        })?;
+        let path = find_image(dir, &cam.name)
+            .ok_or_else(|| Error::input(dir, format!("no image for camera '{}' (tried the name with and without .png/.jpg/.jpeg)", cam.name)))?;
         let (w, h, image) = load_image(&path, background)?;
         if (w, h) != (cam.width, cam.height) {
-            return Err(Error::input(
-                &path,
-                format!("image is {w}x{h} but camera '{}' is {}x{}", cam.name, cam.width, cam.height),
-            ));
+            return Err(Error::input(&path, format!("image is {w}x{h} but camera '{}' is {}x{}", cam.name, cam.width, cam.height)));
         }
         views.push(FitView { camera: cam.clone(), image, path });
     }

@@ -188,7 +188,8 @@ mod tests {
         let mut stats = DensityStats::new(4);
         stats.grad_accum = vec![0.001, 0.001, 0.0, 0.00001];
         stats.count = vec![1.0; 4];
-        let dp = DensifyParams { grad_threshold: 0.0002, clone_max_scale: 0.01, min_opacity: 0.005, max_screen_radius: None, max_world_scale: None, max_count: 100 };
+        let dp =
+            DensifyParams { grad_threshold: 0.0002, clone_max_scale: 0.01, min_opacity: 0.005, max_screen_radius: None, max_world_scale: None, max_count: 100 };
         let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(1);
         let r = densify_and_prune(&mut p, &mut adam, &mut stats, &dp, &mut rng);
         assert_eq!(r, DensifyReport { cloned: 1, split: 1, pruned: 1 });
@@ -210,7 +211,8 @@ mod tests {
         let mut stats = DensityStats::new(10);
         stats.grad_accum = vec![0.01; 10];
         stats.count = vec![1.0; 10];
-        let dp = DensifyParams { grad_threshold: 0.0002, clone_max_scale: 0.01, min_opacity: 0.005, max_screen_radius: None, max_world_scale: None, max_count: 13 };
+        let dp =
+            DensifyParams { grad_threshold: 0.0002, clone_max_scale: 0.01, min_opacity: 0.005, max_screen_radius: None, max_world_scale: None, max_count: 13 };
         let r = densify_and_prune(&mut p, &mut adam, &mut stats, &dp, &mut rand_pcg::Pcg64Mcg::seed_from_u64(1));
         assert_eq!((r.cloned, p.len()), (3, 13));
         let imp: Vec<f32> = (0..13).map(|i| i as f32).collect();

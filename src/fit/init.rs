@@ -125,7 +125,10 @@ pub fn colmap_points(dir: &Path) -> Result<Option<Vec<InitPoint>>> {
             }
             let f: Vec<&str> = line.split_whitespace().collect();
             let num = |k: usize, what: &str| -> Result<f32> {
-                f.get(k).and_then(|v| v.parse::<f32>().ok()).filter(|v| v.is_finite()).ok_or_else(|| Error::input(&txt, format!("line {}: bad or missing {what}", ln + 1)))
+                f.get(k)
+                    .and_then(|v| v.parse::<f32>().ok())
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| Error::input(&txt, format!("line {}: bad or missing {what}", ln + 1)))
             };
             let position = Vec3::new(num(1, "X")?, num(2, "Y")?, num(3, "Z")?);
             let color = [num(4, "R")? / 255.0, num(5, "G")? / 255.0, num(6, "B")? / 255.0];
@@ -173,7 +176,8 @@ mod tests {
 
     #[test]
     fn knn_scales_follow_point_spacing() {
-        let pts: Vec<InitPoint> = (0..100).map(|i| InitPoint { position: Vec3::new((i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.0), color: [0.5; 3] }).collect();
+        let pts: Vec<InitPoint> =
+            (0..100).map(|i| InitPoint { position: Vec3::new((i % 10) as f32 * 0.1, (i / 10) as f32 * 0.1, 0.0), color: [0.5; 3] }).collect();
         let g = gaussians_from_points(&pts);
         let s = g.log_scales[55][0].exp();
         assert!((s - 0.1).abs() < 0.01, "{s}");

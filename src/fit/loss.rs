@@ -103,7 +103,15 @@ pub fn photometric_loss(rendered: &[f32], target: &[f32], w: usize, h: usize, la
         .map(|(&r, &t)| {
             let d = r - t;
             l1 += d.abs() as f64;
-            (1.0 - lambda) * if d > 0.0 { 1.0 } else if d < 0.0 { -1.0 } else { 0.0 } / n
+            (1.0 - lambda)
+                * if d > 0.0 {
+                    1.0
+                } else if d < 0.0 {
+                    -1.0
+                } else {
+                    0.0
+                }
+                / n
         })
         .collect();
     let l1 = (l1 / n as f64) as f32;

@@ -200,7 +200,12 @@ impl Fitter {
     }
 
     fn settings(&self, sh_degree: u32) -> GradSettings {
-        GradSettings { render: RenderSettings { background: self.config.background, ..Default::default() }, sh_degree, view_dir: ViewDirGradient::Full, extent: Default::default() }
+        GradSettings {
+            render: RenderSettings { background: self.config.background, ..Default::default() },
+            sh_degree,
+            view_dir: ViewDirGradient::Full,
+            extent: Default::default(),
+        }
     }
 
     fn learning_rates(&self) -> LearningRates {

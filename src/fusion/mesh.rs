@@ -107,10 +107,7 @@ pub fn encode_ply(mesh: &Mesh) -> Vec<u8> {
         ElementDecl {
             name: "face".into(),
             count: mesh.triangles.len(),
-            properties: vec![PropertyDecl {
-                name: "vertex_indices".into(),
-                kind: PropertyKind::List { count: ScalarType::U8, item: ScalarType::I32 },
-            }],
+            properties: vec![PropertyDecl { name: "vertex_indices".into(), kind: PropertyKind::List { count: ScalarType::U8, item: ScalarType::I32 } }],
         },
     ];
     let mut out = Vec::with_capacity(256 + mesh.positions.len() * 27 + mesh.triangles.len() * 13);

@@ -99,8 +99,7 @@ impl IncrementalMesher {
     /// Re-meshes `dirty` blocks of `tsdf` (in parallel). Returns the number of triangles
     /// in the re-meshed blocks.
     pub fn update(&mut self, tsdf: &Tsdf, dirty: &[BlockKey], settings: &MeshSettings) -> usize {
-        let meshes: Vec<(BlockKey, BlockMesh)> =
-            dirty.par_iter().map(|&k| (k, mesh_block(tsdf, k, settings))).collect();
+        let meshes: Vec<(BlockKey, BlockMesh)> = dirty.par_iter().map(|&k| (k, mesh_block(tsdf, k, settings))).collect();
         let mut tris = 0;
         for (k, m) in meshes {
             tris += m.triangles.len();
@@ -182,8 +181,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
         return out;
     }
     // The block and its seven positive neighbours, by offset bits x | 2y | 4z.
-    let nb: [Option<&VoxelBlock>; 8] =
-        std::array::from_fn(|d| tsdf.block(key + IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1)));
+    let nb: [Option<&VoxelBlock>; 8] = std::array::from_fn(|d| tsdf.block(key + IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1)));
     // Gather the padded 9^3 field (sdf, and weight with unobserved = 0).
     let n = (P * P * P) as usize;
     let mut sdf = [0f32; (P * P * P) as usize];

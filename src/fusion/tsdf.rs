@@ -111,12 +111,7 @@ impl VoxelBlock {
     pub const BYTES: usize = std::mem::size_of::<VoxelBlock>();
 
     fn new() -> Box<Self> {
-        Box::new(VoxelBlock {
-            sdf: [0.0; BLOCK_VOXELS],
-            weight: [0.0; BLOCK_VOXELS],
-            color: [[0.0; 3]; BLOCK_VOXELS],
-            color_weight: [0.0; BLOCK_VOXELS],
-        })
+        Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], color: [[0.0; 3]; BLOCK_VOXELS], color_weight: [0.0; BLOCK_VOXELS] })
     }
 
     /// Local index of local coordinates.
@@ -226,16 +221,15 @@ impl Tsdf {
             mark[self.index[k] as usize] = true;
         }
         let keys = &self.keys;
-        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self
-            .blocks
-            .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| mark[*i])
-            .map(|(i, b)| (keys[i], b))
-            .collect();
+        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
         let ctx = ProjectCtx::new(camera, depth, color, &cfg);
-        let results: Vec<(BlockKey, usize, u8)> =
-            work.into_par_iter().map(|(key, block)| { let (n, m) = integrate_block(&ctx, key, block); (key, n, m) }).collect();
+        let results: Vec<(BlockKey, usize, u8)> = work
+            .into_par_iter()
+            .map(|(key, block)| {
+                let (n, m) = integrate_block(&ctx, key, block);
+                (key, n, m)
+            })
+            .collect();
 
         let mut dirty = Vec::new();
         let mut updated = 0;
@@ -471,7 +465,15 @@ mod tests {
 
     #[test]
     fn flat_wall_gives_signed_distances() {
-        let cfg = TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 10_000, sampling: DepthSampling::Nearest };
+        let cfg = TsdfConfig {
+            voxel_size: 0.05,
+            truncation: 0.2,
+            max_weight: 10.0,
+            depth_min: 0.0,
+            depth_max: 5.0,
+            max_blocks: 10_000,
+            sampling: DepthSampling::Nearest,
+        };
         let mut t = Tsdf::new(cfg).unwrap();
         let depth = vec![2.0f32; 32 * 32];
         let r = t.integrate(&cam(), &depth, None).unwrap();
@@ -485,7 +487,8 @@ mod tests {
 
     #[test]
     fn budget_error_leaves_volume_untouched() {
-        let cfg = TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 3, sampling: DepthSampling::Nearest };
+        let cfg =
+            TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 3, sampling: DepthSampling::Nearest };
         let mut t = Tsdf::new(cfg).unwrap();
         let e = t.integrate(&cam(), &vec![2.0f32; 32 * 32], None).unwrap_err();
         assert!(matches!(e, Error::BlockBudget { .. }), "{e}");

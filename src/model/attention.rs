@@ -65,13 +65,7 @@ impl Attention {
     pub fn new(dim: usize, heads: usize, qk_norm: bool, device: &Device) -> Self {
         let dh = dim / heads;
         let norm = || qk_norm.then(|| LayerNormConfig::new(dh).init(device));
-        Attention {
-            qkv: LinearConfig::new(dim, 3 * dim).init(device),
-            proj: LinearConfig::new(dim, dim).init(device),
-            q_norm: norm(),
-            k_norm: norm(),
-            heads,
-        }
+        Attention { qkv: LinearConfig::new(dim, 3 * dim).init(device), proj: LinearConfig::new(dim, dim).init(device), q_norm: norm(), k_norm: norm(), heads }
     }
 
     /// Projects `x` `[B, N, C]` to heads; q/k get LayerNorm (if configured) then RoPE.
@@ -163,12 +157,7 @@ impl Block {
     /// Causal step: the new tokens `x` `[1, N, C]` attend to `past` (cached keys/values of
     /// earlier views, `[1, heads, N_past, dh]`, already normed and rotated) and to
     /// themselves. Returns the output and the new tokens' keys/values for the cache.
-    pub fn forward_cached(
-        &self,
-        x: Tensor<3>,
-        rope: Option<&RopeTables>,
-        past: Option<(Tensor<4>, Tensor<4>)>,
-    ) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
+    pub fn forward_cached(&self, x: Tensor<3>, rope: Option<&RopeTables>, past: Option<(Tensor<4>, Tensor<4>)>) -> (Tensor<3>, Tensor<4>, Tensor<4>) {
         let Qkv { q, k, v } = self.attn.qkv(self.norm1.forward(x.clone()), rope);
         let (ka, va) = match past {
             Some((pk, pv)) => (Tensor::cat(vec![pk, k.clone()], 2), Tensor::cat(vec![pv, v.clone()], 2)),
@@ -270,8 +259,7 @@ mod tests {
         let dev = Device::flex();
         let b = Block::new(32, 4, 4, BlockKind::Vggt, &dev);
         let lens = [5usize, 3, 4];
-        let xs: Vec<Tensor<3>> =
-            lens.iter().map(|&l| Tensor::<3>::random([1, l, 32], Distribution::Normal(0.0, 1.0), &dev)).collect();
+        let xs: Vec<Tensor<3>> = lens.iter().map(|&l| Tensor::<3>::random([1, l, 32], Distribution::Normal(0.0, 1.0), &dev)).collect();
         let full = b.forward(Tensor::cat(xs.clone(), 1), None, Some(block_causal_mask(&lens, &dev)));
         let mut past: Option<(Tensor<4>, Tensor<4>)> = None;
         let mut outs = vec![];

@@ -3,8 +3,8 @@
 //! earlier views without recomputing them. Token ranges are tracked per view so whole
 //! views can be evicted.
 
-use super::config::{KvCacheConfig, KvPolicy};
 use super::ModelError;
+use super::config::{KvCacheConfig, KvPolicy};
 use burn::prelude::*;
 
 /// One cached view: its stream index and token count.
@@ -69,13 +69,7 @@ pub struct KvCache {
 impl KvCache {
     /// An empty cache for `layers` causal layers of width `dim`.
     pub fn new(layers: usize, dim: usize, config: KvCacheConfig) -> Self {
-        KvCache {
-            layers: vec![LayerKv::default(); layers],
-            views: vec![],
-            config,
-            bytes_per_token: (layers * 2 * dim * 4) as u64,
-            evicted: 0,
-        }
+        KvCache { layers: vec![LayerKv::default(); layers], views: vec![], config, bytes_per_token: (layers * 2 * dim * 4) as u64, evicted: 0 }
     }
 
     pub fn tokens(&self) -> usize {
@@ -102,11 +96,7 @@ impl KvCache {
             return Ok(());
         }
         match self.config.policy {
-            KvPolicy::Reject => Err(ModelError::KvBudget {
-                view,
-                needed: need(self.tokens() + tokens),
-                budget: self.config.budget_bytes,
-            }),
+            KvPolicy::Reject => Err(ModelError::KvBudget { view, needed: need(self.tokens() + tokens), budget: self.config.budget_bytes }),
             KvPolicy::SlidingWindow { anchor_views } => {
                 let mut drop = vec![false; self.views.len()];
                 let mut total = self.tokens() + tokens;

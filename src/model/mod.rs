@@ -170,7 +170,10 @@ impl DepthModel {
     pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>, ModelError> {
         let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
         if (priors.width, priors.height) != (camera.width, camera.height) {
-            return Err(ModelError::Input(format!("priors are {}x{}, camera '{}' is {}x{}", priors.width, priors.height, camera.name, camera.width, camera.height)));
+            return Err(ModelError::Input(format!(
+                "priors are {}x{}, camera '{}' is {}x{}",
+                priors.width, priors.height, camera.name, camera.width, camera.height
+            )));
         }
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };

@@ -257,7 +257,11 @@ enum Causal<'a> {
     Stream(&'a mut KvCache),
     /// All views at once: token counts, their concatenated RoPE tables and the
     /// block-causal mask, built once per pass and shared by every causal layer.
-    Batch { lens: Vec<usize>, rope: RopeTables, mask: Tensor<4, Bool> },
+    Batch {
+        lens: Vec<usize>,
+        rope: RopeTables,
+        mask: Tensor<4, Bool>,
+    },
 }
 
 impl Network {
@@ -524,4 +528,3 @@ impl Network {
         Ok(self.run(&prepared, &poses, &first, scene, &mut Causal::Batch { lens, rope, mask }))
     }
 }
-

@@ -49,10 +49,7 @@ impl RopeTables {
             }
         }
         let shape = [batch.len(), 1, n, head_dim];
-        RopeTables {
-            cos: Tensor::from_data(TensorData::new(cos, shape), device),
-            sin: Tensor::from_data(TensorData::new(sin, shape), device),
-        }
+        RopeTables { cos: Tensor::from_data(TensorData::new(cos, shape), device), sin: Tensor::from_data(TensorData::new(sin, shape), device) }
     }
 
     /// Concatenates tables along the token axis (both must have the same batch size).

@@ -8,11 +8,7 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 
 /// `k x k` convolution, stride `s`, "same"-style padding `k / 2`.
 pub fn conv(cin: usize, cout: usize, k: usize, s: usize, bias: bool, device: &Device) -> Conv2d {
-    Conv2dConfig::new([cin, cout], [k, k])
-        .with_stride([s, s])
-        .with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2))
-        .with_bias(bias)
-        .init(device)
+    Conv2dConfig::new([cin, cout], [k, k]).with_stride([s, s]).with_padding(PaddingConfig2d::Explicit(k / 2, k / 2, k / 2, k / 2)).with_bias(bias).init(device)
 }
 
 /// Bilinear resize with `align_corners = true` (VGGT/DPT's choice).
@@ -51,7 +47,9 @@ pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 pub fn uv_embed(c: usize, h: usize, w: usize, aspect: f32, device: &Device) -> Tensor<4> {
     let diag = (aspect * aspect + 1.0).sqrt();
     let (sx, sy) = (aspect / diag, 1.0 / diag);
-    let lin = |n: usize, s: f32, i: usize| if n <= 1 { 0.0 } else { -s * (n - 1) as f32 / n as f32 + 2.0 * s * (n - 1) as f32 / n as f32 * i as f32 / (n - 1) as f32 };
+    let lin = |n: usize, s: f32, i: usize| {
+        if n <= 1 { 0.0 } else { -s * (n - 1) as f32 / n as f32 + 2.0 * s * (n - 1) as f32 / n as f32 * i as f32 / (n - 1) as f32 }
+    };
     let half = c / 2;
     let quarter = half / 2;
     let mut out = vec![0.0f32; c * h * w];

@@ -76,7 +76,8 @@ pub fn check_tensors(path: &Path, config: &ModelConfig) -> Result<(), ModelError
         if name == "__metadata__" || t.get("dtype").and_then(|d| d.as_str()) != Some("F32") {
             continue;
         }
-        let off: Vec<usize> = t.get("data_offsets").and_then(|o| o.as_array()).map(|a| a.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect()).unwrap_or_default();
+        let off: Vec<usize> =
+            t.get("data_offsets").and_then(|o| o.as_array()).map(|a| a.iter().filter_map(|x| x.as_u64()).map(|x| x as usize).collect()).unwrap_or_default();
         let [a, b] = off[..] else { return Err(werr(path, format!("tensor '{name}': no data_offsets"))) };
         let slice = data.get(a..b).ok_or_else(|| werr(path, format!("tensor '{name}': data_offsets {a}..{b} outside the {}-byte data section", data.len())))?;
         if let Some(i) = slice.chunks_exact(4).position(|c| !f32::from_le_bytes(c.try_into().unwrap()).is_finite()) {
@@ -94,11 +95,18 @@ pub fn read_config(path: &Path) -> Result<ModelConfig, ModelError> {
         Some("1") => {
             return Err(werr(
                 path,
-                format!("{FORMAT_KEY} '1': weights from before the confidence output (SHDR changed shape); retrain them (`anygs2mesh train`) or use the shipped models/tiny.safetensors"),
+                format!(
+                    "{FORMAT_KEY} '1': weights from before the confidence output (SHDR changed shape); retrain them (`anygs2mesh train`) or use the shipped models/tiny.safetensors"
+                ),
             ));
         }
         Some(other) => return Err(werr(path, format!("unknown {FORMAT_KEY} '{other}' (this build reads '{FORMAT_VERSION}')"))),
-        None => return Err(werr(path, format!("no '{FORMAT_KEY}' metadata: not an anygs2mesh weight file (import VGGT/DINOv2 checkpoints with `import-weights`)"))),
+        None => {
+            return Err(werr(
+                path,
+                format!("no '{FORMAT_KEY}' metadata: not an anygs2mesh weight file (import VGGT/DINOv2 checkpoints with `anygs2mesh weights import`)"),
+            ));
+        }
     }
     let json = meta.get(CONFIG_KEY).and_then(|v| v.as_str()).ok_or_else(|| werr(path, format!("missing '{CONFIG_KEY}' metadata")))?;
     let c: ModelConfig = serde_json::from_str(json).map_err(|e| werr(path, format!("field '{CONFIG_KEY}': {e}")))?;
@@ -216,7 +224,10 @@ pub fn import(net: &mut Network, path: &Path, kind: Checkpoint) -> Result<Import
         return Err(werr(path, format!("{} tensor(s) do not fit this config (check `--config`):{}", r.errors.len(), describe(&r))));
     }
     if r.applied.is_empty() {
-        return Err(werr(path, format!("no tensor matched the {kind:?} layout ({} unused keys, e.g. {:?})", r.unused.len(), r.unused.iter().take(5).collect::<Vec<_>>())));
+        return Err(werr(
+            path,
+            format!("no tensor matched the {kind:?} layout ({} unused keys, e.g. {:?})", r.unused.len(), r.unused.iter().take(5).collect::<Vec<_>>()),
+        ));
     }
     Ok(ImportReport { applied: r.applied.len(), not_in_checkpoint: r.missing.into_iter().map(|(k, _)| k).collect(), unused: r.unused })
 }

@@ -135,8 +135,7 @@ pub fn write_render_outputs(out: &RenderOutput, dir: &std::path::Path) -> crate:
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let (w, h) = (out.width as usize, out.height as usize);
     let png = dir.join("rgb.png");
-    image::save_buffer(&png, &out.rgb_u8(), out.width, out.height, image::ColorType::Rgb8)
-        .map_err(|e| Error::input(&png, format!("cannot write PNG: {e}")))?;
+    image::save_buffer(&png, &out.rgb_u8(), out.width, out.height, image::ColorType::Rgb8).map_err(|e| Error::input(&png, format!("cannot write PNG: {e}")))?;
     write_npy_f32(&dir.join("depth_median.npy"), &[h, w], &out.depth_median)?;
     write_npy_f32(&dir.join("depth_expected.npy"), &[h, w], &out.depth_expected)?;
     write_npy_f32(&dir.join("normal.npy"), &[h, w, 3], &out.normal)?;

@@ -42,11 +42,7 @@ impl ProjectedSplat {
             GaussianDepth::Center => self.z,
             GaussianDepth::Plane => {
                 let den = self.plane[1] * px + self.plane[2] * py + self.plane[3];
-                if den < -1e-6 {
-                    (self.plane[0] / den).clamp(self.z - self.z_lim, self.z + self.z_lim)
-                } else {
-                    self.z
-                }
+                if den < -1e-6 { (self.plane[0] / den).clamp(self.z - self.z_lim, self.z + self.z_lim) } else { self.z }
             }
         }
     }
@@ -55,11 +51,7 @@ impl ProjectedSplat {
 /// Projects every Gaussian; culled ones are omitted. Order follows the scene.
 pub fn project_scene(scene: &GaussianScene, cam: &Camera, s: &RenderSettings) -> Vec<ProjectedSplat> {
     let centre = cam.centre();
-    (0..scene.len())
-        .into_par_iter()
-        .with_min_len(1024)
-        .filter_map(|i| project_one(scene, i, cam, centre, s))
-        .collect()
+    (0..scene.len()).into_par_iter().with_min_len(1024).filter_map(|i| project_one(scene, i, cam, centre, s)).collect()
 }
 
 fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, s: &RenderSettings) -> Option<ProjectedSplat> {
@@ -148,12 +140,7 @@ fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, 
         n = -n;
     }
     let n_c = cam.rotation * n;
-    let plane = [
-        n_c.dot(p),
-        n_c.x / cam.fx,
-        n_c.y / cam.fy,
-        n_c.z - n_c.x * cam.cx / cam.fx - n_c.y * cam.cy / cam.fy,
-    ];
+    let plane = [n_c.dot(p), n_c.x / cam.fx, n_c.y / cam.fy, n_c.z - n_c.x * cam.cx / cam.fx - n_c.y * cam.cy / cam.fy];
     Some(ProjectedSplat {
         mean,
         conic,

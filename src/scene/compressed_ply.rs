@@ -44,18 +44,12 @@ fn lerp(a: f64, b: f64, t: f32) -> f32 {
 
 pub(super) fn decode(file: &Path, ply: &PlyData) -> Result<RawGaussians> {
     let chunk = ply.element("chunk").expect("caller checked");
-    let vertex = ply
-        .element("vertex")
-        .ok_or_else(|| Error::input(file, "compressed PLY has a 'chunk' element but no 'vertex' element"))?;
+    let vertex = ply.element("vertex").ok_or_else(|| Error::input(file, "compressed PLY has a 'chunk' element but no 'vertex' element"))?;
     let ccol = |name: &str| -> Result<&[f64]> {
-        chunk.scalar(name).ok_or_else(|| {
-            Error::input(file, format!("compressed PLY: missing required property '{name}' in element 'chunk'"))
-        })
+        chunk.scalar(name).ok_or_else(|| Error::input(file, format!("compressed PLY: missing required property '{name}' in element 'chunk'")))
     };
     let vcol = |name: &str| -> Result<&[f64]> {
-        vertex.scalar(name).ok_or_else(|| {
-            Error::input(file, format!("compressed PLY: missing required property '{name}' in element 'vertex'"))
-        })
+        vertex.scalar(name).ok_or_else(|| Error::input(file, format!("compressed PLY: missing required property '{name}' in element 'vertex'")))
     };
     let pmin = [ccol("min_x")?, ccol("min_y")?, ccol("min_z")?];
     let pmax = [ccol("max_x")?, ccol("max_y")?, ccol("max_z")?];
@@ -74,33 +68,21 @@ pub(super) fn decode(file: &Path, ply: &PlyData) -> Result<RawGaussians> {
     let n = vertex.decl.count;
     let need_chunks = n.div_ceil(CHUNK);
     if chunk.decl.count < need_chunks {
-        return Err(Error::input(
-            file,
-            format!(
-                "compressed PLY: {n} vertices need {need_chunks} chunks of {CHUNK}, element 'chunk' has {}",
-                chunk.decl.count
-            ),
-        ));
+        return Err(Error::input(file, format!("compressed PLY: {n} vertices need {need_chunks} chunks of {CHUNK}, element 'chunk' has {}", chunk.decl.count)));
     }
     // Optional higher-order SH.
     let (sh_degree, sh_cols) = match ply.element("sh") {
         None => (0, vec![]),
         Some(e) => {
             if e.decl.count != n {
-                return Err(Error::input(
-                    file,
-                    format!("compressed PLY: element 'sh' has {} rows, 'vertex' has {n}", e.decl.count),
-                ));
+                return Err(Error::input(file, format!("compressed PLY: element 'sh' has {} rows, 'vertex' has {n}", e.decl.count)));
             }
             let m = e.decl.properties.len();
-            let d = sh::degree_from_rest_count(m).ok_or_else(|| {
-                Error::input(file, format!("compressed PLY: element 'sh' has {m} coefficients; expected 9, 24 or 45"))
-            })?;
+            let d = sh::degree_from_rest_count(m)
+                .ok_or_else(|| Error::input(file, format!("compressed PLY: element 'sh' has {m} coefficients; expected 9, 24 or 45")))?;
             let cols: Vec<&[f64]> = (0..m)
                 .map(|i| {
-                    e.scalar(&format!("f_rest_{i}")).ok_or_else(|| {
-                        Error::input(file, format!("compressed PLY: missing property 'f_rest_{i}' in element 'sh'"))
-                    })
+                    e.scalar(&format!("f_rest_{i}")).ok_or_else(|| Error::input(file, format!("compressed PLY: missing property 'f_rest_{i}' in element 'sh'")))
                 })
                 .collect::<Result<_>>()?;
             (d, cols)

@@ -8,20 +8,10 @@ use std::path::Path;
 
 /// Decodes the `vertex` element of an INRIA-style PLY into raw Gaussians (activated).
 pub(super) fn decode(file: &Path, ply: &PlyData) -> Result<RawGaussians> {
-    let v = ply
-        .element("vertex")
-        .ok_or_else(|| Error::input(file, "PLY has no 'vertex' element (expected a 3DGS scene)"))?;
+    let v = ply.element("vertex").ok_or_else(|| Error::input(file, "PLY has no 'vertex' element (expected a 3DGS scene)"))?;
     let names: Vec<&str> = v.decl.properties.iter().map(|p| p.name.as_str()).collect();
     let col = |name: &str| -> Result<&[f64]> {
-        v.scalar(name).ok_or_else(|| {
-            Error::input(
-                file,
-                format!(
-                    "missing required property '{name}' in element 'vertex' (present: {})",
-                    names.join(" ")
-                ),
-            )
-        })
+        v.scalar(name).ok_or_else(|| Error::input(file, format!("missing required property '{name}' in element 'vertex' (present: {})", names.join(" "))))
     };
     let (x, y, z) = (col("x")?, col("y")?, col("z")?);
     let s = [col("scale_0")?, col("scale_1")?, col("scale_2")?];
@@ -38,22 +28,14 @@ pub(super) fn decode(file: &Path, ply: &PlyData) -> Result<RawGaussians> {
             Some(crate::ply::PropertyKind::Scalar(ScalarType::F32 | ScalarType::F64)) => 1.0,
             _ => 255.0,
         };
-        [col("red")?, col("green")?, col("blue")?]
-            .map(|c| c.iter().map(|&v| sh::rgb_to_dc((v / scale) as f32)).collect())
+        [col("red")?, col("green")?, col("blue")?].map(|c| c.iter().map(|&v| sh::rgb_to_dc((v / scale) as f32)).collect())
     } else {
-        return Err(Error::input(
-            file,
-            "missing required property 'f_dc_0' (or 'red') in element 'vertex': the scene has no colour",
-        ));
+        return Err(Error::input(file, "missing required property 'f_dc_0' (or 'red') in element 'vertex': the scene has no colour"));
     };
 
     let n_rest = names.iter().filter(|p| p.starts_with("f_rest_")).count();
-    let sh_degree = sh::degree_from_rest_count(n_rest).ok_or_else(|| {
-        Error::input(
-            file,
-            format!("element 'vertex' has {n_rest} 'f_rest_*' properties; an SH degree 0-3 needs 0, 9, 24 or 45"),
-        )
-    })?;
+    let sh_degree = sh::degree_from_rest_count(n_rest)
+        .ok_or_else(|| Error::input(file, format!("element 'vertex' has {n_rest} 'f_rest_*' properties; an SH degree 0-3 needs 0, 9, 24 or 45")))?;
     let rest: Vec<&[f64]> = (0..n_rest).map(|i| col(&format!("f_rest_{i}"))).collect::<Result<_>>()?;
     let k = sh::coeffs_for_degree(sh_degree);
     let per_ch = k - 1;

@@ -8,8 +8,8 @@
 
 mod compressed_ply;
 mod inria_ply;
-mod splat_format;
 pub mod sh;
+mod splat_format;
 
 pub use inria_ply::write_inria_ply;
 
@@ -216,9 +216,7 @@ impl RawGaussians {
                     InvalidPolicy::Reject => {
                         return Err(Error::input(
                             file,
-                            format!(
-                                "Gaussian {i} has a zero-norm quaternion in '{f_rot}'; pass --drop-invalid to drop such Gaussians"
-                            ),
+                            format!("Gaussian {i} has a zero-norm quaternion in '{f_rot}'; pass --drop-invalid to drop such Gaussians"),
                         ));
                     }
                     InvalidPolicy::Drop => {
@@ -232,11 +230,7 @@ impl RawGaussians {
         if kept == 0 {
             return Err(Error::input(
                 file,
-                if n == 0 {
-                    "the scene is empty (0 Gaussians)".to_string()
-                } else {
-                    format!("the scene is empty after dropping {n} invalid Gaussians")
-                },
+                if n == 0 { "the scene is empty (0 Gaussians)".to_string() } else { format!("the scene is empty after dropping {n} invalid Gaussians") },
             ));
         }
         let mut scene = GaussianScene { sh_degree: self.sh_degree, ..Default::default() };
@@ -290,15 +284,9 @@ pub fn decode_scene(file: &Path, bytes: &[u8], opts: LoadOptions) -> Result<(Gau
         report.format = "antimatter15-splat".into();
         splat_format::decode(file, bytes)?
     } else if ext == "spz" || ext == "ksplat" {
-        return Err(Error::input(
-            file,
-            format!(".{ext} scenes are not supported; convert to PLY (e.g. with @playcanvas/splat-transform)"),
-        ));
+        return Err(Error::input(file, format!(".{ext} scenes are not supported; convert to PLY (e.g. with @playcanvas/splat-transform)")));
     } else {
-        return Err(Error::input(
-            file,
-            "unknown scene format: expected a PLY file (starting with 'ply') or a .splat file",
-        ));
+        return Err(Error::input(file, "unknown scene format: expected a PLY file (starting with 'ply') or a .splat file"));
     };
     let scene = raw.into_scene(file, opts.invalid, &mut report)?;
     Ok((scene, report))

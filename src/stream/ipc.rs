@@ -145,7 +145,16 @@ pub fn encode_scene(s: &GaussianScene, sequence: u64) -> (FrameHeader, Vec<u8>) 
     p.extend(f32s(s.rotations.iter().flat_map(|q| [q.w, q.x, q.y, q.z])));
     p.extend(f32s(s.opacities.iter().copied()));
     p.extend(f32s(s.sh.iter().flatten().copied()));
-    let h = FrameHeader { magic: MAGIC, version: VERSION, kind: KIND_SCENE, sequence, payload_len: p.len() as u64, count: s.len() as u32, aux: s.sh_degree, ..Default::default() };
+    let h = FrameHeader {
+        magic: MAGIC,
+        version: VERSION,
+        kind: KIND_SCENE,
+        sequence,
+        payload_len: p.len() as u64,
+        count: s.len() as u32,
+        aux: s.sh_degree,
+        ..Default::default()
+    };
     (h, p)
 }
 
@@ -234,8 +243,7 @@ pub fn decode_scene(h: &FrameHeader, payload: &[u8]) -> std::result::Result<Gaus
     let (r, rest) = rest.split_at(4 * n);
     let (o, shv) = rest.split_at(n);
     let raw = crate::scene::RawGaussians::from_flat(m, s, r, o, shv, h.aux, ["means", "scales", "rotations", "opacities", "sh"]);
-    raw.into_scene(std::path::Path::new("iceoryx2 scene"), crate::scene::InvalidPolicy::Reject, &mut Default::default())
-        .map_err(|e| e.to_string())
+    raw.into_scene(std::path::Path::new("iceoryx2 scene"), crate::scene::InvalidPolicy::Reject, &mut Default::default()).map_err(|e| e.to_string())
 }
 
 /// Validates and decodes a view sample.
@@ -342,17 +350,7 @@ impl TrainerPublisher {
         let notifier = ev.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
         let listener = ev.listener_builder().create().map_err(|e| ipc_err("listener")(&e))?;
         let progress = progress_service(&node, base)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
-        Ok(TrainerPublisher {
-            _node: node,
-            views_service,
-            scene,
-            views,
-            notifier,
-            listener,
-            progress,
-            sent: Default::default(),
-            taken: Default::default(),
-        })
+        Ok(TrainerPublisher { _node: node, views_service, scene, views, notifier, listener, progress, sent: Default::default(), taken: Default::default() })
     }
 
     /// Waits until a subscriber is connected to the view stream (false on timeout).
@@ -399,11 +397,7 @@ impl TrainerPublisher {
                 break;
             }
             if last_progress.elapsed() > Duration::from_secs(60) {
-                return Err(Error::Config(format!(
-                    "the subscriber took no view for 60 s ({} sent, {} taken)",
-                    self.sent.get(),
-                    self.taken.get()
-                )));
+                return Err(Error::Config(format!("the subscriber took no view for 60 s ({} sent, {} taken)", self.sent.get(), self.taken.get())));
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -421,9 +415,7 @@ impl TrainerPublisher {
         let t = std::time::Instant::now();
         while t.elapsed() < timeout {
             let mut acked = false;
-            self.listener
-                .timed_wait(|ev| acked |= ev.id.as_value() == EVENT_END_ACK, Duration::from_millis(50))
-                .map_err(|e| ipc_err("listener")(&e))?;
+            self.listener.timed_wait(|ev| acked |= ev.id.as_value() == EVENT_END_ACK, Duration::from_millis(50)).map_err(|e| ipc_err("listener")(&e))?;
             if acked {
                 return Ok(true);
             }

@@ -54,14 +54,14 @@ impl Recorder {
         let mut channels = HashMap::new();
         let mut declare = |w: &mut mcap::Writer<BufWriter<File>>| -> mcap::McapResult<()> {
             for (topic, schema) in [
-            (TOPIC_SCENE, "anygs2mesh.GaussianScene"),
-            (TOPIC_POSE, "foxglove.FrameTransform"),
-            (TOPIC_RGB, "foxglove.RawImage"),
-            (TOPIC_DEPTH, "foxglove.RawImage"),
-            (TOPIC_CALIBRATION, "foxglove.CameraCalibration"),
-            (TOPIC_MESH, "foxglove.SceneUpdate"),
-            (TOPIC_VIEW, "anygs2mesh.ViewInfo"),
-        ] {
+                (TOPIC_SCENE, "anygs2mesh.GaussianScene"),
+                (TOPIC_POSE, "foxglove.FrameTransform"),
+                (TOPIC_RGB, "foxglove.RawImage"),
+                (TOPIC_DEPTH, "foxglove.RawImage"),
+                (TOPIC_CALIBRATION, "foxglove.CameraCalibration"),
+                (TOPIC_MESH, "foxglove.SceneUpdate"),
+                (TOPIC_VIEW, "anygs2mesh.ViewInfo"),
+            ] {
                 let sid = w.add_schema(schema, "protobuf", &descriptor_set_for(schema))?;
                 let cid = w.add_channel(sid, topic, "protobuf", &BTreeMap::new())?;
                 channels.insert(topic, cid);
@@ -215,7 +215,13 @@ pub fn replay(path: &Path, mut emit: impl FnMut(Input) -> bool) -> Result<Replay
 
 /// One message of a replay: decodes it, completes views and hands scenes, views and
 /// rejections to `emit`. Returns false when `emit` wants no more.
-fn on_message(msg: super::mcap_read::RawMessage<'_>, st: &mut ReplayStats, pending: &mut BTreeMap<u64, PendingView>, name: &str, emit: &mut impl FnMut(Input) -> bool) -> bool {
+fn on_message(
+    msg: super::mcap_read::RawMessage<'_>,
+    st: &mut ReplayStats,
+    pending: &mut BTreeMap<u64, PendingView>,
+    name: &str,
+    emit: &mut impl FnMut(Input) -> bool,
+) -> bool {
     st.messages += 1;
     let seq = msg.sequence as u64;
     let topic = msg.topic;

@@ -120,7 +120,11 @@ pub fn read_messages<'a>(bytes: &'a [u8], mut on: impl FnMut(RawMessage<'_>) -> 
 }
 
 enum Frame<'a> {
-    Record { op: u8, body: &'a [u8], next: usize },
+    Record {
+        op: u8,
+        body: &'a [u8],
+        next: usize,
+    },
     /// The file ends inside this record's header or body.
     Truncated,
     Damaged(String),

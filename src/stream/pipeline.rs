@@ -217,10 +217,7 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
                         tracing::info!("view {} arrived before any scene: held until the scene arrives", v.sequence);
                         held.push(v);
                     } else {
-                        let _ = tx.send(Fused::Rejected(
-                            v.sequence,
-                            format!("no scene received yet and {hold} views already held: publish the scene first"),
-                        ));
+                        let _ = tx.send(Fused::Rejected(v.sequence, format!("no scene received yet and {hold} views already held: publish the scene first")));
                     }
                     continue;
                 }

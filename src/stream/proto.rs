@@ -152,9 +152,10 @@ impl<'a> Decoder<'a> {
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
-        let s = self.buf.get(self.pos..self.pos.saturating_add(n)).ok_or_else(|| {
-            format!("truncated field: need {n} bytes at byte {}, message has {}", self.pos, self.buf.len())
-        })?;
+        let s = self
+            .buf
+            .get(self.pos..self.pos.saturating_add(n))
+            .ok_or_else(|| format!("truncated field: need {n} bytes at byte {}, message has {}", self.pos, self.buf.len()))?;
         self.pos += n;
         Ok(s)
     }
@@ -316,7 +317,12 @@ pub mod schema {
         file("foxglove/Vector3.proto", "foxglove", vec![], vec![msg("Vector3", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double)])])
     }
     pub fn quaternion() -> FileDef {
-        file("foxglove/Quaternion.proto", "foxglove", vec![], vec![msg("Quaternion", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double), f("w", 4, Double)])])
+        file(
+            "foxglove/Quaternion.proto",
+            "foxglove",
+            vec![],
+            vec![msg("Quaternion", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double), f("w", 4, Double)])],
+        )
     }
     pub fn point3() -> FileDef {
         file("foxglove/Point3.proto", "foxglove", vec![], vec![msg("Point3", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double)])])
@@ -550,7 +556,13 @@ mod tests {
     fn descriptor_sets_include_dependencies() {
         let set = schema::descriptor_set_for("foxglove.SceneUpdate");
         let text = String::from_utf8_lossy(&set);
-        for f in ["foxglove/SceneUpdate.proto", "foxglove/SceneEntity.proto", "foxglove/TriangleListPrimitive.proto", "foxglove/Pose.proto", "google/protobuf/timestamp.proto"] {
+        for f in [
+            "foxglove/SceneUpdate.proto",
+            "foxglove/SceneEntity.proto",
+            "foxglove/TriangleListPrimitive.proto",
+            "foxglove/Pose.proto",
+            "google/protobuf/timestamp.proto",
+        ] {
             assert!(text.contains(f), "{f}");
         }
     }

@@ -150,7 +150,17 @@ impl Reconstructor {
             DepthMode::Consistent(c) => Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize)),
             _ => None,
         };
-        Ok(Reconstructor { config, scene: None, tsdf, mesher: IncrementalMesher::new(), views: 0, model, model_scene_stale: true, last_depth: vec![], consistency })
+        Ok(Reconstructor {
+            config,
+            scene: None,
+            tsdf,
+            mesher: IncrementalMesher::new(),
+            views: 0,
+            model,
+            model_scene_stale: true,
+            last_depth: vec![],
+            consistency,
+        })
     }
 
     pub fn config(&self) -> &SessionConfig {
@@ -224,9 +234,10 @@ impl Reconstructor {
                 p
             }
             None => {
-                let scene = self.scene.as_ref().ok_or_else(|| {
-                    Error::Config(format!("view {} carries no priors and no scene has been set to render them", frame.sequence))
-                })?;
+                let scene = self
+                    .scene
+                    .as_ref()
+                    .ok_or_else(|| Error::Config(format!("view {} carries no priors and no scene has been set to render them", frame.sequence)))?;
                 render(scene, &frame.camera, &self.config.render)
             }
         };
@@ -273,9 +284,10 @@ impl Reconstructor {
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>> {
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
-            let scene = self.scene.as_ref().ok_or_else(|| {
-                Error::Config(format!("view {sequence}: --depth model needs the Gaussian scene (its 3-D tokens), none has been set"))
-            })?;
+            let scene = self
+                .scene
+                .as_ref()
+                .ok_or_else(|| Error::Config(format!("view {sequence}: --depth model needs the Gaussian scene (its 3-D tokens), none has been set")))?;
             model.set_scene(scene).map_err(|e| Error::Config(format!("view {sequence}: {e}")))?;
             self.model_scene_stale = false;
         }

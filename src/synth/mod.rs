@@ -17,11 +17,23 @@ use std::f32::consts::{PI, TAU};
 /// A primitive surface.
 #[derive(Debug, Clone, Copy)]
 pub enum Primitive {
-    Sphere { centre: Vec3, radius: f32 },
+    Sphere {
+        centre: Vec3,
+        radius: f32,
+    },
     /// An oriented box: `half` extents in its local frame, rotated then translated.
-    Cuboid { centre: Vec3, half: Vec3, rotation: Quat },
+    Cuboid {
+        centre: Vec3,
+        half: Vec3,
+        rotation: Quat,
+    },
     /// A torus around its local z axis.
-    Torus { centre: Vec3, major: f32, minor: f32, rotation: Quat },
+    Torus {
+        centre: Vec3,
+        major: f32,
+        minor: f32,
+        rotation: Quat,
+    },
 }
 
 /// A two-colour 3D checker texture.
@@ -118,11 +130,7 @@ impl Primitive {
             }
             Primitive::Cuboid { centre, half, rotation } => {
                 for k in 0..8 {
-                    let s = Vec3::new(
-                        if k & 1 == 0 { -1.0 } else { 1.0 },
-                        if k & 2 == 0 { -1.0 } else { 1.0 },
-                        if k & 4 == 0 { -1.0 } else { 1.0 },
-                    );
+                    let s = Vec3::new(if k & 1 == 0 { -1.0 } else { 1.0 }, if k & 2 == 0 { -1.0 } else { 1.0 }, if k & 4 == 0 { -1.0 } else { 1.0 });
                     m.positions.push(centre + rotation * (s * half));
                 }
                 // Outward-wound quads of the 8 corners (bit 0 = x, 1 = y, 2 = z).

@@ -62,7 +62,8 @@ pub fn normalize_mesh(mesh: &mut Mesh) {
 /// Smooth 3-D value noise in `[0, 1]` (trilinear with a quintic fade).
 fn value_noise(p: Vec3, seed: u32) -> f32 {
     fn hash(x: i32, y: i32, z: i32, seed: u32) -> f32 {
-        let mut h = (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ (z as u32).wrapping_mul(0xcb1a_b31f) ^ seed.wrapping_mul(0x1656_67b1);
+        let mut h =
+            (x as u32).wrapping_mul(0x8da6_b343) ^ (y as u32).wrapping_mul(0xd816_3841) ^ (z as u32).wrapping_mul(0xcb1a_b31f) ^ seed.wrapping_mul(0x1656_67b1);
         h ^= h >> 13;
         h = h.wrapping_mul(0x5bd1_e995);
         h ^= h >> 15;
@@ -302,7 +303,8 @@ mod tests {
         let (to, tr) = scene_textures(1);
         let spec = PhotoSpec { views: 3, width: 48, height: 40, ..Default::default() };
         let cams = photo_cameras(&spec);
-        let surfaces = [Surface { mesh: &obj, texture: to, specular: 0.3, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
+        let surfaces =
+            [Surface { mesh: &obj, texture: to, specular: 0.3, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
         for cam in &cams {
             let v = render_view(&surfaces, cam);
             // The centre pixel sees the sphere's front at distance - 0.5 (z along the axis).
@@ -331,7 +333,9 @@ pub fn mesh_to_splat(mesh: &Mesh, texture: &SolidTexture, count: usize, seed: u6
     for _ in 0..count {
         let smp = sampler.sample(&mut rng);
         let (p, n) = (smp.position, smp.normal);
-        let q = (Quat::from_rotation_arc(Vec3::Z, if n == Vec3::ZERO { Vec3::Z } else { n }) * Quat::from_rotation_z(rng.random_range(0.0..std::f32::consts::TAU))).normalize();
+        let q = (Quat::from_rotation_arc(Vec3::Z, if n == Vec3::ZERO { Vec3::Z } else { n })
+            * Quat::from_rotation_z(rng.random_range(0.0..std::f32::consts::TAU)))
+        .normalize();
         s.means.push(p);
         s.scales.push(Vec3::new(sigma, sigma, sigma * 0.05));
         s.rotations.push(q);

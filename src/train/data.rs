@@ -153,7 +153,9 @@ pub fn splat_mesh(mesh: &Mesh, count: usize, rng: &mut impl Rng) -> GaussianScen
         }
         let off: f32 = rng.sample::<f32, _>(rand_distr_normal()) * thickness;
         let axis = n.any_orthonormal_vector();
-        let q = Quat::from_axis_angle(axis, rng.random_range(-tilt..tilt)) * Quat::from_rotation_arc(Vec3::Z, n) * Quat::from_rotation_z(rng.random_range(0.0..TAU));
+        let q = Quat::from_axis_angle(axis, rng.random_range(-tilt..tilt))
+            * Quat::from_rotation_arc(Vec3::Z, n)
+            * Quat::from_rotation_z(rng.random_range(0.0..TAU));
         let f = |rng: &mut dyn rand::RngCore| (rng.sample::<f32, _>(rand_distr_normal()) * scale_noise).exp();
         let scale = Vec3::new(radius * f(rng), radius * f(rng), radius * 0.05 * f(rng));
         let colors = [t[0], t[1], t[2]].map(|i| mesh.colors.get(i as usize).copied().unwrap_or([0.7; 3]));

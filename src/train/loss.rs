@@ -307,13 +307,13 @@ mod tests {
         let (ca, cb) = (cam(Vec3::ZERO), cam(Vec3::new(0.15, 0.0, 0.0)));
         fn mk<'a>(c: &'a Camera, bias: f32, dev: &Device) -> LossView<'a> {
             LossView {
-            camera: c,
-            depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], dev),
-            confidence: Tensor::ones([24, 32], dev),
-            valid: Tensor::ones([24, 32], dev),
-            gt_depth: float(plane_depth(c), [24, 32], dev),
-            gt_normal: Tensor::zeros([3, 24, 32], dev),
-            scale: 2.0,
+                camera: c,
+                depth: float(plane_depth(c).iter().map(|d| d * bias).collect(), [24, 32], dev),
+                confidence: Tensor::ones([24, 32], dev),
+                valid: Tensor::ones([24, 32], dev),
+                gt_depth: float(plane_depth(c), [24, 32], dev),
+                gt_normal: Tensor::zeros([3, 24, 32], dev),
+                scale: 2.0,
             }
         }
         let (a, b) = (mk(&ca, 1.0, &dev), mk(&cb, 1.0, &dev));

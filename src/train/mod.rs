@@ -114,11 +114,8 @@ impl TrainConfig {
     }
 
     fn data(&self) -> Result<DataConfig> {
-        let meshes = self
-            .meshes
-            .iter()
-            .map(|p| crate::fusion::read_mesh(p).with_context(|| format!("training mesh {}", p.display())))
-            .collect::<Result<Vec<_>>>()?;
+        let meshes =
+            self.meshes.iter().map(|p| crate::fusion::read_mesh(p).with_context(|| format!("training mesh {}", p.display()))).collect::<Result<Vec<_>>>()?;
         Ok(DataConfig { views: self.views, side: self.side, gaussians: self.gaussians, meshes })
     }
 }
@@ -129,8 +126,7 @@ pub const FAST_PREFIXES: &[&str] = &["shdr.fusion.confidence_skip"];
 pub const FAST_LR: f64 = 10.0;
 
 /// Module paths initialised from VGGT/DINOv2 (the 0.1x learning-rate group).
-pub const PRETRAINED_PREFIXES: &[&str] =
-    &["spge.rgb", "spge.camera_token", "spge.register_token", "gsrt.frame_blocks", "gsrt.global_blocks", "depth_head"];
+pub const PRETRAINED_PREFIXES: &[&str] = &["spge.rgb", "spge.camera_token", "spge.register_token", "gsrt.frame_blocks", "gsrt.global_blocks", "depth_head"];
 
 struct Ids {
     path: Vec<String>,
@@ -406,12 +402,8 @@ fn train_step(
     let settings = RenderSettings::default();
     let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
     let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
-    let views: Vec<ViewInput> = s
-        .cameras
-        .iter()
-        .enumerate()
-        .map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask })
-        .collect();
+    let views: Vec<ViewInput> =
+        s.cameras.iter().enumerate().map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask }).collect();
     let t1 = Instant::now();
     net.shdr_crop = cfg.crop.map(|(w, h)| crate::model::network::ShdrCrop { height: h, width: w, seed: cfg.seed.wrapping_mul(0x1_0000_01b3) ^ step });
     let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;

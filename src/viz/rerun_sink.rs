@@ -59,9 +59,7 @@ impl RerunSink {
 
     fn depth(&self, path: &str, d: &[f32], w: u32, h: u32) -> Result<()> {
         let bytes: Vec<u8> = d.iter().flat_map(|v| v.to_le_bytes()).collect();
-        self.rec
-            .log(path, &rerun::DepthImage::from_data_type_and_bytes(bytes, [w, h], rerun::ChannelDatatype::F32).with_meter(1.0))
-            .map_err(rr)
+        self.rec.log(path, &rerun::DepthImage::from_data_type_and_bytes(bytes, [w, h], rerun::ChannelDatatype::F32).with_meter(1.0)).map_err(rr)
     }
 
     fn mesh(&self, m: &Mesh) -> Result<()> {

@@ -331,8 +331,13 @@ pub fn backward<F: Real>(params: &GaussianParams<F>, fwd: &Forward<F>, v_rgb: &[
         weight: vec![F::zero(); n],
         radius: vec![F::zero(); n],
     };
-    let per: Vec<project::ParamGrad<F>> =
-        fwd.splats.par_iter().zip(g2.par_iter()).with_min_len(256).map(|(sp, g)| project::project_backward(params, sp, g, &fwd.camera, &fwd.settings)).collect();
+    let per: Vec<project::ParamGrad<F>> = fwd
+        .splats
+        .par_iter()
+        .zip(g2.par_iter())
+        .with_min_len(256)
+        .map(|(sp, g)| project::project_backward(params, sp, g, &fwd.camera, &fwd.settings))
+        .collect();
     for ((sp, g), pg) in fwd.splats.iter().zip(&g2).zip(per) {
         let i = sp.index as usize;
         out.mean2d[i] = g.mean;

@@ -327,7 +327,9 @@ pub(super) fn project_backward<F: Real>(params: &GaussianParams<F>, sp: &Project
 
     // C = J cov_c J^T (+ eps): v_cov_c = J^T V J, v_J = 2 V J cov_c.
     let j = c.j;
-    let v_cov_c: M3<F> = std::array::from_fn(|a| std::array::from_fn(|b| (0..2).map(|r| (0..2).map(|q| j[r][a] * v_c2[r][q] * j[q][b]).fold(z0, |x, y| x + y)).fold(z0, |x, y| x + y)));
+    let v_cov_c: M3<F> = std::array::from_fn(|a| {
+        std::array::from_fn(|b| (0..2).map(|r| (0..2).map(|q| j[r][a] * v_c2[r][q] * j[q][b]).fold(z0, |x, y| x + y)).fold(z0, |x, y| x + y))
+    });
     let vj_row = |r: usize| -> V3<F> {
         let row = [v_c2[r][0] * j[0][0] + v_c2[r][1] * j[1][0], v_c2[r][0] * j[0][1] + v_c2[r][1] * j[1][1], v_c2[r][0] * j[0][2] + v_c2[r][1] * j[1][2]];
         mat_t_vec(&c.cov_c, row).map(|v| two * v)

@@ -99,12 +99,8 @@ pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &
     let stop = F::of(s.transmittance_stop as f64);
     let bg = s.background.map(|v| F::of(v as f64));
     let band = (TILE * w) as usize;
-    rgb.par_chunks_mut(band * 3)
-        .zip(alpha.par_chunks_mut(band))
-        .zip(final_t.par_chunks_mut(band))
-        .zip(last.par_chunks_mut(band))
-        .enumerate()
-        .for_each(|(ty, (((rgb, alpha), final_t), last))| {
+    rgb.par_chunks_mut(band * 3).zip(alpha.par_chunks_mut(band)).zip(final_t.par_chunks_mut(band)).zip(last.par_chunks_mut(band)).enumerate().for_each(
+        |(ty, (((rgb, alpha), final_t), last))| {
             let ty = ty as u32;
             for tx in 0..tiles_x {
                 let t = (ty * tiles_x + tx) as usize;
@@ -122,25 +118,33 @@ pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &
                     }
                     let sp = &splats[si as usize];
                     let done_now = done;
-                    for_each_pixel(sp, x0, y0, x1, y1, |l| done_now[l], |l, _dx, _dy, vis| {
-                        let a = (sp.opacity * vis).min(max_alpha);
-                        if a < thr {
-                            return;
-                        }
-                        let tr = trans[l];
-                        let next = tr * (F::one() - a);
-                        if next <= stop {
-                            done[l] = true;
-                            remaining -= 1;
-                            return;
-                        }
-                        let wgt = a * tr;
-                        for ch in 0..3 {
-                            col[l][ch] = col[l][ch] + sp.color[ch] * wgt;
-                        }
-                        trans[l] = next;
-                        lst[l] = k as u32 + 1;
-                    });
+                    for_each_pixel(
+                        sp,
+                        x0,
+                        y0,
+                        x1,
+                        y1,
+                        |l| done_now[l],
+                        |l, _dx, _dy, vis| {
+                            let a = (sp.opacity * vis).min(max_alpha);
+                            if a < thr {
+                                return;
+                            }
+                            let tr = trans[l];
+                            let next = tr * (F::one() - a);
+                            if next <= stop {
+                                done[l] = true;
+                                remaining -= 1;
+                                return;
+                            }
+                            let wgt = a * tr;
+                            for ch in 0..3 {
+                                col[l][ch] = col[l][ch] + sp.color[ch] * wgt;
+                            }
+                            trans[l] = next;
+                            lst[l] = k as u32 + 1;
+                        },
+                    );
                 }
                 for ly in 0..(y1 - y0) {
                     for lx in 0..(x1 - x0) {
@@ -156,7 +160,8 @@ pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &
                     }
                 }
             }
-        });
+        },
+    );
     (rgb, alpha, bins, final_t, last)
 }
 
@@ -255,34 +260,42 @@ pub(super) fn rasterize_backward<F: Real>(
                 let mut g = Grad2d::<F>::zero();
                 let [ca, cb, cc] = sp.conic;
                 let lst_ref = &lst;
-                for_each_pixel(sp, x0, y0, x1, y1, |l| k as u32 >= lst_ref[l], |l, dx, dy, vis| {
-                    let raw = sp.opacity * vis;
-                    let a = raw.min(max_alpha);
-                    if a < thr {
-                        return;
-                    }
-                    let ra = F::one() / (F::one() - a);
-                    let tr = trans[l] * ra;
-                    trans[l] = tr;
-                    let fac = a * tr;
-                    let vc = v_c[l];
-                    let mut v_a = v_tail[l] * ra;
-                    for ch in 0..3 {
-                        g.color[ch] = g.color[ch] + fac * vc[ch];
-                        v_a = v_a + (sp.color[ch] * tr - behind[l][ch] * ra) * vc[ch];
-                        behind[l][ch] = behind[l][ch] + sp.color[ch] * fac;
-                    }
-                    g.weight = g.weight + fac;
-                    if raw <= max_alpha {
-                        let v_sigma = -raw * v_a;
-                        g.conic[0] = g.conic[0] + half * dx * dx * v_sigma;
-                        g.conic[1] = g.conic[1] + dx * dy * v_sigma;
-                        g.conic[2] = g.conic[2] + half * dy * dy * v_sigma;
-                        g.mean[0] = g.mean[0] + v_sigma * (ca * dx + cb * dy);
-                        g.mean[1] = g.mean[1] + v_sigma * (cb * dx + cc * dy);
-                        g.opacity = g.opacity + vis * v_a;
-                    }
-                });
+                for_each_pixel(
+                    sp,
+                    x0,
+                    y0,
+                    x1,
+                    y1,
+                    |l| k as u32 >= lst_ref[l],
+                    |l, dx, dy, vis| {
+                        let raw = sp.opacity * vis;
+                        let a = raw.min(max_alpha);
+                        if a < thr {
+                            return;
+                        }
+                        let ra = F::one() / (F::one() - a);
+                        let tr = trans[l] * ra;
+                        trans[l] = tr;
+                        let fac = a * tr;
+                        let vc = v_c[l];
+                        let mut v_a = v_tail[l] * ra;
+                        for ch in 0..3 {
+                            g.color[ch] = g.color[ch] + fac * vc[ch];
+                            v_a = v_a + (sp.color[ch] * tr - behind[l][ch] * ra) * vc[ch];
+                            behind[l][ch] = behind[l][ch] + sp.color[ch] * fac;
+                        }
+                        g.weight = g.weight + fac;
+                        if raw <= max_alpha {
+                            let v_sigma = -raw * v_a;
+                            g.conic[0] = g.conic[0] + half * dx * dx * v_sigma;
+                            g.conic[1] = g.conic[1] + dx * dy * v_sigma;
+                            g.conic[2] = g.conic[2] + half * dy * dy * v_sigma;
+                            g.mean[0] = g.mean[0] + v_sigma * (ca * dx + cb * dy);
+                            g.mean[1] = g.mean[1] + v_sigma * (cb * dx + cc * dy);
+                            g.opacity = g.opacity + vis * v_a;
+                        }
+                    },
+                );
                 band[o0 - band_start + k] = g;
             }
         }
