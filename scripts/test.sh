@@ -17,4 +17,7 @@ if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf" 2>/dev/null; 
   "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0"
 fi
 export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
-cargo test --release --all-targets "$@"
+# Formatting (rustfmt.toml): a diff fails the run before anything is built.
+cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
+cargo fmt --check
+cargo test --release --all-targets --locked "$@"
