@@ -70,7 +70,7 @@ fn main() {
                 let mut sinks: Vec<Box<dyn Sink + '_>> = vec![Box::new(&mut timed)];
                 pipeline::run(
                     move |tx, stop| {
-                        tx.send(Input::Scene(sc)).ok();
+                        tx.send(Input::Scene { scene: sc, sequence: 0 }).ok();
                         for (i, c) in cams.into_iter().enumerate() {
                             if stop.load(Ordering::SeqCst) {
                                 break;

@@ -684,7 +684,7 @@ fn nothing_integrated(report: &pipeline::PipelineReport, out: &Path) -> String {
 /// The internal-renderer source: the scene, then one view per camera.
 fn render_source(scene: GaussianScene, cams: Vec<Camera>) -> impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send {
     move |tx, stop| {
-        if tx.send(Input::Scene(scene)).is_err() {
+        if tx.send(Input::Scene { scene, sequence: 0 }).is_err() {
             return Ok(());
         }
         for (i, camera) in cams.into_iter().enumerate() {
@@ -856,7 +856,7 @@ fn main() -> Result<()> {
                 replay(rec, |i| {
                     let t = Instant::now();
                     let r = match &i {
-                        Input::Scene(s) => p.publish_scene(s, 0),
+                        Input::Scene { scene, sequence } => p.publish_scene(scene, *sequence),
                         Input::View(v) => {
                             views += 1;
                             p.publish_view(v)

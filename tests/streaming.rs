@@ -65,7 +65,7 @@ fn run_views(s: &GaussianScene, cams: Vec<Camera>, sinks: &mut [Box<dyn Sink + '
     let sc = s.clone();
     pipeline::run(
         move |tx, _| {
-            tx.send(Input::Scene(sc)).ok();
+            tx.send(Input::Scene { scene: sc, sequence: 0 }).ok();
             for (i, c) in cams.into_iter().enumerate() {
                 tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
             }
@@ -76,6 +76,41 @@ fn run_views(s: &GaussianScene, cams: Vec<Camera>, sinks: &mut [Box<dyn Sink + '
         &stop,
     )
     .unwrap()
+}
+
+#[test]
+fn the_session_log_keeps_each_scenes_sequence() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("session.mcap");
+    let s = scene();
+    let cs = cams(&s, 2);
+    let stop = AtomicBool::new(false);
+    let (sc, sc2) = (s.clone(), s.clone());
+    let config = PipelineConfig { record: Some(Recorder::create(&log).unwrap()), ..Default::default() };
+    let (_, report) = pipeline::run(
+        move |tx, _| {
+            // A trainer numbers its scenes by iteration.
+            tx.send(Input::Scene { scene: sc, sequence: 1500 }).ok();
+            tx.send(Input::View(ViewFrame { sequence: 0, camera: cs[0].clone(), priors: None })).ok();
+            tx.send(Input::Scene { scene: sc2, sequence: 3000 }).ok();
+            tx.send(Input::View(ViewFrame { sequence: 1, camera: cs[1].clone(), priors: None })).ok();
+            Ok(())
+        },
+        config,
+        &mut [],
+        &stop,
+    )
+    .unwrap();
+    assert_eq!(report.views_integrated, 2);
+    let mut sequences = vec![];
+    replay(&log, |i| {
+        if let Input::Scene { sequence, .. } = i {
+            sequences.push(sequence);
+        }
+        true
+    })
+    .unwrap();
+    assert_eq!(sequences, vec![1500, 3000]);
 }
 
 #[test]
@@ -92,7 +127,7 @@ fn mcap_round_trip_preserves_scene_cameras_and_priors() {
     })
     .unwrap();
     assert_eq!((st.scenes, st.views, st.rejected, st.damaged.is_none()), (1, 5, 0, true));
-    let Input::Scene(s2) = &got[0] else { panic!("scene first") };
+    let Input::Scene { scene: s2, .. } = &got[0] else { panic!("scene first") };
     assert_eq!(s2.means, s.means);
     assert_eq!(s2.sh, s.sh);
     for (k, c) in cs.iter().enumerate() {
@@ -128,7 +163,7 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
         true
     })
     .unwrap();
-    let Input::Scene(s) = inputs.remove(0) else { panic!() };
+    let Input::Scene { scene: s, .. } = inputs.remove(0) else { panic!() };
     assert_eq!(cs.len(), inputs.len());
     let mut sess = Reconstructor::new(SessionConfig::for_scene(&s, &[])).unwrap();
     sess.set_scene(s.clone());

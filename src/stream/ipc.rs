@@ -474,7 +474,7 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
             any = true;
             let h = *s.user_header();
             let item = match decode_scene(&h, s.payload()) {
-                Ok(sc) => Input::Scene(sc),
+                Ok(sc) => Input::Scene { scene: sc, sequence: h.sequence },
                 Err(r) => Input::Rejected { sequence: h.sequence, reason: format!("iceoryx2 scene {}: {r}", h.sequence) },
             };
             if tx.send(item).is_err() {

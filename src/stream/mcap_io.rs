@@ -230,7 +230,7 @@ fn on_message(
         match decode_scene(&msg.data, &name) {
             Ok(s) => {
                 st.scenes += 1;
-                if !emit(Input::Scene(s)) {
+                if !emit(Input::Scene { scene: s, sequence: seq }) {
                     return false;
                 }
             }

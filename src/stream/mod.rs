@@ -16,8 +16,9 @@ use crate::scene::GaussianScene;
 
 /// What a source delivers to the pipeline.
 pub enum Input {
-    /// A (new or replacement) Gaussian scene.
-    Scene(GaussianScene),
+    /// A (new or replacement) Gaussian scene, with the sequence its source gave it (a
+    /// trainer's iteration; 0 for a scene file), kept in the session log.
+    Scene { scene: GaussianScene, sequence: u64 },
     /// A view to integrate.
     View(ViewFrame),
     /// Something that arrived but could not be decoded: counted and reported, never

@@ -196,8 +196,8 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     };
     for input in rx.iter() {
         match input {
-            Input::Scene(s) => {
-                log(&mut record, &mut |r| r.write_scene(&s, scenes, now()));
+            Input::Scene { scene: s, sequence } => {
+                log(&mut record, &mut |r| r.write_scene(&s, sequence, now()));
                 scenes += 1;
                 let s = Arc::new(s);
                 scene = Some(s.clone());
