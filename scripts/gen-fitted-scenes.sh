@@ -5,10 +5,11 @@
 # Cached under $OUT (default ~/.cache/anygs2mesh-fitted); a rerun skips finished scenes
 # and resumes an interrupted fit from its checkpoint.
 #
-# Splits (fixed; evaluation shapes are never used for training):
+# Splits (fixed; evaluation shapes are never used for training or for choosing anything):
 #   eval:  cow, suzanne, fandisk                       (seeds 1000+)
-#   train: alligator, beetle, cheburashka, homer, rocker-arm, teapot, woody, sample (seeds 0+)
-#   scripts/gen-fitted-scenes.sh train|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
+#   val:   woody                                       (seeds 2000+; model selection)
+#   train: alligator, beetle, cheburashka, homer, rocker-arm, teapot, sample (seeds 0+)
+#   scripts/gen-fitted-scenes.sh train|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
@@ -18,9 +19,10 @@ PER=${2:-1}
 ITERS=${3:-1500}
 DATA=../shared/data/gt/train
 case "$SPLIT" in
-  train) SHAPES=(alligator beetle cheburashka homer rocker-arm teapot woody sample); BASE=0 ;;
+  train) SHAPES=(alligator beetle cheburashka homer rocker-arm teapot sample); BASE=0 ;;
+  val) SHAPES=(woody); BASE=2000 ;;
   eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
-  *) echo "split must be train or eval" >&2; exit 2 ;;
+  *) echo "split must be train, val or eval" >&2; exit 2 ;;
 esac
 [ -n "${NO_BUILD:-}" ] || cargo build --release -q
 BIN="$CARGO_TARGET_DIR/release/anygs2mesh"

@@ -10,7 +10,7 @@ use anygs2mesh::render::{DepthChoice, GaussianDepth, render, write_render_output
 use anygs2mesh::scene::{GaussianScene, InvalidPolicy, LoadOptions, load_scene, write_inria_ply};
 use anygs2mesh::stream::ipc::{ServeOptions, TrainerPublisher, serve};
 use anygs2mesh::stream::mcap_io::{Recorder, replay};
-use anygs2mesh::stream::pipeline::{self, PipelineConfig, Sink, Step, install_ctrlc};
+use anygs2mesh::stream::pipeline::{self, MeshNeed, PipelineConfig, Sink, Step, install_ctrlc};
 use anygs2mesh::stream::{Input, SessionConfig, ViewFrame, describe_settings};
 use anygs2mesh::synth;
 use anygs2mesh::viz::{RerunSink, RerunTarget};
@@ -141,6 +141,10 @@ struct TrainArgs {
     /// sees the whole view): SHDR's cost is per pixel.
     #[arg(long, value_name = "WxH")]
     crop: Option<String>,
+    /// Train without a part of the network (`without3d`: no 3-D Gaussian stream, no D3D);
+    /// the weights record it and always run so.
+    #[arg(long, value_enum, default_value_t = anygs2mesh::model::Ablation::Full)]
+    ablation: anygs2mesh::model::Ablation,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -200,12 +204,18 @@ struct SinkArgs {
     /// Spawn a Rerun viewer and log to it.
     #[arg(long)]
     spawn: bool,
-    /// Publish the partial mesh after every view on iceoryx2 service NAME/mesh.
+    /// Publish the mesh on iceoryx2 service NAME/mesh: the regions that changed after every
+    /// view, keyframes, the final update (schemas/README.md); `serve` does so on its own
+    /// service name by default.
     #[arg(long, value_name = "NAME")]
     publish_mesh: Option<String>,
     /// Session log: write every received scene and view to this MCAP file.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Output log: the camera pose and the mesh regions that changed after every view, as
+    /// foxglove.SceneUpdate in this MCAP file (opens in Foxglove).
+    #[arg(long, value_name = "FILE.mcap")]
+    mesh_log: Option<PathBuf>,
     /// Print one JSON step report per view to stdout.
     #[arg(long)]
     report_json: bool,
@@ -219,6 +229,9 @@ struct ServeArgs {
     /// End after this many seconds without a sample (default: run until the publisher ends the stream or Ctrl-C).
     #[arg(long)]
     idle_timeout: Option<f64>,
+    /// Do not publish the mesh (by default it goes out on NAME/mesh, NAME = --service).
+    #[arg(long)]
+    no_publish_mesh: bool,
     #[command(flatten)]
     fusion: FusionArgs,
     #[command(flatten)]
@@ -521,6 +534,9 @@ fn make_sinks(a: &SinkArgs, total: Option<u64>) -> Result<Vec<Box<dyn Sink>>> {
     if let Some(name) = &a.publish_mesh {
         sinks.push(Box::new(anygs2mesh::stream::ipc::MeshPublisher::new(name)?));
     }
+    if let Some(p) = &a.mesh_log {
+        sinks.push(Box::new(anygs2mesh::stream::mcap_io::MeshLog::create(p)?));
+    }
     sinks.push(Box::new(Progress::new(a.report_json, total)));
     Ok(sinks)
 }
@@ -552,8 +568,8 @@ impl Progress {
 }
 
 impl Sink for Progress {
-    fn needs_mesh(&self) -> bool {
-        false
+    fn mesh_need(&self) -> MeshNeed {
+        MeshNeed::Nothing
     }
     fn on_step(&mut self, s: &Step) -> anygs2mesh::Result<()> {
         self.bar.inc(1);
@@ -563,7 +579,7 @@ impl Sink for Progress {
         }
         Ok(())
     }
-    fn finish(&mut self, _m: &anygs2mesh::fusion::Mesh) -> anygs2mesh::Result<()> {
+    fn finish(&mut self, _m: &anygs2mesh::fusion::Mesh, _u: Option<&anygs2mesh::stream::pipeline::MeshUpdate>) -> anygs2mesh::Result<()> {
         self.bar.finish_and_clear();
         let _ = self.start;
         Ok(())
@@ -578,7 +594,7 @@ fn run_pipeline(
     total: Option<u64>,
 ) -> Result<anygs2mesh::fusion::Mesh> {
     // An unwritable output is found now, not after the whole run.
-    for p in [Some(&sinks_args.out), sinks_args.rrd.as_ref(), sinks_args.record.as_ref()].into_iter().flatten() {
+    for p in [Some(&sinks_args.out), sinks_args.rrd.as_ref(), sinks_args.record.as_ref(), sinks_args.mesh_log.as_ref()].into_iter().flatten() {
         check_writable(p)?;
     }
     let mut sinks = make_sinks(sinks_args, total)?;
@@ -811,6 +827,7 @@ fn main() -> Result<()> {
                 connect: None,
                 spawn: false,
                 publish_mesh: None,
+                mesh_log: None,
                 record: None,
                 report_json: false,
             };
@@ -834,7 +851,15 @@ fn main() -> Result<()> {
         Command::Serve(a) => {
             let name = a.service.clone();
             let opts = ServeOptions { idle_timeout: a.idle_timeout.map(std::time::Duration::from_secs_f64) };
-            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts), streaming_config(&a.fusion), &a.sinks, None)?;
+            // The mesh goes out on the service's own base name unless another is given.
+            let mut sinks = a.sinks.clone();
+            if sinks.publish_mesh.is_none() && !a.no_publish_mesh {
+                sinks.publish_mesh = Some(name.clone());
+            }
+            let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+            let mut pc = streaming_config(&a.fusion);
+            pc.processed = Some(processed.clone());
+            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts, Some(processed)), pc, &sinks, None)?;
         }
         Command::Replay(a) => {
             run_pipeline(replay_source(a.recording.clone()), streaming_config(&a.fusion), &a.sinks, None)?;
@@ -902,6 +927,8 @@ fn main() -> Result<()> {
             cfg.init = a.init;
             cfg.meshes = a.mesh;
             cfg.scope = a.scope;
+            cfg.ablation = a.ablation;
+            cfg.model.trained_without = a.ablation;
             if let Some(c) = &a.crop {
                 let (w, h) = parse_resolution(c).with_context(|| "--crop")?;
                 cfg.crop = Some((w as usize, h as usize));

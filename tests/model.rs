@@ -391,7 +391,7 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
     // The backend's RNG is global: seed and initialise under a lock, so the network (and
     // the size of the past views' influence) is the same on every run.
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let mut net = {
+    let net = {
         let _g = INIT.lock().unwrap_or_else(|e| e.into_inner());
         Device::flex().seed(11);
         let mut net = Network::new(micro(), Device::flex()).unwrap();

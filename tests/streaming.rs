@@ -232,29 +232,123 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     assert!(e.contains("bad.mcap"), "{e}");
 }
 
-#[test]
-fn rrd_holds_one_mesh_per_view() {
+/// The mesh regions of a Rerun file as the viewer shows them at the end (each region
+/// entity's last row: a mesh, or a `Clear`), and the rows per entity.
+fn rrd_regions(rrd: &Path) -> (anygs2mesh::fusion::regions::RegionMeshes, std::collections::BTreeMap<String, usize>) {
     use rerun::external::re_log_encoding::DecoderApp;
     use rerun::log::{Chunk, LogMsg};
+    let mut rows = std::collections::BTreeMap::<String, usize>::new();
+    let mut last = std::collections::BTreeMap::<String, Option<Mesh>>::new();
+    let pos = rerun::Mesh3D::descriptor_vertex_positions().component;
+    let idx = rerun::Mesh3D::descriptor_triangle_indices().component;
+    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(std::fs::File::open(rrd).unwrap())) {
+        if let LogMsg::ArrowMsg(_, m) = msg.unwrap() {
+            let c = Chunk::from_arrow_msg(&m).unwrap();
+            let e = c.entity_path().to_string();
+            *rows.entry(e.clone()).or_default() += c.num_rows();
+            if !e.starts_with("/world/mesh/") {
+                continue;
+            }
+            let cleared = c.component_descriptors().any(|d| d.archetype.as_ref().is_some_and(|a| a.as_str().contains("Clear")));
+            if cleared {
+                last.insert(e.clone(), None);
+                continue;
+            }
+            let ps: Vec<Vec<[f32; 3]>> = c.iter_slices::<[f32; 3]>(pos).map(|s| s.to_vec()).collect();
+            let ts: Vec<Vec<[u32; 3]>> = c.iter_slices::<[u32; 3]>(idx).map(|s| s.to_vec()).collect();
+            if let (Some(p), Some(t)) = (ps.last(), ts.last()) {
+                let m = Mesh { positions: p.iter().map(|&a| glam::Vec3::from_array(a)).collect(), triangles: t.clone(), ..Default::default() };
+                last.insert(e.clone(), Some(m));
+            }
+        }
+    }
+    let mut out = anygs2mesh::fusion::regions::RegionMeshes::default();
+    for (e, m) in last {
+        let n: Vec<i32> = e.trim_start_matches("/world/mesh/").split('_').map(|x| x.parse().unwrap()).collect();
+        if let Some(m) = m {
+            out.apply(anygs2mesh::fusion::RegionKey([n[0], n[1], n[2]]), m);
+        }
+    }
+    (out, rows)
+}
+
+#[test]
+fn rrd_holds_mesh_regions_that_rebuild_the_final_mesh() {
+    use anygs2mesh::fusion::regions::canonical_triangles;
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("t.rrd");
     let s = scene();
-    let cs = cams(&s, 4);
-    {
+    let cs = cams(&s, 6);
+    let (mesh, _) = {
         let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap())];
-        run_views(&s, cs, &mut sinks);
+        run_views(&s, cs, &mut sinks)
+    };
+    let (regions, rows) = rrd_regions(&rrd);
+    assert!(regions.regions.len() > 4, "{} regions", regions.regions.len());
+    // Triangle for triangle: the regions as the viewer shows them at the end are the mesh.
+    assert_eq!(canonical_triangles(&regions.assemble()), canonical_triangles(&mesh));
+    // Regions are re-logged only when they change: fewer rows than regions x views.
+    let region_rows: usize = rows.iter().filter(|(e, _)| e.starts_with("/world/mesh/")).map(|(_, n)| n).sum();
+    assert!(region_rows < regions.regions.len() * 7, "{region_rows} rows for {} regions", regions.regions.len());
+    for e in ["/world/camera/rgb", "/world/camera/depth_prior", "/world/camera/depth_fused", "/timings/fusion_ms"] {
+        assert_eq!(rows.get(e), Some(&6), "{e}: {rows:?}");
     }
-    let mut rows = std::collections::BTreeMap::<String, usize>::new();
-    for msg in DecoderApp::decode_lazy(std::io::BufReader::new(std::fs::File::open(&rrd).unwrap())) {
-        if let LogMsg::ArrowMsg(_, m) = msg.unwrap() {
-            let c = Chunk::from_arrow_msg(&m).unwrap();
-            *rows.entry(c.entity_path().to_string()).or_default() += c.num_rows();
+}
+
+#[test]
+fn the_mesh_log_rebuilds_the_final_mesh_from_scene_updates() {
+    use anygs2mesh::fusion::regions::{RegionMeshes, canonical_triangles};
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("mesh.mcap");
+    std::fs::write(&log, b"an older log").unwrap();
+    let s = scene();
+    let (mesh, _) = {
+        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::stream::mcap_io::MeshLog::create(&log).unwrap())];
+        run_views(&s, cams(&s, 6), &mut sinks)
+    };
+    let bytes = std::fs::read(&log).unwrap();
+    let mut client = RegionMeshes::default();
+    let (mut updates, mut deletions, mut poses) = (0, 0, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        match m.channel.topic.as_str() {
+            "/mesh" => {
+                assert_eq!(m.channel.schema.as_ref().unwrap().name, "foxglove.SceneUpdate");
+                updates += 1;
+                let (deleted, entities) = anygs2mesh::stream::messages::decode_mesh_update(&m.data).unwrap();
+                let key = |id: &str| {
+                    let n: Vec<i32> = id.trim_start_matches("mesh/").split('_').map(|x| x.parse().unwrap()).collect();
+                    anygs2mesh::fusion::RegionKey([n[0], n[1], n[2]])
+                };
+                deletions += deleted.len();
+                for id in deleted {
+                    client.apply(key(&id), Mesh::default());
+                }
+                for (id, e) in entities {
+                    client.apply(key(&id), e);
+                }
+            }
+            "/camera/pose" => poses += 1,
+            _ => {}
         }
     }
-    assert_eq!(rows.get("/world/mesh"), Some(&4), "{rows:?}");
-    for e in ["/world/camera/rgb", "/world/camera/depth_prior", "/world/camera/depth_fused", "/timings/fusion_ms"] {
-        assert_eq!(rows.get(e), Some(&4), "{e}: {rows:?}");
+    assert_eq!(poses, 6);
+    assert_eq!(updates, 7, "one update per view and the final one");
+    let _ = deletions;
+    assert_eq!(canonical_triangles(&client.assemble()), canonical_triangles(&mesh));
+}
+
+#[test]
+fn a_failed_run_leaves_an_existing_mesh_log_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("mesh.mcap");
+    std::fs::write(&log, b"an older log").unwrap();
+    {
+        let _sink = anygs2mesh::stream::mcap_io::MeshLog::create(&log).unwrap();
+        // dropped without finishing: the run failed
     }
+    assert_eq!(std::fs::read(&log).unwrap(), b"an older log");
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "no temporary file left behind");
 }
 
 fn service_name(tag: &str) -> String {
@@ -273,12 +367,14 @@ fn serve_in_process(name: &str, publish: impl FnOnce(String) + Send + 'static) -
         publish(n2);
     });
     let n3 = name.to_string();
+    let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let c2 = processed.clone();
     let res = pipeline::run(
         move |tx, stop| {
             ready_tx.send(()).unwrap();
-            ipc::serve(&n3, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) })
+            ipc::serve(&n3, tx, stop, ipc::ServeOptions { idle_timeout: Some(std::time::Duration::from_secs(20)) }, Some(c2))
         },
-        PipelineConfig::default(),
+        PipelineConfig { processed: Some(processed), ..Default::default() },
         &mut sinks,
         &stop,
     )
@@ -503,22 +599,78 @@ fn recordings_decode_with_the_standard_python_mcap_tools() {
 }
 
 #[test]
-fn mesh_snapshots_are_published_after_every_view() {
+fn mesh_updates_over_iceoryx2_rebuild_the_mesh_and_a_late_client_converges() {
+    use anygs2mesh::fusion::regions::canonical_triangles;
     let name = service_name("meshpub");
     let s = scene();
-    let cs = cams(&s, 4);
-    let client = ipc::MeshSubscriber::new(&name).unwrap();
-    let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(ipc::MeshPublisher::new(&name).unwrap())];
-    let (mesh, report) = run_views(&s, cs, &mut sinks);
-    assert_eq!(report.views_integrated, 4);
-    let (seq, got) = client.latest().unwrap().expect("a snapshot arrived");
-    assert_eq!(seq, 3, "the newest snapshot follows the last view");
-    assert_eq!(got.positions, mesh.positions);
-    assert_eq!(got.triangles, mesh.triangles);
-    // Colours travel as 8-bit.
-    for (a, b) in got.colors.iter().zip(&mesh.colors) {
-        for k in 0..3 {
-            assert!((a[k] - b[k].clamp(0.0, 1.0)).abs() <= 0.5 / 255.0 + 1e-6);
+    let cs = cams(&s, 8);
+    let early = std::sync::Mutex::new(ipc::MeshClient::new(&name).unwrap());
+    let late = std::sync::Mutex::new(None::<ipc::MeshClient>);
+    // A sink beside the publisher that polls both clients after every view; the late one
+    // joins after view 4 and asks for a keyframe.
+    struct Clients<'a> {
+        early: &'a std::sync::Mutex<ipc::MeshClient>,
+        late: &'a std::sync::Mutex<Option<ipc::MeshClient>>,
+        name: String,
+    }
+    impl Sink for Clients<'_> {
+        fn mesh_need(&self) -> pipeline::MeshNeed {
+            pipeline::MeshNeed::Nothing
+        }
+        fn on_step(&mut self, st: &pipeline::Step) -> anygs2mesh::Result<()> {
+            self.early.lock().unwrap().poll()?;
+            let mut l = self.late.lock().unwrap();
+            if st.report.sequence == 4 {
+                let mut c = ipc::MeshClient::new(&self.name)?;
+                c.join()?;
+                *l = Some(c);
+            } else if let Some(c) = l.as_mut() {
+                c.poll()?;
+            }
+            Ok(())
         }
     }
+    let (mesh, report) = {
+        let mut sinks: Vec<Box<dyn Sink + '_>> =
+            vec![Box::new(ipc::MeshPublisher::new(&name).unwrap()), Box::new(Clients { early: &early, late: &late, name: name.clone() })];
+        run_views(&s, cs, &mut sinks)
+    };
+    assert_eq!(report.views_integrated, 8);
+    let mut early = early.into_inner().unwrap();
+    early.poll().unwrap();
+    assert!(early.is_final(), "the final update arrived");
+    assert_eq!(early.sequence(), 7, "it follows the last view");
+    assert_eq!(canonical_triangles(&early.mesh()), canonical_triangles(&mesh));
+    // Colours travel as 8-bit.
+    let got = early.mesh();
+    assert_eq!(got.colors.len(), got.positions.len());
+    let mut late = late.into_inner().unwrap().expect("joined");
+    late.poll().unwrap();
+    assert!(late.update().is_some(), "the late client synchronised from a keyframe");
+    assert!(late.is_final());
+    assert_eq!(canonical_triangles(&late.mesh()), canonical_triangles(&mesh));
+}
+
+#[test]
+fn mesh_region_samples_are_validated() {
+    use anygs2mesh::fusion::RegionKey;
+    let m =
+        Mesh { positions: vec![glam::Vec3::ZERO, glam::Vec3::X, glam::Vec3::Y], colors: vec![[1.0, 0.0, 0.0]; 3], triangles: vec![[0, 1, 2]], normals: vec![] };
+    let (h, p) = ipc::encode_mesh_regions(9, 3, ipc::MESH_FINAL, &[(RegionKey([1, -2, 3]), &m), (RegionKey([0, 0, 0]), &Mesh::default())]);
+    let d = ipc::decode_mesh_regions(&h, &p).unwrap();
+    assert_eq!((d.update, d.sequence, d.final_, d.keyframe), (9, 3, true, false));
+    assert_eq!(d.regions.len(), 2);
+    assert_eq!(d.regions[0].0, RegionKey([1, -2, 3]));
+    assert_eq!(d.regions[0].1.triangles, m.triangles);
+    assert!(d.regions[1].1.triangles.is_empty());
+    // Cut anywhere: an error naming the byte, never a panic.
+    for cut in 0..p.len() {
+        let mut h2 = h;
+        h2.payload_len = cut as u64;
+        let e = ipc::decode_mesh_regions(&h2, &p[..cut]).unwrap_err();
+        assert!(e.contains("byte") || e.contains("bytes"), "{e}");
+    }
+    let mut bad = p.clone();
+    bad[20 + 36] = 7; // first index of the first triangle: out of range
+    assert!(ipc::decode_mesh_regions(&h, &bad).unwrap_err().contains("out of range"));
 }

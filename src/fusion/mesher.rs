@@ -105,7 +105,7 @@ impl IncrementalMesher {
             tris += m.triangles.len();
             if m.triangles.is_empty() {
                 self.blocks.remove(&k);
-            } else {
+            } else if self.blocks.get(&k).is_none_or(|old| **old != m) {
                 self.blocks.insert(k, Arc::new(m));
             }
         }
@@ -139,6 +139,12 @@ impl IncrementalMesher {
     /// The mesh of one block.
     pub fn block(&self, key: BlockKey) -> Option<&BlockMesh> {
         self.blocks.get(&key).map(|b| &**b)
+    }
+
+    /// The shared mesh of one block (a block re-meshed to the same triangles keeps its
+    /// `Arc`, so pointer equality means "unchanged").
+    pub fn block_arc(&self, key: BlockKey) -> Option<Arc<BlockMesh>> {
+        self.blocks.get(&key).cloned()
     }
 
     /// The current block meshes in sorted block order, cheap to take (shared, not

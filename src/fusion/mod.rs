@@ -4,9 +4,11 @@
 mod mc_table;
 mod mesh;
 mod mesher;
+pub mod regions;
 mod tsdf;
 
 pub use mc_table::{CORNERS, EDGES, case_triangles};
 pub use mesh::{Mesh, read_mesh, write_mesh};
 pub use mesher::{BlockMesh, EdgeKey, IncrementalMesher, MeshSettings, MeshSnapshot};
+pub use regions::{DeltaKind, DeltaTolerance, DeltaTracker, MeshDelta, RegionKey, RegionUpdate};
 pub use tsdf::{BLOCK, BlockKey, DepthSampling, IntegrationReport, Tsdf, TsdfConfig, VoxelBlock};

@@ -294,6 +294,63 @@ impl Tsdf {
         keys
     }
 
+    /// Writes an analytic signed distance field `f` (scene units, negative inside) into the
+    /// voxels of `[lo, hi]`: each voxel within the truncation band gets `f` at its position
+    /// (`voxel index * voxel_size`), the weight `weight` and a grey colour; blocks with no
+    /// voxel in the band are not allocated. For tests and benchmarks of meshing without
+    /// cameras. Fails without changing the volume past the block budget.
+    pub fn fill_sdf(&mut self, lo: Vec3, hi: Vec3, f: impl Fn(Vec3) -> f32, weight: f32) -> Result<()> {
+        let vs = self.config.voxel_size;
+        let tr = self.config.truncation;
+        let (glo, ghi) = ((lo / vs).floor().as_ivec3(), (hi / vs).ceil().as_ivec3());
+        let (blo, bhi) = (Tsdf::split(glo).0, Tsdf::split(ghi).0);
+        let mut filled = vec![];
+        for bz in blo.z..=bhi.z {
+            for by in blo.y..=bhi.y {
+                for bx in blo.x..=bhi.x {
+                    let key = IVec3::new(bx, by, bz);
+                    let mut b = VoxelBlock::new();
+                    let mut any = false;
+                    for z in 0..BLOCK {
+                        for y in 0..BLOCK {
+                            for x in 0..BLOCK {
+                                let g = key * BLOCK + IVec3::new(x, y, z);
+                                let d = f(g.as_vec3() * vs);
+                                if d.abs() < tr {
+                                    let i = VoxelBlock::index(x, y, z);
+                                    b.sdf[i] = d;
+                                    b.weight[i] = weight;
+                                    b.color[i] = [0.5; 3];
+                                    b.color_weight[i] = weight;
+                                    any = true;
+                                }
+                            }
+                        }
+                    }
+                    if any {
+                        filled.push((key, b));
+                    }
+                }
+            }
+        }
+        let new = filled.iter().filter(|(k, _)| !self.index.contains_key(k)).count();
+        if self.blocks.len() + new > self.config.max_blocks {
+            let budget = self.config.max_blocks;
+            return Err(Error::BlockBudget { needed: self.blocks.len() + new, budget, budget_mib: (budget * VoxelBlock::BYTES) as f64 / (1 << 20) as f64 });
+        }
+        for (k, b) in filled {
+            match self.index.get(&k) {
+                Some(&i) => self.blocks[i as usize] = b,
+                None => {
+                    self.index.insert(k, self.blocks.len() as u32);
+                    self.keys.push(k);
+                    self.blocks.push(b);
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Removes every voxel (keeps the configuration).
     pub fn clear(&mut self) {
         self.index.clear();

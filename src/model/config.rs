@@ -119,6 +119,11 @@ pub struct ModelConfig {
     pub gauss_head: GaussHeadConfig,
     pub shdr: ShdrConfig,
     pub kv: KvCacheConfig,
+    /// Parts the weights were trained without, and so always run without (`Full` for
+    /// weights trained whole; `Without3d` for `train --ablation without3d`). Older weight
+    /// files have no such field: `Full`.
+    #[serde(default)]
+    pub trained_without: crate::model::Ablation,
 }
 
 impl ModelConfig {
@@ -143,6 +148,7 @@ impl ModelConfig {
             gauss_head: GaussHeadConfig { hidden: 64, max_per_pixel: 8 },
             shdr: ShdrConfig { align_channels: vec![16, 32, 32, 32], fusion_channels: vec![16, 32, 48] },
             kv: KvCacheConfig { budget_bytes: 2 << 30, policy: KvPolicy::SlidingWindow { anchor_views: 1 } },
+            trained_without: crate::model::Ablation::Full,
         }
     }
 
@@ -177,6 +183,7 @@ impl ModelConfig {
             gauss_head: GaussHeadConfig { hidden: 256, max_per_pixel: 16 },
             shdr: ShdrConfig { align_channels: vec![32, 64, 128, 128], fusion_channels: vec![32, 64, 128, 256] },
             kv: KvCacheConfig { budget_bytes: 16 << 30, policy: KvPolicy::SlidingWindow { anchor_views: 1 } },
+            trained_without: crate::model::Ablation::Full,
         }
     }
 

@@ -205,8 +205,9 @@ fn prior_depth(v: &ViewInput) -> Vec<f32> {
     v.depth.iter().zip(v.mask).map(|(&d, &m)| if m && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
 }
 
-/// Parts of the trained network switched off at inference, to measure what each is worth
-/// (README, the network table). Not a training setting: the weights are the same.
+/// Parts of the network switched off: at inference, to measure what each part of trained
+/// weights is worth (README, the network table); in training (`train --ablation`), for
+/// weights that then always run so ([`crate::model::ModelConfig::trained_without`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 pub enum Ablation {
     /// The whole network.
@@ -268,7 +269,8 @@ impl Network {
     pub fn new(config: ModelConfig, device: Device) -> Result<Self, ModelError> {
         config.validate().map_err(ModelError::Config)?;
         let net = AnyGs2MeshNet::new(&config, &device);
-        Ok(Network { net, config, device, ablation: Ablation::Full, shdr_crop: None })
+        let ablation = config.trained_without;
+        Ok(Network { net, config, device, ablation, shdr_crop: None })
     }
 
     pub fn specials(&self) -> usize {

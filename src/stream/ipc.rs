@@ -10,9 +10,11 @@
 
 use super::Input;
 use super::ViewFrame;
+use super::pipeline::{MeshNeed, MeshUpdate};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
+use crate::fusion::regions::{DeltaKind, RegionKey, RegionMeshes};
 use crate::render::RenderOutput;
 use crate::scene::GaussianScene;
 use core::time::Duration;
@@ -25,7 +27,14 @@ pub const MAGIC: u32 = u32::from_le_bytes(*b"AG2M");
 pub const VERSION: u16 = 1;
 pub const KIND_SCENE: u16 = 1;
 pub const KIND_VIEW: u16 = 2;
+/// A whole-mesh snapshot (retired from `N/mesh`, which carries [`KIND_MESH_REGIONS`];
+/// kept for decoding older captures).
 pub const KIND_MESH: u16 = 3;
+/// Mesh regions: a delta after a view, or a keyframe holding every region.
+pub const KIND_MESH_REGIONS: u16 = 4;
+/// `aux` bits of a [`KIND_MESH_REGIONS`] sample.
+pub const MESH_KEYFRAME: u32 = 1;
+pub const MESH_FINAL: u32 = 2;
 /// View planes present in the payload (bit set), in this order.
 pub const PLANE_RGB8: u32 = 1;
 pub const PLANE_DEPTH_F32: u32 = 2;
@@ -33,8 +42,20 @@ pub const EVENT_SCENE: usize = 1;
 pub const EVENT_VIEW: usize = 2;
 pub const EVENT_MESH: usize = 3;
 pub const EVENT_END: usize = 4;
-/// Sent by `serve` once it has drained everything that came before an [`EVENT_END`].
+/// Sent by `serve` once every view that came before an [`EVENT_END`] has been processed
+/// (integrated or rejected); the final mesh update follows ([`EVENT_FINAL_MESH`]).
 pub const EVENT_END_ACK: usize = 5;
+/// A client asks the mesh publisher for a keyframe (every region) on `N/mesh`.
+pub const EVENT_KEYFRAME_REQUEST: usize = 6;
+/// The mesh publisher sent the final update (flag [`MESH_FINAL`]).
+pub const EVENT_FINAL_MESH: usize = 7;
+/// `serve` publishes `N/heartbeat` this often; a publisher that hears none for
+/// [`HEARTBEAT_TIMEOUT`] gives up with an error instead of waiting.
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(200);
+pub const HEARTBEAT_TIMEOUT: Duration = Duration::from_secs(3);
+/// The mesh publisher sends a keyframe after every this many updates (late joiners that
+/// cannot send a request).
+pub const KEYFRAME_EVERY: u64 = 16;
 /// Views a publisher keeps in flight before it waits for `serve` to take them (credit
 /// flow control on `N/progress`: iceoryx2 0.10 drops samples silently when a lossless
 /// publisher outruns its subscriber by more than the subscriber's buffer).
@@ -95,7 +116,9 @@ fn ipc_err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> Error + '_ {
 #[derive(Clone, Copy, PartialEq)]
 enum Stream {
     Lossless,
-    Latest,
+    /// Mesh updates: a slow client loses the oldest (it sees the gap in the update
+    /// numbers and asks for a keyframe); reconstruction never waits for it.
+    Updates,
 }
 
 fn service(node: &Node<ipc::Service>, name: &str, stream: Stream) -> Result<Service> {
@@ -103,7 +126,7 @@ fn service(node: &Node<ipc::Service>, name: &str, stream: Stream) -> Result<Serv
     let b = node.service_builder(&sn).publish_subscribe::<[u8]>().user_header::<FrameHeader>();
     let b = match stream {
         Stream::Lossless => b.enable_safe_overflow(false).subscriber_max_buffer_size(8).history_size(if name.ends_with("/scene") { 1 } else { 0 }),
-        Stream::Latest => b.enable_safe_overflow(true).subscriber_max_buffer_size(2).history_size(1),
+        Stream::Updates => b.enable_safe_overflow(true).subscriber_max_buffer_size(64).history_size(0),
     };
     b.max_publishers(4).max_subscribers(8).open_or_create().map_err(|e| ipc_err(&format!("service '{name}'"))(&e))
 }
@@ -116,10 +139,18 @@ fn events(node: &Node<ipc::Service>, base: &str) -> Result<iceoryx2::service::po
 
 type ProgressService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, u64, ()>;
 
-/// `N/progress`: the number of views `serve` has taken so far (newest value wins).
+/// `N/progress`: the number of views `serve` has processed so far (newest value wins).
 fn progress_service(node: &Node<ipc::Service>, base: &str) -> Result<ProgressService> {
-    let name = format!("{base}/progress");
-    let sn: ServiceName = name.as_str().try_into().map_err(|e| Error::Config(format!("service name '{name}': {e:?}")))?;
+    counter_service(node, &format!("{base}/progress"))
+}
+
+/// `N/heartbeat`: milliseconds since `serve` started, every [`HEARTBEAT_PERIOD`].
+fn heartbeat_service(node: &Node<ipc::Service>, base: &str) -> Result<ProgressService> {
+    counter_service(node, &format!("{base}/heartbeat"))
+}
+
+fn counter_service(node: &Node<ipc::Service>, name: &str) -> Result<ProgressService> {
+    let sn: ServiceName = name.try_into().map_err(|e| Error::Config(format!("service name '{name}': {e:?}")))?;
     node.service_builder(&sn)
         .publish_subscribe::<u64>()
         .enable_safe_overflow(true)
@@ -128,7 +159,7 @@ fn progress_service(node: &Node<ipc::Service>, base: &str) -> Result<ProgressSer
         .max_publishers(4)
         .max_subscribers(8)
         .open_or_create()
-        .map_err(|e| ipc_err("progress service")(&e))
+        .map_err(|e| ipc_err(&format!("service '{name}'"))(&e))
 }
 
 // Payloads are little endian; on such hosts they are plain memory copies.
@@ -319,8 +350,12 @@ pub struct TrainerPublisher {
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
     listener: iceoryx2::port::listener::Listener<ipc::Service>,
     progress: iceoryx2::port::subscriber::Subscriber<ipc::Service, u64, ()>,
+    heartbeat: iceoryx2::port::subscriber::Subscriber<ipc::Service, u64, ()>,
     sent: std::cell::Cell<u64>,
+    /// Views the server reported processed.
     taken: std::cell::Cell<u64>,
+    /// When the last heartbeat arrived (None before the first).
+    last_heartbeat: std::cell::Cell<Option<std::time::Instant>>,
 }
 
 fn publisher(svc: &Service, backpressure: BackpressureStrategy) -> Result<iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>> {
@@ -350,7 +385,51 @@ impl TrainerPublisher {
         let notifier = ev.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
         let listener = ev.listener_builder().create().map_err(|e| ipc_err("listener")(&e))?;
         let progress = progress_service(&node, base)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
-        Ok(TrainerPublisher { _node: node, views_service, scene, views, notifier, listener, progress, sent: Default::default(), taken: Default::default() })
+        let heartbeat = heartbeat_service(&node, base)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
+        Ok(TrainerPublisher {
+            _node: node,
+            views_service,
+            scene,
+            views,
+            notifier,
+            listener,
+            progress,
+            heartbeat,
+            sent: Default::default(),
+            taken: Default::default(),
+            last_heartbeat: Default::default(),
+        })
+    }
+
+    /// Reads the server's progress and heartbeat; an error once a server that was heard
+    /// has been silent for [`HEARTBEAT_TIMEOUT`] (it died or hangs).
+    fn poll_server(&self) -> Result<bool> {
+        let mut advanced = false;
+        while let Some(s) = self.progress.receive().map_err(|e| ipc_err("receive")(&e))? {
+            if *s.payload() > self.taken.get() {
+                self.taken.set(*s.payload());
+                advanced = true;
+            }
+        }
+        while self.heartbeat.receive().map_err(|e| ipc_err("receive")(&e))?.is_some() {
+            self.last_heartbeat.set(Some(std::time::Instant::now()));
+        }
+        if let Some(t) = self.last_heartbeat.get()
+            && t.elapsed() > HEARTBEAT_TIMEOUT
+        {
+            return Err(Error::Config(format!(
+                "the server stopped responding: no heartbeat for {:.1} s ({} views sent, {} processed)",
+                t.elapsed().as_secs_f64(),
+                self.sent.get(),
+                self.taken.get()
+            )));
+        }
+        Ok(advanced)
+    }
+
+    /// Views the server has reported processed.
+    pub fn processed(&self) -> u64 {
+        self.taken.get()
     }
 
     /// Waits until a subscriber is connected to the view stream (false on timeout).
@@ -383,21 +462,20 @@ impl TrainerPublisher {
     }
 
     /// Sends an arbitrary (possibly malformed) view sample: for tests of the receiver.
-    /// Waits while [`WINDOW`] views are in flight (up to 60 s without progress).
+    /// Waits while [`WINDOW`] views are in flight (sent but not yet processed); fails when
+    /// the server's heartbeat stops, or after 60 s without progress from a server that
+    /// sends none.
     pub fn publish_raw_view(&self, h: FrameHeader, p: &[u8]) -> Result<()> {
         let mut last_progress = std::time::Instant::now();
         loop {
-            while let Some(s) = self.progress.receive().map_err(|e| ipc_err("receive")(&e))? {
-                if *s.payload() > self.taken.get() {
-                    self.taken.set(*s.payload());
-                    last_progress = std::time::Instant::now();
-                }
+            if self.poll_server()? {
+                last_progress = std::time::Instant::now();
             }
             if self.sent.get() < self.taken.get() + WINDOW {
                 break;
             }
-            if last_progress.elapsed() > Duration::from_secs(60) {
-                return Err(Error::Config(format!("the subscriber took no view for 60 s ({} sent, {} taken)", self.sent.get(), self.taken.get())));
+            if self.last_heartbeat.get().is_none() && last_progress.elapsed() > Duration::from_secs(60) {
+                return Err(Error::Config(format!("the subscriber processed no view for 60 s ({} sent, {} processed)", self.sent.get(), self.taken.get())));
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -407,13 +485,14 @@ impl TrainerPublisher {
     }
 
     /// Tells subscribers the stream has ended and waits (up to `timeout`) until a
-    /// subscriber acknowledges that it has taken every sample: a publisher that exits
-    /// right after sending would otherwise take its undelivered samples with it.
-    /// Returns whether the acknowledgement came.
+    /// subscriber acknowledges that it has processed every view (a publisher that exits
+    /// right after sending would otherwise take its undelivered samples with it). Returns
+    /// whether the acknowledgement came; fails when the server's heartbeat stops.
     pub fn end(&self, timeout: Duration) -> Result<bool> {
         self.notify(EVENT_END)?;
         let t = std::time::Instant::now();
         while t.elapsed() < timeout {
+            self.poll_server()?;
             let mut acked = false;
             self.listener.timed_wait(|ev| acked |= ev.id.as_value() == EVENT_END_ACK, Duration::from_millis(50)).map_err(|e| ipc_err("listener")(&e))?;
             if acked {
@@ -439,10 +518,62 @@ pub struct ServeOptions {
     pub idle_timeout: Option<Duration>,
 }
 
+/// What `serve` reports to publishers as processed: the pipeline's counter of views done
+/// ([`crate::stream::PipelineConfig::processed`]), or `None` to report views taken.
+pub type ProcessedCounter = Option<std::sync::Arc<std::sync::atomic::AtomicU64>>;
+
+/// Publishes `N/heartbeat` every [`HEARTBEAT_PERIOD`] from its own thread (so a server
+/// busy in a long view still proves it is alive) until dropped.
+struct Heartbeat {
+    stop: std::sync::Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Heartbeat {
+    fn start(base: &str) -> Result<Self> {
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<()>>();
+        let (b, st) = (base.to_string(), stop.clone());
+        let thread = std::thread::spawn(move || {
+            let setup = || -> Result<_> {
+                let node = make_node("anygs2mesh-heartbeat")?;
+                let p = heartbeat_service(&node, &b)?.publisher_builder().create().map_err(|e| ipc_err("publisher")(&e))?;
+                Ok((node, p))
+            };
+            let (_node, p) = match setup() {
+                Ok(x) => {
+                    let _ = ready_tx.send(Ok(()));
+                    x
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            let t0 = std::time::Instant::now();
+            while !st.load(Ordering::SeqCst) {
+                let _ = p.send_copy(t0.elapsed().as_millis() as u64);
+                std::thread::sleep(HEARTBEAT_PERIOD);
+            }
+        });
+        ready_rx.recv().map_err(|_| Error::Config("the heartbeat thread ended".into()))??;
+        Ok(Heartbeat { stop, thread: Some(thread) })
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// Subscribes to `base`'s scene and view streams and sends what arrives to `tx` until the
 /// publisher signals the end, `stop` is set, or the idle timeout passes. Malformed samples
 /// are sent as [`Input::Rejected`]; the source keeps running.
-pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBool, opts: ServeOptions) -> Result<()> {
+pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBool, opts: ServeOptions, processed: ProcessedCounter) -> Result<()> {
     let node = make_node("anygs2mesh-serve")?;
     let scene_sub = service(&node, &format!("{base}/scene"), Stream::Lossless)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
     let view_sub = service(&node, &format!("{base}/views"), Stream::Lossless)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
@@ -450,11 +581,23 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
     let listener = ev.listener_builder().create().map_err(|e| ipc_err("listener")(&e))?;
     let notifier = ev.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
     let progress = progress_service(&node, base)?.publisher_builder().create().map_err(|e| ipc_err("publisher")(&e))?;
+    let _heartbeat = Heartbeat::start(base)?;
     let mut taken = 0u64;
+    let mut reported = u64::MAX;
+    // Views done: the pipeline's count when it keeps one, else views taken.
+    let done = |taken: u64| processed.as_ref().map_or(taken, |c| c.load(Ordering::SeqCst));
     tracing::info!("serving on iceoryx2 services '{base}/scene', '{base}/views' (events '{base}/events')");
     let mut last = std::time::Instant::now();
     let mut ended = false;
+    let report = |taken: u64, reported: &mut u64| {
+        let n = done(taken);
+        if n != *reported {
+            let _ = progress.send_copy(n);
+            *reported = n;
+        }
+    };
     loop {
+        report(taken, &mut reported);
         if stop.load(Ordering::SeqCst) {
             break;
         }
@@ -466,7 +609,7 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
                         got_end = true;
                     }
                 },
-                Duration::from_millis(50),
+                Duration::from_millis(5),
             )
             .map_err(|e| ipc_err("listener")(&e))?;
         let mut any = false;
@@ -484,7 +627,6 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
         while let Some(s) = view_sub.receive().map_err(|e| ipc_err("receive")(&e))? {
             any = true;
             taken += 1;
-            let _ = progress.send_copy(taken);
             let h = *s.user_header();
             let item = match decode_view(&h, s.payload()) {
                 Ok(v) => Input::View(v),
@@ -500,8 +642,21 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
         if got_end {
             ended = true;
         }
-        // After END, drain what is still buffered, acknowledge, then stop.
+        // After END, drain what is still buffered, wait until every view taken has been
+        // processed (views held for a scene that never came are only rejected when the
+        // stream ends: 5 s without progress ends the wait), acknowledge, then stop.
         if ended && !any {
+            let mut last_n = done(taken);
+            let mut since = std::time::Instant::now();
+            while done(taken) < taken && since.elapsed() < Duration::from_secs(5) && !stop.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(2));
+                report(taken, &mut reported);
+                if done(taken) != last_n {
+                    last_n = done(taken);
+                    since = std::time::Instant::now();
+                }
+            }
+            report(taken, &mut reported);
             let _ = notifier.notify_with_custom_event_id(EventId::new(EVENT_END_ACK));
             break;
         }
@@ -515,58 +670,261 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
     Ok(())
 }
 
-/// Publishes the partial mesh after every view on `base/mesh`.
+/// A decoded [`KIND_MESH_REGIONS`] sample.
+#[derive(Debug, Clone)]
+pub struct MeshRegions {
+    /// The update this sample brings a client to (a keyframe: the update it equals).
+    pub update: u64,
+    /// The view it follows.
+    pub sequence: u64,
+    /// Replace everything (else: replace only these regions).
+    pub keyframe: bool,
+    /// The update after the last view: the client's mesh now equals the final mesh.
+    pub final_: bool,
+    /// Region meshes (colours 8-bit, no normals); an empty mesh removes the region.
+    pub regions: Vec<(RegionKey, Mesh)>,
+}
+
+/// Encodes regions: per region `i32 x, y, z; u32 V, T; f32 positions V x 3; u32 indices
+/// T x 3 (into this region's vertices); u8 colours V x 3; zero padding to 4 bytes`.
+pub fn encode_mesh_regions(update: u64, sequence: u64, flags: u32, regions: &[(RegionKey, &Mesh)]) -> (FrameHeader, Vec<u8>) {
+    let bytes: usize = regions.iter().map(|(_, m)| 20 + 15 * m.positions.len() + 12 * m.triangles.len() + 3).sum();
+    let mut p = Vec::with_capacity(bytes);
+    for (k, m) in regions {
+        for c in k.0 {
+            p.extend_from_slice(&c.to_le_bytes());
+        }
+        p.extend_from_slice(&(m.positions.len() as u32).to_le_bytes());
+        p.extend_from_slice(&(m.triangles.len() as u32).to_le_bytes());
+        p.extend_from_slice(bytemuck::cast_slice::<glam::Vec3, u8>(&m.positions));
+        p.extend_from_slice(bytemuck::cast_slice::<[u32; 3], u8>(&m.triangles));
+        p.extend(m.colors.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)));
+        p.resize(p.len().next_multiple_of(4), 0);
+    }
+    let h = FrameHeader {
+        magic: MAGIC,
+        version: VERSION,
+        kind: KIND_MESH_REGIONS,
+        sequence,
+        payload_len: p.len() as u64,
+        // the update number travels in the otherwise unused view fields
+        width: update as u32,
+        height: (update >> 32) as u32,
+        count: regions.len() as u32,
+        aux: flags,
+        ..Default::default()
+    };
+    (h, p)
+}
+
+/// Validates and decodes a [`KIND_MESH_REGIONS`] sample.
+pub fn decode_mesh_regions(h: &FrameHeader, payload: &[u8]) -> std::result::Result<MeshRegions, String> {
+    check_header(h, payload, KIND_MESH_REGIONS)?;
+    if h.aux & !(MESH_KEYFRAME | MESH_FINAL) != 0 {
+        return Err(format!("unknown mesh flags 0x{:x}", h.aux));
+    }
+    let mut at = 0usize;
+    let mut take = |n: usize, what: &str| -> std::result::Result<&[u8], String> {
+        let end = at.checked_add(n).filter(|&e| e <= payload.len()).ok_or_else(|| format!("region data cut at byte {at} ({what}: {n} bytes needed)"))?;
+        let b = &payload[at..end];
+        at = end;
+        Ok(b)
+    };
+    let mut regions = Vec::with_capacity((h.count as usize).min(1 << 16));
+    for r in 0..h.count {
+        let head = take(20, "region header")?;
+        let w = |i: usize| u32::from_le_bytes(head[4 * i..4 * i + 4].try_into().unwrap());
+        let key = RegionKey([w(0) as i32, w(1) as i32, w(2) as i32]);
+        let (v, t) = (w(3) as usize, w(4) as usize);
+        let pos = floats(take(12 * v, "positions")?);
+        let idx: Vec<u32> = take(12 * t, "indices")?.chunks_exact(4).map(|c| u32::from_le_bytes(c.try_into().unwrap())).collect();
+        let col = take(3 * v, "colours")?.to_vec();
+        take((3 * v).next_multiple_of(4) - 3 * v, "padding")?;
+        if idx.iter().any(|&i| i as usize >= v) {
+            return Err(format!("region {r} ({}): a triangle index is out of range", key.name()));
+        }
+        if pos.iter().any(|x| !x.is_finite()) {
+            return Err(format!("region {r} ({}): non-finite vertex", key.name()));
+        }
+        let m = Mesh {
+            positions: pos.chunks_exact(3).map(|c| glam::Vec3::new(c[0], c[1], c[2])).collect(),
+            colors: col.chunks_exact(3).map(|c| [c[0], c[1], c[2]].map(|x| x as f32 / 255.0)).collect(),
+            triangles: idx.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            normals: vec![],
+        };
+        regions.push((key, m));
+    }
+    if at != payload.len() {
+        return Err(format!("{} bytes after the last of {} regions", payload.len() - at, h.count));
+    }
+    Ok(MeshRegions {
+        update: h.width as u64 | ((h.height as u64) << 32),
+        sequence: h.sequence,
+        keyframe: h.aux & MESH_KEYFRAME != 0,
+        final_: h.aux & MESH_FINAL != 0,
+        regions,
+    })
+}
+
+/// Publishes the mesh on `base/mesh` as region updates after every view, a keyframe (every
+/// region) every [`KEYFRAME_EVERY`] updates and whenever a client asks
+/// ([`EVENT_KEYFRAME_REQUEST`]), and the final update flagged [`MESH_FINAL`] (followed by
+/// event [`EVENT_FINAL_MESH`]).
 pub struct MeshPublisher {
     _node: Node<ipc::Service>,
     publisher: iceoryx2::port::publisher::Publisher<ipc::Service, [u8], FrameHeader>,
     notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    listener: iceoryx2::port::listener::Listener<ipc::Service>,
+    /// What clients hold after the last update: every region's mesh.
+    regions: std::collections::BTreeMap<RegionKey, std::sync::Arc<Mesh>>,
+    last_update: Option<(u64, u64)>,
+    since_keyframe: u64,
 }
 
 impl MeshPublisher {
     pub fn new(base: &str) -> Result<Self> {
         let node = make_node("anygs2mesh-mesh")?;
-        let publisher = publisher(&service(&node, &format!("{base}/mesh"), Stream::Latest)?, BackpressureStrategy::DiscardData)?;
-        let notifier = events(&node, base)?.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
-        Ok(MeshPublisher { _node: node, publisher, notifier })
+        let publisher = publisher(&service(&node, &format!("{base}/mesh"), Stream::Updates)?, BackpressureStrategy::DiscardData)?;
+        let ev = events(&node, base)?;
+        let notifier = ev.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
+        let listener = ev.listener_builder().create().map_err(|e| ipc_err("listener")(&e))?;
+        Ok(MeshPublisher { _node: node, publisher, notifier, listener, regions: Default::default(), last_update: None, since_keyframe: 0 })
     }
 
-    pub fn publish(&self, m: &Mesh, sequence: u64) -> Result<()> {
-        let (h, p) = encode_mesh(m, sequence);
+    /// Publishes one update (and a keyframe after it when one is due or was asked for).
+    pub fn publish(&mut self, u: &MeshUpdate) -> Result<()> {
+        for (k, m) in &u.regions {
+            if m.triangles.is_empty() {
+                self.regions.remove(k);
+            } else {
+                self.regions.insert(*k, m.clone());
+            }
+        }
+        let fin = if u.kind == DeltaKind::Final { MESH_FINAL } else { 0 };
+        let list: Vec<(RegionKey, &Mesh)> = u.regions.iter().map(|(k, m)| (*k, &**m)).collect();
+        let (h, p) = encode_mesh_regions(u.update, u.sequence, fin, &list);
         send(&self.publisher, h, &p)?;
-        self.notifier.notify_with_custom_event_id(EventId::new(EVENT_MESH)).map_err(|e| ipc_err("notify")(&e))?;
+        self.last_update = Some((u.update, u.sequence));
+        self.since_keyframe += 1;
+        let mut asked = false;
+        self.listener.try_wait(|ev| asked |= ev.id.as_value() == EVENT_KEYFRAME_REQUEST).map_err(|e| ipc_err("listener")(&e))?;
+        if asked || self.since_keyframe >= KEYFRAME_EVERY {
+            self.keyframe(fin)?;
+        }
+        let ev = if fin != 0 { EVENT_FINAL_MESH } else { EVENT_MESH };
+        self.notifier.notify_with_custom_event_id(EventId::new(ev)).map_err(|e| ipc_err("notify")(&e))?;
+        Ok(())
+    }
+
+    /// Sends every region as one keyframe sample.
+    fn keyframe(&mut self, flags: u32) -> Result<()> {
+        let Some((update, sequence)) = self.last_update else { return Ok(()) };
+        let list: Vec<(RegionKey, &Mesh)> = self.regions.iter().map(|(k, m)| (*k, &**m)).collect();
+        let (h, p) = encode_mesh_regions(update, sequence, flags | MESH_KEYFRAME, &list);
+        send(&self.publisher, h, &p)?;
+        self.since_keyframe = 0;
         Ok(())
     }
 }
 
 impl super::pipeline::Sink for MeshPublisher {
-    fn needs_mesh(&self) -> bool {
-        true
+    fn mesh_need(&self) -> MeshNeed {
+        MeshNeed::Delta
     }
     fn on_step(&mut self, step: &super::pipeline::Step) -> Result<()> {
-        self.publish(step.mesh.as_ref().expect("asked for the mesh"), step.report.sequence)
+        self.publish(step.update.as_ref().expect("asked for deltas"))
+    }
+    fn finish(&mut self, _mesh: &Mesh, final_update: Option<&MeshUpdate>) -> Result<()> {
+        match final_update {
+            Some(u) => self.publish(u),
+            None => Ok(()),
+        }
     }
 }
 
-/// Subscribes to `base/mesh` (for clients and tests).
-pub struct MeshSubscriber {
+/// A client of `base/mesh` that rebuilds the mesh from updates (what a viewer does; the
+/// Python example `examples/mesh_subscriber.py` does the same): applies a keyframe
+/// whole, a delta only when it is the next update, and asks for a keyframe when it joins
+/// late or sees a gap.
+pub struct MeshClient {
     _node: Node<ipc::Service>,
     sub: iceoryx2::port::subscriber::Subscriber<ipc::Service, [u8], FrameHeader>,
+    notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+    mesh: RegionMeshes,
+    /// The update the mesh equals, once synchronised.
+    at: Option<u64>,
+    sequence: u64,
+    final_: bool,
+    asked: Option<std::time::Instant>,
 }
 
-impl MeshSubscriber {
+impl MeshClient {
     pub fn new(base: &str) -> Result<Self> {
         let node = make_node("anygs2mesh-mesh-client")?;
-        let sub = service(&node, &format!("{base}/mesh"), Stream::Latest)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
-        Ok(MeshSubscriber { _node: node, sub })
+        let sub = service(&node, &format!("{base}/mesh"), Stream::Updates)?.subscriber_builder().create().map_err(|e| ipc_err("subscriber")(&e))?;
+        let notifier = events(&node, base)?.notifier_builder().create().map_err(|e| ipc_err("notifier")(&e))?;
+        Ok(MeshClient { _node: node, sub, notifier, mesh: Default::default(), at: None, sequence: 0, final_: false, asked: None })
     }
 
-    /// The newest snapshot received so far, if any.
-    pub fn latest(&self) -> Result<Option<(u64, Mesh)>> {
-        let mut out = None;
+    /// Applies every sample received so far. Returns how many were applied.
+    pub fn poll(&mut self) -> Result<usize> {
+        let mut applied = 0;
         while let Some(s) = self.sub.receive().map_err(|e| ipc_err("receive")(&e))? {
-            let h = *s.user_header();
-            out = Some((h.sequence, decode_mesh(&h, s.payload()).map_err(Error::Config)?));
+            let m = decode_mesh_regions(s.user_header(), s.payload()).map_err(Error::Config)?;
+            let next = self.at.map_or(0, |a| a + 1);
+            if m.keyframe {
+                self.mesh = Default::default();
+            } else if m.update != next || (self.at.is_none() && m.update != 0) {
+                if self.at.is_some_and(|a| m.update <= a) {
+                    continue; // already part of the keyframe we hold
+                }
+                // A gap (or a late join): wait for a keyframe.
+                self.at = None;
+                self.request_keyframe()?;
+                continue;
+            }
+            for (k, r) in m.regions {
+                self.mesh.apply(k, r);
+            }
+            self.at = Some(m.update);
+            self.sequence = m.sequence;
+            self.final_ |= m.final_;
+            applied += 1;
         }
-        Ok(out)
+        Ok(applied)
+    }
+
+    fn request_keyframe(&mut self) -> Result<()> {
+        if self.asked.is_none_or(|t| t.elapsed() > Duration::from_millis(500)) {
+            self.notifier.notify_with_custom_event_id(EventId::new(EVENT_KEYFRAME_REQUEST)).map_err(|e| ipc_err("notify")(&e))?;
+            self.asked = Some(std::time::Instant::now());
+        }
+        Ok(())
+    }
+
+    /// Asks for a keyframe now (a client that joins mid-stream).
+    pub fn join(&mut self) -> Result<()> {
+        self.asked = None;
+        self.request_keyframe()
+    }
+
+    /// Whether the mesh is synchronised with the stream (and at which update).
+    pub fn update(&self) -> Option<u64> {
+        self.at
+    }
+
+    /// The view the mesh follows.
+    pub fn sequence(&self) -> u64 {
+        self.sequence
+    }
+
+    /// Whether the final update arrived.
+    pub fn is_final(&self) -> bool {
+        self.final_
+    }
+
+    /// The rebuilt mesh.
+    pub fn mesh(&self) -> Mesh {
+        self.mesh.assemble()
     }
 }

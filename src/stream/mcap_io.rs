@@ -10,6 +10,7 @@
 //! write-ahead log.
 
 use super::messages::*;
+use super::pipeline::{MeshNeed, MeshUpdate, Sink, Step};
 use super::proto::schema::descriptor_set_for;
 use super::{Input, ViewFrame};
 use crate::camera::Camera;
@@ -119,6 +120,18 @@ impl Recorder {
     pub fn write_mesh(&mut self, mesh: &Mesh, sequence: u64, t_ns: u64) -> Result<()> {
         self.put(TOPIC_MESH, sequence, t_ns, &encode_mesh(mesh, t_ns))?;
         self.end_chunk()
+    }
+
+    /// Writes the regions of one mesh update (`foxglove.SceneUpdate`, an entity per
+    /// changed region, a deletion per emptied one) and ends the chunk.
+    pub fn write_mesh_update(&mut self, u: &MeshUpdate, t_ns: u64) -> Result<()> {
+        self.put(TOPIC_MESH, u.sequence, t_ns, &encode_mesh_regions(&u.regions, t_ns))?;
+        self.end_chunk()
+    }
+
+    /// Writes a camera pose (`foxglove.FrameTransform`) without ending the chunk.
+    pub fn write_pose(&mut self, c: &Camera, sequence: u64, t_ns: u64) -> Result<()> {
+        self.put(TOPIC_POSE, sequence, t_ns, &encode_pose(c, t_ns))
     }
 
     /// Writes the summary and closes the file.
@@ -307,4 +320,73 @@ fn on_message(
         }
     }
     true
+}
+
+/// An output log (`--mesh-log FILE.mcap`): after every view the camera pose
+/// (`/camera/pose`) and the mesh regions that changed (`/mesh`, `foxglove.SceneUpdate`: an
+/// entity `mesh/<x>_<y>_<z>` per changed region, a deletion per emptied one), then the
+/// final update; Foxglove shows the whole mesh at every time. Written under a temporary
+/// name and renamed when the run succeeds.
+pub struct MeshLog {
+    rec: Option<Recorder>,
+    staging: Option<PathBuf>,
+    path: PathBuf,
+    t0: std::time::Instant,
+}
+
+impl MeshLog {
+    pub fn create(path: &Path) -> Result<Self> {
+        let staging = crate::error::staging_path(path);
+        let rec = Recorder::create(staging.as_deref().unwrap_or(path))?;
+        Ok(MeshLog { rec: Some(rec), staging, path: path.to_path_buf(), t0: std::time::Instant::now() })
+    }
+
+    fn now(&self) -> u64 {
+        self.t0.elapsed().as_nanos() as u64
+    }
+
+    fn rec(&mut self) -> Result<&mut Recorder> {
+        self.rec.as_mut().ok_or_else(|| Error::input(&self.path, "the mesh log was already finished"))
+    }
+}
+
+impl Sink for MeshLog {
+    fn mesh_need(&self) -> MeshNeed {
+        MeshNeed::Delta
+    }
+
+    fn on_step(&mut self, s: &Step) -> Result<()> {
+        let t = self.now();
+        let r = self.rec()?;
+        r.write_pose(&s.camera, s.report.sequence, t)?;
+        match &s.update {
+            Some(u) => r.write_mesh_update(u, t),
+            None => r.end_chunk(),
+        }
+    }
+
+    fn finish(&mut self, _mesh: &Mesh, final_update: Option<&MeshUpdate>) -> Result<()> {
+        let t = self.now();
+        if let Some(u) = final_update {
+            self.rec()?.write_mesh_update(u, t)?;
+        }
+        self.rec.take().expect("finished once").finish()?;
+        if let Some(tmp) = self.staging.take() {
+            std::fs::rename(&tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for MeshLog {
+    /// A log that was never finished (the run failed) is removed; an existing file at
+    /// the output path stays untouched.
+    fn drop(&mut self) {
+        if let Some(tmp) = self.staging.take() {
+            if let Some(r) = self.rec.take() {
+                let _ = r.finish();
+            }
+            let _ = std::fs::remove_file(tmp);
+        }
+    }
 }

@@ -5,7 +5,8 @@
 //! `world`), a `foxglove.CameraCalibration` (pinhole `K`, no distortion, OpenCV axes) and
 //! optionally `foxglove.RawImage`s: `rgb8` colour and `32FC1` depth (camera z, 0 =
 //! invalid). A mesh is a `foxglove.SceneUpdate` with one entity holding a
-//! `TriangleListPrimitive` (indexed, per-vertex colours).
+//! `TriangleListPrimitive` (indexed, per-vertex colours); a mesh log holds one entity per
+//! mesh region and deletions for regions that became empty.
 
 use super::proto::{Decoder, Encoder, Value, doubles, floats};
 use crate::camera::Camera;
@@ -238,6 +239,120 @@ pub fn decode_image(b: &[u8]) -> Result<RawImage<'_>, String> {
         ));
     }
     Ok(img)
+}
+
+/// One `foxglove.SceneEntity` (frame `world`) holding `mesh` as an indexed, vertex-coloured
+/// triangle list.
+fn mesh_entity(id: &str, mesh: &Mesh, t_ns: u64) -> Encoder {
+    let mut tri = Encoder::new();
+    let mut pose = Encoder::new();
+    pose.message(1, &vec3(Vec3::ZERO)).message(2, &quat(Quat::IDENTITY));
+    tri.message(1, &pose);
+    for p in &mesh.positions {
+        tri.message(2, &vec3(*p));
+    }
+    for c in &mesh.colors {
+        let mut ce = Encoder::new();
+        ce.double(1, c[0] as f64).double(2, c[1] as f64).double(3, c[2] as f64).double(4, 1.0);
+        tri.message(4, &ce);
+    }
+    let idx: Vec<u32> = mesh.triangles.iter().flatten().copied().collect();
+    tri.packed_fixed32(5, &idx);
+    let mut ent = Encoder::new();
+    ent.message(1, &timestamp(t_ns)).string(2, "world").string(3, id).message(12, &tri);
+    ent
+}
+
+/// The entity id of a mesh region in a mesh log: `mesh/<x>_<y>_<z>`.
+pub fn region_entity_id(key: crate::fusion::RegionKey) -> String {
+    format!("mesh/{}", key.name())
+}
+
+/// `foxglove.SceneUpdate` of mesh regions: an entity per changed region (id
+/// [`region_entity_id`]) and a deletion (`MATCHING_ID`) per region that became empty.
+pub fn encode_mesh_regions(regions: &[(crate::fusion::RegionKey, std::sync::Arc<Mesh>)], t_ns: u64) -> Vec<u8> {
+    let mut up = Encoder::new();
+    for (k, _) in regions.iter().filter(|(_, m)| m.triangles.is_empty()) {
+        let mut d = Encoder::new();
+        d.message(1, &timestamp(t_ns)).int(2, 0).string(3, &region_entity_id(*k));
+        up.message(1, &d);
+    }
+    for (k, m) in regions.iter().filter(|(_, m)| !m.triangles.is_empty()) {
+        up.message(2, &mesh_entity(&region_entity_id(*k), m, t_ns));
+    }
+    up.buf
+}
+
+/// Decodes a `foxglove.SceneUpdate` of triangle-list entities: the deleted ids and the
+/// entities' meshes (their triangle lists concatenated) by id. For clients and tests.
+pub fn decode_mesh_update(b: &[u8]) -> Result<(Vec<String>, Vec<(String, Mesh)>), String> {
+    let mut deleted = vec![];
+    let mut entities = vec![];
+    let mut d = Decoder::new(b);
+    while let Some((f, v)) = d.next_field()? {
+        let body = v.as_bytes().ok_or_else(|| format!("SceneUpdate field {f} is not a message"))?;
+        match f {
+            1 => {
+                let mut dd = Decoder::new(body);
+                while let Some((g, w)) = dd.next_field()? {
+                    if g == 3 {
+                        deleted.push(String::from_utf8_lossy(w.as_bytes().unwrap_or_default()).into_owned());
+                    }
+                }
+            }
+            2 => {
+                let mut id = String::new();
+                let mut mesh = Mesh::default();
+                let mut ed = Decoder::new(body);
+                while let Some((g, w)) = ed.next_field()? {
+                    match g {
+                        3 => id = String::from_utf8_lossy(w.as_bytes().unwrap_or_default()).into_owned(),
+                        12 => {
+                            let base = mesh.positions.len() as u32;
+                            let mut td = Decoder::new(w.as_bytes().ok_or("triangles is not a message")?);
+                            while let Some((h, x)) = td.next_field()? {
+                                let xb = x.as_bytes();
+                                match (h, xb) {
+                                    (2, Some(pb)) => {
+                                        let mut p = [0f64; 3];
+                                        let mut pd = Decoder::new(pb);
+                                        while let Some((i, y)) = pd.next_field()? {
+                                            if (1..=3).contains(&i) {
+                                                p[i as usize - 1] = y.as_f64().ok_or("point coordinate is not a double")?;
+                                            }
+                                        }
+                                        mesh.positions.push(Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32));
+                                    }
+                                    (4, Some(cb)) => {
+                                        let mut c = [0f64; 4];
+                                        let mut cd = Decoder::new(cb);
+                                        while let Some((i, y)) = cd.next_field()? {
+                                            if (1..=4).contains(&i) {
+                                                c[i as usize - 1] = y.as_f64().ok_or("colour channel is not a double")?;
+                                            }
+                                        }
+                                        mesh.colors.push([c[0] as f32, c[1] as f32, c[2] as f32]);
+                                    }
+                                    (5, Some(ib)) => {
+                                        let idx: Vec<u32> = ib.chunks_exact(4).map(|q| base + u32::from_le_bytes(q.try_into().unwrap())).collect();
+                                        mesh.triangles.extend(idx.chunks_exact(3).map(|t| [t[0], t[1], t[2]]));
+                                    }
+                                    _ => {}
+                                }
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+                if mesh.triangles.iter().flatten().any(|&i| i as usize >= mesh.positions.len()) {
+                    return Err(format!("entity '{id}': a triangle index is out of range"));
+                }
+                entities.push((id, mesh));
+            }
+            _ => {}
+        }
+    }
+    Ok((deleted, entities))
 }
 
 /// `foxglove.SceneUpdate` holding the mesh as one indexed, vertex-coloured triangle list.

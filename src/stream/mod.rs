@@ -10,7 +10,7 @@ pub mod pipeline;
 pub mod proto;
 mod session;
 
-pub use session::{MinWeight, Reconstructor, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
+pub use session::{MinWeight, Reconstructor, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
 
 use crate::scene::GaussianScene;
 

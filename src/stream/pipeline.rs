@@ -8,10 +8,12 @@ use super::session::{Reconstructor, SessionConfig, StepReport};
 use super::{Input, ViewFrame};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::fusion::Mesh;
+use crate::fusion::regions::RegionKey;
+use crate::fusion::{DeltaKind, DeltaTolerance, DeltaTracker, Mesh, MeshDelta};
 use crate::render::{RenderOutput, RenderSettings, render};
 use crate::scene::GaussianScene;
 use crossbeam::channel::{Receiver, Sender, bounded};
+use rayon::prelude::*;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -24,6 +26,40 @@ pub struct Step {
     pub fused_depth: Vec<f32>,
     /// The whole partial mesh after this view (when a sink asked for it).
     pub mesh: Option<Arc<Mesh>>,
+    /// The regions that changed with this view (when a sink asked for deltas).
+    pub update: Option<Arc<MeshUpdate>>,
+}
+
+/// A mesh delta with its regions welded: what sinks publish ([`crate::fusion::regions`]
+/// defines regions and when they are sent).
+#[derive(Debug, Clone)]
+pub struct MeshUpdate {
+    /// Consecutive from 0 within a run.
+    pub update: u64,
+    /// The view this update follows.
+    pub sequence: u64,
+    pub kind: DeltaKind,
+    /// Regions to replace, sorted by key; an empty mesh removes the region.
+    pub regions: Vec<(RegionKey, Arc<Mesh>)>,
+}
+
+impl MeshUpdate {
+    /// Welds the delta's regions (in parallel).
+    pub fn from_delta(d: &MeshDelta) -> Self {
+        let regions = d.regions.par_iter().map(|r| (r.key, Arc::new(r.assemble()))).collect();
+        MeshUpdate { update: d.update, sequence: d.sequence, kind: d.kind, regions }
+    }
+}
+
+/// What a sink reads of the mesh after each view.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MeshNeed {
+    /// Nothing (progress, reports).
+    Nothing,
+    /// The regions that changed ([`Step::update`]); the cheap path for anything live.
+    Delta,
+    /// The whole welded mesh ([`Step::mesh`]) after every view.
+    Whole,
 }
 
 /// What the fusion stage hands to the sink stage: the mesh still as block meshes, welded
@@ -34,16 +70,19 @@ struct FusedStep {
     priors: RenderOutput,
     fused_depth: Vec<f32>,
     snapshot: Option<crate::fusion::MeshSnapshot>,
+    delta: Option<MeshDelta>,
 }
 
 /// A consumer of steps (iceoryx2 mesh publisher, Rerun, MCAP mesh log, ...).
 pub trait Sink {
-    /// Whether `on_step` needs the assembled mesh.
-    fn needs_mesh(&self) -> bool;
+    /// What `on_step` reads of the mesh.
+    fn mesh_need(&self) -> MeshNeed;
     fn on_step(&mut self, step: &Step) -> Result<()>;
-    /// Called once at the end of the stream with the final mesh, when at least one view
-    /// was integrated.
-    fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
+    /// Called once at the end of the stream, when at least one view was integrated, with
+    /// the final mesh and (when some sink reads deltas) the final update: every region
+    /// that still differs from what was sent ([`DeltaKind::Final`]; after it a client's
+    /// mesh equals `mesh`).
+    fn finish(&mut self, _mesh: &Mesh, _final_update: Option<&MeshUpdate>) -> Result<()> {
         Ok(())
     }
 }
@@ -78,11 +117,25 @@ pub struct PipelineConfig {
     pub hold_views: usize,
     /// Write-ahead log of every received scene and view.
     pub record: Option<Recorder>,
+    /// When a changed region goes out before the end; `None`: [`DeltaTolerance::for_voxel`]
+    /// of the session's voxel size.
+    pub delta_tolerance: Option<DeltaTolerance>,
+    /// Counts views done (integrated or rejected, after every sink handled them): a live
+    /// source reports it to its publisher for flow control.
+    pub processed: Option<Arc<std::sync::atomic::AtomicU64>>,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
-        PipelineConfig { session: None, adjust: Box::new(|_| {}), render: RenderSettings::default(), hold_views: 64, record: None }
+        PipelineConfig {
+            session: None,
+            adjust: Box::new(|_| {}),
+            render: RenderSettings::default(),
+            hold_views: 64,
+            record: None,
+            delta_tolerance: None,
+            processed: None,
+        }
     }
 }
 
@@ -107,12 +160,19 @@ pub fn run(
     let (tx_in, rx_in) = bounded::<Input>(4);
     let (tx_fuse, rx_fuse) = bounded::<Fused>(2);
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
-    let want_mesh = sinks.iter().any(|s| s.needs_mesh());
-    let PipelineConfig { session, adjust, render: rs, hold_views, record } = config;
+    let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
+    let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
+    let PipelineConfig { session, adjust, render: rs, hold_views, record, delta_tolerance, processed } = config;
+    let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
+        if let Some(c) = n {
+            c.fetch_add(1, Ordering::SeqCst);
+        }
+    };
+    let wants = Wants { mesh: want_mesh, delta: want_delta.then_some(delta_tolerance) };
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
         let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, rs, hold_views, record));
-        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, want_mesh));
+        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, wants));
         // Sinks on this thread.
         let mut report = PipelineReport::default();
         let mut sink_err = None;
@@ -120,7 +180,8 @@ pub fn run(
             match item {
                 Ok(f) => {
                     let mesh = f.snapshot.map(|s| Arc::new(s.assemble()));
-                    let step = Step { report: f.report, camera: f.camera, priors: f.priors, fused_depth: f.fused_depth, mesh };
+                    let update = f.delta.as_ref().map(|d| Arc::new(MeshUpdate::from_delta(d)));
+                    let step = Step { report: f.report, camera: f.camera, priors: f.priors, fused_depth: f.fused_depth, mesh, update };
                     report.views_integrated += 1;
                     for s in sinks.iter_mut() {
                         if let Err(e) = s.on_step(&step) {
@@ -129,28 +190,35 @@ pub fn run(
                         }
                     }
                     report.steps.push(step.report);
+                    done(&processed);
                 }
                 Err((seq, reason)) => {
                     tracing::warn!("rejected input {seq}: {reason}");
                     report.rejected.push((seq, reason));
+                    done(&processed);
                 }
             }
         }
         let src_res = src.join().map_err(|_| Error::Config("the source thread panicked".into()))?;
         let (scenes, record_error) = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
         report.record_error = record_error;
-        let (session, fatal) = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
+        let (session, tracker, fatal) = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
         report.scenes = scenes;
         if let Some(e) = fatal {
             tracing::error!("session stopped: {e}");
             report.session_error = Some(e.to_string());
         }
+        let last_seq = report.steps.last().map(|s| s.sequence).unwrap_or(0);
+        let final_update = match (&session, tracker) {
+            (Some(s), Some(mut t)) => Some(MeshUpdate::from_delta(&t.flush(s.mesher(), last_seq))),
+            _ => None,
+        };
         let mesh = session.map(|s| s.mesh()).unwrap_or_default();
         // A run that integrated nothing has nothing to finish: sinks that write files
         // (the Rerun file) then leave an existing output untouched.
         if report.views_integrated > 0 {
             for s in sinks.iter_mut() {
-                s.finish(&mesh)?;
+                s.finish(&mesh, final_update.as_ref())?;
             }
         }
         if let Some(e) = sink_err {
@@ -241,17 +309,28 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     Ok((scenes, record_error))
 }
 
-/// The session, and the error that made it stop taking views (the block budget), if any.
-type FusionOutcome = (Option<Reconstructor>, Option<Error>);
+/// The session, its delta tracker (when sinks read deltas), and the error that made it
+/// stop taking views (the block budget), if any.
+type FusionOutcome = (Option<Reconstructor>, Option<DeltaTracker>, Option<Error>);
+
+/// What the sinks read of the mesh: the whole mesh, and deltas (with their tolerance,
+/// `None` inside: derived from the voxel size).
+#[derive(Clone, Copy)]
+struct Wants {
+    mesh: bool,
+    delta: Option<Option<DeltaTolerance>>,
+}
 
 fn fusion_stage(
     rx: Receiver<Fused>,
     tx: Sender<std::result::Result<FusedStep, (u64, String)>>,
     mut config: Option<SessionConfig>,
     adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
-    want_mesh: bool,
+    wants: Wants,
 ) -> Result<FusionOutcome> {
     let mut session: Option<Reconstructor> = None;
+    let mut tracker: Option<DeltaTracker> = None;
+    let new_tracker = |c: &SessionConfig| wants.delta.map(|t| DeltaTracker::new(t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size))));
     for item in rx.iter() {
         match item {
             Fused::Scene(s) => {
@@ -265,12 +344,17 @@ fn fusion_stage(
                         }
                     };
                     tracing::info!("{}", super::describe_settings(&s, &cfg));
+                    tracker = new_tracker(&cfg);
                     session = Some(Reconstructor::new(cfg)?);
                 } else if let Some(sess) = session.as_mut()
                     && sess.config().scene_update == super::SceneUpdate::Reset
                     && sess.views() > 0
                 {
                     sess.reset_volume()?;
+                    // Every published region must be compared (and removed if empty).
+                    if let Some(t) = tracker.as_mut() {
+                        t.invalidate_all();
+                    }
                 }
                 // The priors stage renders from the scene; the network also needs it (its
                 // 3-D tokens), so only then does the session keep a copy.
@@ -281,22 +365,18 @@ fn fusion_stage(
                 }
             }
             Fused::View(v, render_ms) => {
-                let Some(sess) = session.as_mut() else {
+                if session.is_none() {
                     // Views that carry their own priors may come without a scene.
                     let mut c = config.take().unwrap_or_else(|| default_config_for_view(&v));
                     adjust(&mut c);
+                    tracker = new_tracker(&c);
                     session = Some(Reconstructor::new(c)?);
-                    let sess = session.as_mut().unwrap();
-                    match push(sess, v, render_ms, &tx, want_mesh) {
-                        Ok(true) => continue,
-                        Ok(false) => break,
-                        Err(e) => return Ok((session, Some(e))),
-                    }
-                };
-                match push(sess, v, render_ms, &tx, want_mesh) {
+                }
+                let sess = session.as_mut().expect("created above");
+                match push(sess, tracker.as_mut(), v, render_ms, &tx, wants.mesh) {
                     Ok(true) => {}
                     Ok(false) => break,
-                    Err(e) => return Ok((session, Some(e))),
+                    Err(e) => return Ok((session, tracker, Some(e))),
                 }
             }
             Fused::Rejected(seq, r) => {
@@ -304,7 +384,7 @@ fn fusion_stage(
             }
         }
     }
-    Ok((session, None))
+    Ok((session, tracker, None))
 }
 
 /// Settings for a stream without a scene: sized from the first view's depth range.
@@ -326,7 +406,14 @@ fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
 /// Integrates one view and hands the step on. `Ok(false)` when the consumer is gone;
 /// `Err` for an error that ends the session (the block budget: every later view would
 /// need more blocks too); any other failure rejects just this view.
-fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>, want_mesh: bool) -> Result<bool> {
+fn push(
+    sess: &mut Reconstructor,
+    tracker: Option<&mut DeltaTracker>,
+    v: ViewFrame,
+    render_ms: f64,
+    tx: &Sender<std::result::Result<FusedStep, (u64, String)>>,
+    want_mesh: bool,
+) -> Result<bool> {
     let camera = v.camera.clone();
     let seq = v.sequence;
     let priors = v.priors.clone().expect("priors stage fills priors");
@@ -336,7 +423,11 @@ fn push(sess: &mut Reconstructor, v: ViewFrame, render_ms: f64, tx: &Sender<std:
             report.timings.priors_ms += render_ms;
             let fused_depth = sess.last_fused_depth().to_vec();
             let snapshot = want_mesh.then(|| sess.mesher().snapshot());
-            Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot })).is_ok())
+            let delta = tracker.map(|t| match sess.remeshed() {
+                super::Remeshed::Blocks(b) => t.update(sess.mesher(), b, seq),
+                super::Remeshed::All => t.update_all(sess.mesher(), seq),
+            });
+            Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot, delta })).is_ok())
         }
         Err(e @ Error::BlockBudget { .. }) => Err(e),
         Err(e) => Ok(tx.send(Err((seq, e.to_string()))).is_ok()),

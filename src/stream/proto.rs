@@ -429,12 +429,22 @@ pub mod schema {
             )],
         )
     }
+    /// Foxglove's `type` is an enum (`MATCHING_ID = 0`, `ALL = 1`); declared here as the
+    /// wire-identical `int32`.
+    pub fn scene_entity_deletion() -> FileDef {
+        file(
+            "foxglove/SceneEntityDeletion.proto",
+            "foxglove",
+            vec!["google/protobuf/timestamp.proto"],
+            vec![msg("SceneEntityDeletion", vec![f("timestamp", 1, Message(".google.protobuf.Timestamp")), f("type", 2, Int32), f("id", 3, String)])],
+        )
+    }
     pub fn scene_update() -> FileDef {
         file(
             "foxglove/SceneUpdate.proto",
             "foxglove",
-            vec!["foxglove/SceneEntity.proto"],
-            vec![msg("SceneUpdate", vec![r("entities", 2, Message(".foxglove.SceneEntity"))])],
+            vec!["foxglove/SceneEntity.proto", "foxglove/SceneEntityDeletion.proto"],
+            vec![msg("SceneUpdate", vec![r("deletions", 1, Message(".foxglove.SceneEntityDeletion")), r("entities", 2, Message(".foxglove.SceneEntity"))])],
         )
     }
     pub fn gaussian_scene() -> FileDef {
@@ -492,6 +502,7 @@ pub mod schema {
             frame_transform(),
             triangle_list(),
             scene_entity(),
+            scene_entity_deletion(),
             scene_update(),
             gaussian_scene(),
             view_info(),

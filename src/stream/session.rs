@@ -131,6 +131,18 @@ pub struct Reconstructor {
     last_depth: Vec<f32>,
     /// The previous views' depths, for `DepthMode::Consistent`.
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
+    /// Which block meshes the last `push_view` (or reset) may have changed.
+    remeshed: Remeshed,
+}
+
+/// Which block meshes changed since the previous view (what a mesh delta must look at).
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum Remeshed {
+    /// These blocks were re-meshed (sorted); every other block mesh is unchanged.
+    Blocks(Vec<crate::fusion::BlockKey>),
+    /// The whole mesh was rebuilt or cleared (a new weight threshold, a volume reset).
+    #[default]
+    All,
 }
 
 impl Reconstructor {
@@ -141,7 +153,11 @@ impl Reconstructor {
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
                 let mut m = crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?;
-                m.network.ablation = spec.ablation;
+                // Weights trained without a part always run without it; `--ablation`
+                // switches off more.
+                if spec.ablation != crate::model::Ablation::Full {
+                    m.network.ablation = spec.ablation;
+                }
                 m
             }),
             DepthMode::Prior(_) | DepthMode::Consistent(_) => None,
@@ -160,6 +176,7 @@ impl Reconstructor {
             model_scene_stale: true,
             last_depth: vec![],
             consistency,
+            remeshed: Remeshed::All,
         })
     }
 
@@ -179,6 +196,7 @@ impl Reconstructor {
     pub fn reset_volume(&mut self) -> Result<()> {
         self.tsdf = Tsdf::new(self.config.tsdf)?;
         self.mesher = IncrementalMesher::new();
+        self.remeshed = Remeshed::All;
         self.views = 0;
         self.config.mesh.min_weight = self.config.min_weight.after(0);
         self.last_depth.clear();
@@ -216,6 +234,12 @@ impl Reconstructor {
 
     pub fn mesher(&self) -> &IncrementalMesher {
         &self.mesher
+    }
+
+    /// Which block meshes the last `push_view` may have changed ([`Remeshed::All`] after a
+    /// reset or a re-mesh of everything).
+    pub fn remeshed(&self) -> &Remeshed {
+        &self.remeshed
     }
 
     /// Integrates one view: priors (rendered if absent), depth selection, TSDF fusion and
@@ -260,8 +284,10 @@ impl Reconstructor {
             // The threshold changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
             self.mesher = IncrementalMesher::full(&self.tsdf, &self.config.mesh);
+            self.remeshed = Remeshed::All;
         } else {
             self.mesher.update(&self.tsdf, &ir.dirty, &self.config.mesh);
+            self.remeshed = Remeshed::Blocks(ir.dirty.clone());
         }
         let t4 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;

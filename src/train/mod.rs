@@ -63,6 +63,11 @@ pub struct TrainConfig {
     /// trunk still sees the whole view); `None`: whole views.
     #[serde(default)]
     pub crop: Option<(usize, usize)>,
+    /// Parts trained without (`Full` or `Without3d`: no fusion with the 3-D tokens, no
+    /// `D3D`); recorded in the weights' config (`trained_without`), so inference with these
+    /// weights runs the same way.
+    #[serde(default)]
+    pub ablation: crate::model::Ablation,
 }
 
 /// Which parameters an optimisation step updates.
@@ -101,6 +106,7 @@ impl TrainConfig {
             scenes: vec![],
             scope: TrainScope::All,
             crop: None,
+            ablation: crate::model::Ablation::Full,
         }
     }
 
@@ -210,6 +216,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     if !fitted.is_empty() {
         tracing::info!("training on {} fitted scenes", fitted.len());
     }
+    if cfg.ablation == crate::model::Ablation::WithoutShdr {
+        bail!("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d");
+    }
+    if cfg.model.trained_without != cfg.ablation {
+        bail!("the model config's trained_without ({:?}) must equal the training ablation ({:?})", cfg.model.trained_without, cfg.ablation);
+    }
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
     let mut net = Network::new(cfg.model.clone(), device.clone())?;
@@ -219,7 +231,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         if !reinit.is_empty() {
             tracing::warn!("--init {}: older weight format, {} changed parameter(s) start fresh: {reinit:?}", init.display(), reinit.len());
         }
-        if src.config != cfg.model {
+        // Weights trained whole may start a run without a part (and the other way round).
+        let mut theirs = src.config.clone();
+        theirs.trained_without = cfg.model.trained_without;
+        if theirs != cfg.model {
             bail!("--init {}: its config differs from the training config", init.display());
         }
         net.net = src.net;

@@ -1,14 +1,18 @@
 //! The Rerun sink: one time step (`view` sequence) per integrated view with the camera
 //! pose and pinhole, the RGB prior, the prior depth, the fused depth, the partial mesh as
-//! `Mesh3D` with vertex colours and normals, and per-stage timings as scalars.
+//! one `Mesh3D` per region (vertex colours and normals), and per-stage timings as scalars.
 //!
 //! Entities: `world/camera` (Transform3D + Pinhole, OpenCV RDF axes),
 //! `world/camera/rgb`, `world/camera/depth_prior`, `world/camera/depth_fused`,
-//! `world/mesh`, `timings/{priors,depth,fusion,meshing}_ms`, `stats/triangles`.
+//! `world/mesh/<x>_<y>_<z>` (a region, [`crate::fusion::regions`]: re-logged only when it
+//! changes, `Clear`ed when it becomes empty, so the latest value of every region entity at
+//! any time is the mesh after that view; the final update is logged at the last view's
+//! time), `timings/{priors,depth,fusion,meshing}_ms`, `stats/triangles`,
+//! `stats/regions_sent`.
 
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
-use crate::stream::pipeline::{Sink, Step};
+use crate::stream::pipeline::{MeshNeed, MeshUpdate, Sink, Step};
 use std::path::PathBuf;
 
 /// Where the recording goes.
@@ -62,14 +66,23 @@ impl RerunSink {
         self.rec.log(path, &rerun::DepthImage::from_data_type_and_bytes(bytes, [w, h], rerun::ChannelDatatype::F32).with_meter(1.0)).map_err(rr)
     }
 
-    fn mesh(&self, m: &Mesh) -> Result<()> {
-        self.rec.log("world/mesh", &mesh3d(m)).map_err(rr)
+    /// Logs every region of `u` (a `Clear` for a removed one) at the current time.
+    fn update(&self, u: &MeshUpdate) -> Result<()> {
+        for (key, m) in &u.regions {
+            let path = format!("world/mesh/{}", key.name());
+            if m.triangles.is_empty() {
+                self.rec.log(path, &rerun::Clear::flat()).map_err(rr)?;
+            } else {
+                self.rec.log(path, &mesh3d(m)).map_err(rr)?;
+            }
+        }
+        Ok(())
     }
 }
 
 impl Sink for RerunSink {
-    fn needs_mesh(&self) -> bool {
-        true
+    fn mesh_need(&self) -> MeshNeed {
+        MeshNeed::Delta
     }
 
     fn on_step(&mut self, s: &Step) -> Result<()> {
@@ -89,8 +102,9 @@ impl Sink for RerunSink {
         rec.log("world/camera/rgb", &rerun::Image::from_rgb24(s.priors.rgb_u8(), [c.width, c.height])).map_err(rr)?;
         self.depth("world/camera/depth_prior", &s.priors.depth_median, c.width, c.height)?;
         self.depth("world/camera/depth_fused", &s.fused_depth, c.width, c.height)?;
-        if let Some(m) = &s.mesh {
-            self.mesh(m)?;
+        if let Some(u) = &s.update {
+            self.update(u)?;
+            rec.log("stats/regions_sent", &rerun::Scalars::single(u.regions.len() as f64)).map_err(rr)?;
         }
         let t = &s.report.timings;
         for (name, v) in [("priors_ms", t.priors_ms), ("depth_ms", t.depth_ms), ("fusion_ms", t.fusion_ms), ("meshing_ms", t.meshing_ms)] {
@@ -100,7 +114,12 @@ impl Sink for RerunSink {
         Ok(())
     }
 
-    fn finish(&mut self, _mesh: &Mesh) -> Result<()> {
+    fn finish(&mut self, _mesh: &Mesh, final_update: Option<&MeshUpdate>) -> Result<()> {
+        if let Some(u) = final_update {
+            // At the last view's time: the viewer's last frame shows the final mesh.
+            self.rec.set_time_sequence("view", u.sequence as i64);
+            self.update(u)?;
+        }
         self.rec.flush_blocking().map_err(rr)?;
         if let Some((tmp, path)) = self.file.take() {
             self.rec.disconnect();
