@@ -26,7 +26,12 @@ VERSION = 1
 KIND_SCENE, KIND_VIEW = 1, 2
 PLANE_RGB8, PLANE_DEPTH_F32 = 1, 2
 EVENT_SCENE, EVENT_VIEW, EVENT_END, EVENT_END_ACK = 1, 2, 4, 5
-WINDOW = 4  # views in flight before waiting for anygs2mesh to take them (NAME/progress)
+WINDOW = 4  # views in flight before waiting for anygs2mesh to process them (NAME/progress)
+HEARTBEAT_TIMEOUT_S = 3.0  # serve publishes NAME/heartbeat every 200 ms
+
+
+class ServerGone(RuntimeError):
+    """The server stopped sending heartbeats (it died or hangs)."""
 
 
 class FrameHeader(ctypes.Structure):
@@ -73,8 +78,16 @@ class Publisher:
         )
         self.notifier = events.notifier_builder().create()
         self.listener = events.listener_builder().create()
-        progress = (
-            self.node.service_builder(iox2.ServiceName.new(f"{name}/progress"))
+        self.progress = self._counter(f"{name}/progress")
+        self.heartbeat = self._counter(f"{name}/heartbeat")
+        self.last_heartbeat = None  # time.monotonic() of the last heartbeat heard
+        self.sent = 0
+        self.processed = 0
+
+    def _counter(self, service: str):
+        """A subscriber of a u64 service (NAME/progress, NAME/heartbeat): newest value wins."""
+        svc = (
+            self.node.service_builder(iox2.ServiceName.new(service))
             .publish_subscribe(ctypes.c_uint64)
             .enable_safe_overflow(True)
             .subscriber_max_buffer_size(2)
@@ -83,9 +96,22 @@ class Publisher:
             .max_subscribers(8)
             .open_or_create()
         )
-        self.progress = progress.subscriber_builder().create()
-        self.sent = 0
-        self.taken = 0
+        return svc.subscriber_builder().create()
+
+    def _poll_server(self):
+        """Reads progress and heartbeat; raises ServerGone once a server that was heard has
+        been silent for HEARTBEAT_TIMEOUT_S."""
+        sample = self.progress.receive()
+        while sample is not None:
+            self.processed = max(self.processed, sample.payload().contents.value)
+            sample = self.progress.receive()
+        sample = self.heartbeat.receive()
+        while sample is not None:
+            self.last_heartbeat = time.monotonic()
+            sample = self.heartbeat.receive()
+        if self.last_heartbeat is not None and time.monotonic() - self.last_heartbeat > HEARTBEAT_TIMEOUT_S:
+            raise ServerGone(f"anygs2mesh stopped responding: no heartbeat for {HEARTBEAT_TIMEOUT_S} s "
+                             f"({self.sent} views sent, {self.processed} processed)")
 
     def _publisher(self, service: str, history: int):
         svc = (
@@ -146,24 +172,23 @@ class Publisher:
                         payload_len=len(payload), width=width, height=height, planes=planes)
         h.intrinsics[:] = [float(v) for v in K]
         h.world_to_camera[:] = [float(v) for v in np.asarray(world_to_camera, dtype=np.float64).reshape(12)]
-        # Credit flow control: keep at most WINDOW views in flight.
-        while self.sent >= self.taken + WINDOW:
-            sample = self.progress.receive()
-            while sample is not None:
-                self.taken = max(self.taken, sample.payload().contents.value)
-                sample = self.progress.receive()
-            if self.sent >= self.taken + WINDOW:
-                time.sleep(0.002)
+        # Credit flow control: keep at most WINDOW views in flight (sent, not yet processed).
+        self._poll_server()
+        while self.sent >= self.processed + WINDOW:
+            time.sleep(0.002)
+            self._poll_server()
         self._send(self.views, h, payload)
         self.sent += 1
         self._notify(EVENT_VIEW)
 
     def end(self, timeout_s: float = 60.0) -> bool:
-        """Signals the end of the stream and waits until anygs2mesh has taken every sample
-        (a process that exits right away would take undelivered samples with it)."""
+        """Signals the end of the stream and waits until anygs2mesh has processed every
+        view (a process that exits right away would take undelivered samples with it).
+        Raises ServerGone when the server's heartbeat stops."""
         self._notify(EVENT_END)
         deadline = time.time() + timeout_s
         while time.time() < deadline:
+            self._poll_server()
             for ev in self.listener.timed_wait(iox2.Duration.from_millis(50)):
                 if ev.id.as_value == EVENT_END_ACK:
                     return True
@@ -221,14 +246,19 @@ def main():
     args = ap.parse_args()
     pub = Publisher(args.service)
     time.sleep(0.5)  # let the subscriber connect
-    pub.publish_scene(*read_inria_ply(args.scene))
-    cams = read_inria_cameras(args.cameras)
-    for i, (w, h, k, w2c) in enumerate(cams):
-        pub.publish_view(i, w, h, k, w2c)
-        if args.rate > 0:
-            time.sleep(1.0 / args.rate)
-    acked = pub.end()
-    print(f"published a scene and {len(cams)} views on '{args.service}'", file=sys.stderr)
+    try:
+        pub.publish_scene(*read_inria_ply(args.scene))
+        cams = read_inria_cameras(args.cameras)
+        for i, (w, h, k, w2c) in enumerate(cams):
+            pub.publish_view(i, w, h, k, w2c)
+            if args.rate > 0:
+                time.sleep(1.0 / args.rate)
+        acked = pub.end()
+    except ServerGone as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
+    print(f"published a scene and {len(cams)} views on '{args.service}'"
+          f"{'' if acked else ' (no acknowledgement of the end)'}", file=sys.stderr)
 
 
 if __name__ == "__main__":

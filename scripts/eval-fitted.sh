@@ -5,7 +5,7 @@
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
-#   scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
+#   [SPLIT=val] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scene)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -22,7 +22,8 @@ runs=(median expected consistent)
 [ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full" "model:$WEIGHTS:without3d" "model:$WEIGHTS:without-shdr")
 [ -n "$INIT" ] && runs+=("model:$INIT:full")
 rows=()
-for d in "$OUT"/eval/*/; do
+SPLIT=${SPLIT:-eval}
+for d in "$OUT"/"$SPLIT"/*/; do
   d=${d%/}
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")

@@ -216,6 +216,10 @@ struct SinkArgs {
     /// foxglove.SceneUpdate in this MCAP file (opens in Foxglove).
     #[arg(long, value_name = "FILE.mcap")]
     mesh_log: Option<PathBuf>,
+    /// A mesh region goes out (Rerun, iceoryx2, --mesh-log) at most every N views while it
+    /// keeps changing (1: after every view that changes it); the final update is exact.
+    #[arg(long, value_name = "N", default_value_t = 4, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    region_every: u64,
     /// Print one JSON step report per view to stdout.
     #[arg(long)]
     report_json: bool,
@@ -599,6 +603,7 @@ fn run_pipeline(
     }
     let mut sinks = make_sinks(sinks_args, total)?;
     let mut config = config;
+    config.delta_resend_after = Some(sinks_args.region_every);
     if let Some(p) = &sinks_args.record {
         config.record = Some(Recorder::create(p)?);
     }
@@ -828,6 +833,7 @@ fn main() -> Result<()> {
                 spawn: false,
                 publish_mesh: None,
                 mesh_log: None,
+                region_every: 4,
                 record: None,
                 report_json: false,
             };

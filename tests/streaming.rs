@@ -486,6 +486,14 @@ fn python_trainer_example_streams_into_serve() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
+    // A mesh client beside the trainer: it rebuilds the mesh from the updates.
+    let rebuilt = d.join("rebuilt.ply");
+    let subscriber = Command::new(&python)
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/mesh_subscriber.py"))
+        .args(["--service", &name, "--out", rebuilt.to_str().unwrap(), "--timeout", "60"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
     let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/trainer_publisher.py");
     let py = Command::new(&python)
         .arg(example)
@@ -497,9 +505,67 @@ fn python_trainer_example_streams_into_serve() {
     let log = String::from_utf8_lossy(&so.stderr);
     assert!(so.status.success() && log.contains("24 views in"), "serve: {log}");
     let m = read_mesh(&out).unwrap();
+    let sub = subscriber.wait_with_output().unwrap();
+    assert!(sub.status.success(), "mesh_subscriber.py: {}", String::from_utf8_lossy(&sub.stderr));
+    let r = read_mesh(&rebuilt).unwrap();
+    use anygs2mesh::fusion::regions::canonical_triangles;
+    assert_eq!(canonical_triangles(&r), canonical_triangles(&m), "the Python client's mesh differs from serve's");
     let gt = anygs2mesh::synth::sample_scene().ground_truth(128);
     let r = anygs2mesh::eval::evaluate(&m, &gt, &anygs2mesh::eval::EvalSettings { samples: 30_000, ..Default::default() });
     assert!(r.fscore > 0.9, "{r:?}");
+}
+
+#[test]
+fn a_killed_server_is_detected_by_its_publisher_and_its_log_replays_what_it_processed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let name = service_name("kill9");
+    let (log, out) = (d.join("log.mcap"), d.join("out.ply"));
+    let mut server = Command::new(bin())
+        .args(["serve", "--service", &name, "--idle-timeout", "60", "--record", log.to_str().unwrap(), "-o", out.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let s = scene();
+    let cs = cams(&s, 40);
+    let p = TrainerPublisher::new(&name).unwrap();
+    assert!(p.waiting_for_subscriber(std::time::Duration::from_secs(20)));
+    p.publish_scene(&s, 0).unwrap();
+    for (i, c) in cs.iter().take(3).enumerate() {
+        p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+    }
+    let t = std::time::Instant::now();
+    while p.processed().unwrap() < 3 {
+        assert!(t.elapsed().as_secs() < 60, "the server processed no views");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    // kill -9: no cleanup, no final mesh, no acknowledgement.
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let t = std::time::Instant::now();
+    let mut failed = None;
+    for (i, c) in cs.iter().enumerate().skip(3) {
+        if let Err(e) = p.publish_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }) {
+            failed = Some(e.to_string());
+            break;
+        }
+    }
+    let e = failed.expect("publishing into a dead server must fail, not hang or succeed");
+    assert!(e.contains("heartbeat"), "{e}");
+    assert!(t.elapsed().as_secs_f64() < 10.0, "detected after {:.1} s", t.elapsed().as_secs_f64());
+    assert!(!out.exists(), "a killed server wrote no mesh");
+    // The session log is a write-ahead log: its views replay to the batch mesh of the same views.
+    let (mesh, report, res) = run_replay(&log);
+    res.unwrap();
+    let k = report.views_integrated as usize;
+    assert!(k >= 3, "{k} views in the log");
+    let mut batch = Reconstructor::new(SessionConfig::for_scene(&s, &[])).unwrap();
+    batch.set_scene(s.clone());
+    for (i, c) in cs.iter().take(k).enumerate() {
+        batch.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+    }
+    let b = batch.mesh();
+    assert!(mesh.positions == b.positions && mesh.triangles == b.triangles, "the log of the killed server does not replay to the batch mesh");
 }
 
 #[test]

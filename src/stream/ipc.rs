@@ -427,9 +427,11 @@ impl TrainerPublisher {
         Ok(advanced)
     }
 
-    /// Views the server has reported processed.
-    pub fn processed(&self) -> u64 {
-        self.taken.get()
+    /// Views the server has reported processed (reads its latest report; fails when its
+    /// heartbeat stopped).
+    pub fn processed(&self) -> Result<u64> {
+        self.poll_server()?;
+        Ok(self.taken.get())
     }
 
     /// Waits until a subscriber is connected to the view stream (false on timeout).

@@ -120,6 +120,8 @@ pub struct PipelineConfig {
     /// When a changed region goes out before the end; `None`: [`DeltaTolerance::for_voxel`]
     /// of the session's voxel size.
     pub delta_tolerance: Option<DeltaTolerance>,
+    /// Overrides the tolerance's `resend_after` (views between two sends of a region).
+    pub delta_resend_after: Option<u64>,
     /// Counts views done (integrated or rejected, after every sink handled them): a live
     /// source reports it to its publisher for flow control.
     pub processed: Option<Arc<std::sync::atomic::AtomicU64>>,
@@ -134,6 +136,7 @@ impl Default for PipelineConfig {
             hold_views: 64,
             record: None,
             delta_tolerance: None,
+            delta_resend_after: None,
             processed: None,
         }
     }
@@ -162,13 +165,13 @@ pub fn run(
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
     let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
-    let PipelineConfig { session, adjust, render: rs, hold_views, record, delta_tolerance, processed } = config;
+    let PipelineConfig { session, adjust, render: rs, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
     let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
         if let Some(c) = n {
             c.fetch_add(1, Ordering::SeqCst);
         }
     };
-    let wants = Wants { mesh: want_mesh, delta: want_delta.then_some(delta_tolerance) };
+    let wants = Wants { mesh: want_mesh, delta: want_delta.then_some((delta_tolerance, delta_resend_after)) };
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
         let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, rs, hold_views, record));
@@ -318,7 +321,7 @@ type FusionOutcome = (Option<Reconstructor>, Option<DeltaTracker>, Option<Error>
 #[derive(Clone, Copy)]
 struct Wants {
     mesh: bool,
-    delta: Option<Option<DeltaTolerance>>,
+    delta: Option<(Option<DeltaTolerance>, Option<u64>)>,
 }
 
 fn fusion_stage(
@@ -330,7 +333,15 @@ fn fusion_stage(
 ) -> Result<FusionOutcome> {
     let mut session: Option<Reconstructor> = None;
     let mut tracker: Option<DeltaTracker> = None;
-    let new_tracker = |c: &SessionConfig| wants.delta.map(|t| DeltaTracker::new(t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size))));
+    let new_tracker = |c: &SessionConfig| {
+        wants.delta.map(|(t, k)| {
+            let mut t = t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
+            if let Some(k) = k {
+                t.resend_after = k.max(1);
+            }
+            DeltaTracker::new(t)
+        })
+    };
     for item in rx.iter() {
         match item {
             Fused::Scene(s) => {

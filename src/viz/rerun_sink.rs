@@ -58,6 +58,7 @@ impl RerunSink {
             RerunTarget::Spawn => b.spawn().map_err(rr)?,
         };
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_DOWN()).map_err(rr)?;
+        layout().send(&rec, rerun::blueprint::BlueprintActivation::default()).map_err(rr)?;
         Ok(RerunSink { rec, file })
     }
 
@@ -137,6 +138,20 @@ impl Drop for RerunSink {
             let _ = std::fs::remove_file(tmp);
         }
     }
+}
+
+/// The viewer layout sent with every recording (so `rerun file.rrd` opens on it): the 3-D
+/// view of the mesh regions and the current camera on the left; on the right the RGB prior,
+/// the prior depth and the fused depth side by side above the per-stage timings.
+pub fn layout() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{Blueprint, Horizontal, Spatial2DView, Spatial3DView, TimeSeriesView, Vertical};
+    let images = Horizontal::new([
+        Spatial2DView::new("RGB prior").with_origin("/world/camera/rgb").into(),
+        Spatial2DView::new("prior depth").with_origin("/world/camera/depth_prior").into(),
+        Spatial2DView::new("fused depth").with_origin("/world/camera/depth_fused").into(),
+    ]);
+    let right = Vertical::new([images.into(), TimeSeriesView::new("stage timings (ms)").with_origin("/timings").into()]);
+    Blueprint::new(Horizontal::new([Spatial3DView::new("mesh").with_origin("/world").into(), right.into()]).with_column_shares([3.0, 2.0]))
 }
 
 /// A `Mesh3D` of `m` with its vertex normals and 8-bit vertex colours where it has them.

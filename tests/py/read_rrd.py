@@ -1,0 +1,47 @@
+"""Decodes an anygs2mesh .rrd with the Rerun Python SDK (PyPI rerun-sdk, the viewer's own
+reader) and prints a JSON summary: stores, entity paths with their row counts, the
+blueprint's entities, and the total vertices/triangles of the mesh regions' last rows."""
+
+import json
+import sys
+
+import rerun as rr
+from rerun.experimental import RrdReader
+
+
+def main(path: str):
+    reader = RrdReader(path)
+    recs, bps = reader.recordings(), reader.blueprints()
+    rows, last = {}, {}
+    for chunk in reader.stream(store=recs[0]).to_chunks():
+        e = chunk.entity_path
+        rows[e] = rows.get(e, 0) + chunk.num_rows
+        if e.startswith("/world/mesh/"):
+            batch = chunk.to_record_batch()
+            names = batch.schema.names
+            pos = [n for n in names if n.endswith("Mesh3D:vertex_positions")]
+            idx = [n for n in names if n.endswith("Mesh3D:triangle_indices")]
+            if pos and idx:
+                p, t = batch.column(pos[0]), batch.column(idx[0])
+                last[e] = (len(p[len(p) - 1].values) if p[len(p) - 1].is_valid else 0,
+                           len(t[len(t) - 1].values) if t[len(t) - 1].is_valid else 0)
+            elif any("Clear" in n for n in names):
+                last[e] = (0, 0)
+    bp_entities = set()
+    for b in bps:
+        for chunk in reader.stream(store=b).to_chunks():
+            bp_entities.add(chunk.entity_path)
+    print(json.dumps({
+        "sdk": rr.__version__,
+        "recordings": len(recs),
+        "blueprints": len(bps),
+        "rows": rows,
+        "blueprint_entities": sorted(bp_entities),
+        "mesh_regions": len([v for v in last.values() if v[1] > 0]),
+        "vertices": sum(v[0] for v in last.values()),
+        "triangles": sum(v[1] for v in last.values()),
+    }))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
