@@ -5,8 +5,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv-test
 # PyPI iceoryx2 + numpy: the trainer-publisher example; mcap + mcap-protobuf-support:
-# decoding our recordings with the standard MCAP tools (schemas embedded in the file).
-if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf" 2>/dev/null; then
+# decoding our recordings with the standard MCAP tools (schemas embedded in the file);
+# rerun-sdk: decoding our .rrd files with the viewer's own reader (regions, blueprint).
+if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf, rerun" 2>/dev/null; then
   rm -rf "$VENV"
   if ! python3 -m venv "$VENV" 2>/dev/null; then
     # Debian ships venv separately.
@@ -14,7 +15,7 @@ if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf" 2>/dev/null; 
     (apt-get install -y -q python3-venv || (apt-get update -q && apt-get install -y -q python3-venv)) >/dev/null
     python3 -m venv "$VENV"
   fi
-  "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0"
+  "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0" "rerun-sdk==0.36.3"
 fi
 export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
 # Formatting (rustfmt.toml): a diff fails the run before anything is built.

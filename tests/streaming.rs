@@ -296,6 +296,34 @@ fn rrd_holds_mesh_regions_that_rebuild_the_final_mesh() {
 }
 
 #[test]
+fn rrd_decodes_with_the_rerun_python_sdk_and_carries_the_blueprint() {
+    let python = std::env::var("ANYGS2MESH_PYTHON").unwrap_or_else(|_| "python3".into());
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("t.rrd");
+    let s = scene();
+    let (mesh, _) = {
+        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap())];
+        run_views(&s, cams(&s, 5), &mut sinks)
+    };
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/read_rrd.py");
+    let o = Command::new(&python).arg(script).arg(&rrd).output().unwrap();
+    assert!(
+        o.status.success(),
+        "{python} could not decode {}: {} (run the tests with `bash scripts/test.sh`, which installs rerun-sdk)",
+        rrd.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["sdk"], "0.36.3");
+    assert_eq!(v["recordings"], 1);
+    assert_eq!(v["blueprints"], 1, "the layout travels with the recording");
+    assert!(v["blueprint_entities"].as_array().unwrap().iter().any(|e| e == "/viewport"), "{}", v["blueprint_entities"]);
+    assert_eq!(v["rows"]["/world/camera/rgb"], 5);
+    // Every triangle lives in exactly one region: the regions' last rows hold the mesh.
+    assert_eq!(v["triangles"].as_u64().unwrap() as usize, mesh.triangles.len(), "regions: {}", v["mesh_regions"]);
+}
+
+#[test]
 fn the_mesh_log_rebuilds_the_final_mesh_from_scene_updates() {
     use anygs2mesh::fusion::regions::{RegionMeshes, canonical_triangles};
     let dir = tempfile::tempdir().unwrap();
