@@ -25,6 +25,30 @@ pub enum Error {
          ({budget_mib:.0} MiB); raise --max-blocks, use a larger --voxel-size or a tighter --depth-max"
     )]
     BlockBudget { needed: usize, budget: usize, budget_mib: f64 },
+    /// The network failed (weights, input shapes, KV budget).
+    #[error(transparent)]
+    Model(#[from] crate::model::ModelError),
+    /// The network failed on one view.
+    #[error("view {sequence} ('{camera}'): {source}")]
+    ModelView {
+        sequence: u64,
+        camera: String,
+        #[source]
+        source: crate::model::ModelError,
+    },
+    /// A view that cannot be integrated as it is (no priors and no scene, wrong sizes, a
+    /// camera that is not valid).
+    #[error("view {sequence}: {message}")]
+    View { sequence: u64, message: String },
+    /// A transport (iceoryx2, Rerun) failed; `what` names the operation.
+    #[error("{transport} {what}: {message}")]
+    Transport { transport: &'static str, what: String, message: String },
+    /// A peer stopped responding (no heartbeat).
+    #[error("{0}")]
+    PeerGone(String),
+    /// A pipeline stage panicked (a bug: the panic message was printed above).
+    #[error("the {0} thread panicked")]
+    StagePanicked(&'static str),
 }
 
 /// Result alias used across the crate.

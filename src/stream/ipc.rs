@@ -103,14 +103,14 @@ pub fn make_node(name: &str) -> Result<Node<ipc::Service>> {
         .name(&name.try_into().map_err(|e| Error::Config(format!("node name '{name}': {e:?}")))?)
         .config(&cfg)
         .create::<ipc::Service>()
-        .map_err(|e| Error::Config(format!("cannot create iceoryx2 node: {e:?}")))?;
+        .map_err(|e| Error::Transport { transport: "iceoryx2", what: "node".into(), message: format!("cannot create: {e:?}") })?;
     // Remove what crashed publishers left behind, so a restarted trainer can reconnect.
     let _ = node.try_cleanup_dead_nodes();
     Ok(node)
 }
 
 fn ipc_err(what: &str) -> impl Fn(&dyn std::fmt::Debug) -> Error + '_ {
-    move |e| Error::Config(format!("iceoryx2 {what}: {e:?}"))
+    move |e| Error::Transport { transport: "iceoryx2", what: what.to_string(), message: format!("{e:?}") }
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -417,7 +417,7 @@ impl TrainerPublisher {
         if let Some(t) = self.last_heartbeat.get()
             && t.elapsed() > HEARTBEAT_TIMEOUT
         {
-            return Err(Error::Config(format!(
+            return Err(Error::PeerGone(format!(
                 "the server stopped responding: no heartbeat for {:.1} s ({} views sent, {} processed)",
                 t.elapsed().as_secs_f64(),
                 self.sent.get(),
@@ -477,7 +477,7 @@ impl TrainerPublisher {
                 break;
             }
             if self.last_heartbeat.get().is_none() && last_progress.elapsed() > Duration::from_secs(60) {
-                return Err(Error::Config(format!("the subscriber processed no view for 60 s ({} sent, {} processed)", self.sent.get(), self.taken.get())));
+                return Err(Error::PeerGone(format!("the subscriber processed no view for 60 s ({} sent, {} processed)", self.sent.get(), self.taken.get())));
             }
             std::thread::sleep(Duration::from_millis(2));
         }
@@ -558,7 +558,7 @@ impl Heartbeat {
                 std::thread::sleep(HEARTBEAT_PERIOD);
             }
         });
-        ready_rx.recv().map_err(|_| Error::Config("the heartbeat thread ended".into()))??;
+        ready_rx.recv().map_err(|_| Error::StagePanicked("heartbeat"))??;
         Ok(Heartbeat { stop, thread: Some(thread) })
     }
 }
@@ -872,7 +872,7 @@ impl MeshClient {
     pub fn poll(&mut self) -> Result<usize> {
         let mut applied = 0;
         while let Some(s) = self.sub.receive().map_err(|e| ipc_err("receive")(&e))? {
-            let m = decode_mesh_regions(s.user_header(), s.payload()).map_err(Error::Config)?;
+            let m = decode_mesh_regions(s.user_header(), s.payload()).map_err(|e| Error::input("iceoryx2 mesh update", e))?;
             let next = self.at.map_or(0, |a| a + 1);
             if m.keyframe {
                 self.mesh = Default::default();

@@ -202,10 +202,10 @@ pub fn run(
                 }
             }
         }
-        let src_res = src.join().map_err(|_| Error::Config("the source thread panicked".into()))?;
-        let (scenes, record_error) = pri.join().map_err(|_| Error::Config("the priors thread panicked".into()))??;
+        let src_res = src.join().map_err(|_| Error::StagePanicked("source"))?;
+        let (scenes, record_error) = pri.join().map_err(|_| Error::StagePanicked("priors"))??;
         report.record_error = record_error;
-        let (session, tracker, fatal) = fus.join().map_err(|_| Error::Config("the fusion thread panicked".into()))??;
+        let (session, tracker, fatal) = fus.join().map_err(|_| Error::StagePanicked("fusion"))??;
         report.scenes = scenes;
         if let Some(e) = fatal {
             tracing::error!("session stopped: {e}");

@@ -152,7 +152,7 @@ impl Reconstructor {
         config.mesh.min_weight = config.min_weight.after(0);
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
-                let mut m = crate::model::DepthModel::load(&spec.weights, spec.device).map_err(|e| Error::Config(e.to_string()))?;
+                let mut m = crate::model::DepthModel::load(&spec.weights, spec.device)?;
                 // Weights trained without a part always run without it; `--ablation`
                 // switches off more.
                 if spec.ablation != crate::model::Ablation::Full {
@@ -245,15 +245,15 @@ impl Reconstructor {
     /// Integrates one view: priors (rendered if absent), depth selection, TSDF fusion and
     /// re-meshing of the dirty blocks. On error nothing already integrated is lost.
     pub fn push_view(&mut self, frame: ViewFrame) -> Result<StepReport> {
-        frame.camera.validate().map_err(|m| Error::Config(format!("view {}: camera '{}': {m}", frame.sequence, frame.camera.name)))?;
+        frame.camera.validate().map_err(|m| Error::View { sequence: frame.sequence, message: format!("camera '{}': {m}", frame.camera.name) })?;
         let t0 = Instant::now();
         let priors = match frame.priors {
             Some(p) => {
                 if p.width != frame.camera.width || p.height != frame.camera.height {
-                    return Err(Error::Config(format!(
-                        "view {}: priors are {}x{}, camera is {}x{}",
-                        frame.sequence, p.width, p.height, frame.camera.width, frame.camera.height
-                    )));
+                    return Err(Error::View {
+                        sequence: frame.sequence,
+                        message: format!("priors are {}x{}, camera is {}x{}", p.width, p.height, frame.camera.width, frame.camera.height),
+                    });
                 }
                 p
             }
@@ -261,7 +261,7 @@ impl Reconstructor {
                 let scene = self
                     .scene
                     .as_ref()
-                    .ok_or_else(|| Error::Config(format!("view {} carries no priors and no scene has been set to render them", frame.sequence)))?;
+                    .ok_or_else(|| Error::View { sequence: frame.sequence, message: "carries no priors and no scene has been set to render them".into() })?;
                 render(scene, &frame.camera, &self.config.render)
             }
         };
@@ -313,11 +313,11 @@ impl Reconstructor {
             let scene = self
                 .scene
                 .as_ref()
-                .ok_or_else(|| Error::Config(format!("view {sequence}: --depth model needs the Gaussian scene (its 3-D tokens), none has been set")))?;
-            model.set_scene(scene).map_err(|e| Error::Config(format!("view {sequence}: {e}")))?;
+                .ok_or_else(|| Error::View { sequence, message: "--depth model needs the Gaussian scene (its 3-D tokens), none has been set".into() })?;
+            model.set_scene(scene).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
             self.model_scene_stale = false;
         }
-        model.refine(camera, priors).map_err(|e| Error::Config(format!("view {sequence} ('{}'): {e}", camera.name)))
+        model.refine(camera, priors).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })
     }
 
     /// The current (partial) mesh, welded, with normals and colours.

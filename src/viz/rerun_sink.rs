@@ -35,7 +35,7 @@ pub struct RerunSink {
 }
 
 pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
-    Error::Config(format!("rerun: {e}"))
+    Error::Transport { transport: "rerun", what: "recording".into(), message: e.to_string() }
 }
 
 impl RerunSink {
