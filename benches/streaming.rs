@@ -93,7 +93,19 @@ struct Run {
     regions_per_view: f64,
 }
 
-fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: f32, publish: Publish, closed_loop: bool) -> Run {
+/// How the source feeds views.
+#[derive(Clone, Copy, PartialEq)]
+enum Feed {
+    /// One view in flight: the next is sent when the previous one's update went out.
+    OneInFlight,
+    /// The documented flow control: at most `WINDOW` views sent but not processed
+    /// (the pipeline's processed counter, what `serve` reports on `N/progress`).
+    Window,
+    /// Everything at once (only the pipeline's bounded channels hold the source back).
+    AllQueued,
+}
+
+fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: f32, publish: Publish, feed: Feed) -> Run {
     let sent = Arc::new(Mutex::new(HashMap::new()));
     let name = format!("a2m-bench-{}-{}", std::process::id(), cams[0].width);
     let (done_tx, done_rx) = crossbeam::channel::unbounded();
@@ -109,13 +121,12 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
     };
     let mut cfg = SessionConfig::for_scene(scene, &cams);
     let (lo, hi) = scene.robust_bounds(0.01);
-    let scale = (hi - lo).max_element() / voxel_div / cfg.tsdf.voxel_size;
-    cfg.tsdf.voxel_size *= scale;
-    cfg.tsdf.truncation *= scale;
-    cfg.mesh.max_crossing_jump *= scale;
+    cfg.scale_voxel((hi - lo).max_element() / voxel_div / cfg.tsdf.voxel_size);
     cfg.tsdf.max_blocks = 4_000_000;
     let stop = AtomicBool::new(false);
     let sc = scene.clone();
+    let processed = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let done_count = processed.clone();
     let t = Instant::now();
     {
         let mut sinks: Vec<Box<dyn Sink + '_>> = vec![Box::new(&mut timed)];
@@ -126,16 +137,21 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
                     if stop.load(Ordering::SeqCst) {
                         break;
                     }
+                    if feed == Feed::Window {
+                        while i as u64 >= done_count.load(Ordering::SeqCst) + anygs2mesh::stream::ipc::WINDOW {
+                            std::thread::sleep(std::time::Duration::from_millis(1));
+                        }
+                    }
                     sent.lock().unwrap().insert(i as u64, Instant::now());
                     tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
                     // Closed loop: one view in flight, so latency has no queueing in it.
-                    if closed_loop {
+                    if feed == Feed::OneInFlight {
                         let _ = done_rx.recv();
                     }
                 }
                 Ok(())
             },
-            PipelineConfig { session: Some(cfg), ..Default::default() },
+            PipelineConfig { session: Some(cfg), processed: Some(processed), ..Default::default() },
             &mut sinks,
             &stop,
         )
@@ -178,8 +194,8 @@ fn main() {
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for &d in divs {
-        let a = run(&scene, cams(w, h), d, Publish::Deltas, true);
-        let b = run(&scene, cams(w, h), d, Publish::WholeMesh, true);
+        let a = run(&scene, cams(w, h), d, Publish::Deltas, Feed::OneInFlight);
+        let b = run(&scene, cams(w, h), d, Publish::WholeMesh, Feed::OneInFlight);
         for (r, label) in [(&a, "deltas"), (&b, "whole mesh")] {
             println!(
                 "| extent/{d} | {} | {label} | {:.0} | {:.0} | {} | {:.0} | {:.0} | {:.0} | {} |",
@@ -195,13 +211,26 @@ fn main() {
         }
     }
     println!();
-    println!("Throughput, all views queued, deltas published, default voxel (extent/512):");
+    println!(
+        "Throughput and latency with flow control (at most {} views in flight, as `serve` counts them) and with every view queued, deltas published, default voxel (extent/512):",
+        anygs2mesh::stream::ipc::WINDOW
+    );
     println!();
-    println!("| resolution | views | views/s | latency median (ms) | p90 (ms) |");
-    println!("|---|---|---|---|---|");
+    println!("| resolution | feed | views | views/s | time per view (ms) | latency median (ms) | p90 (ms) | p90 / time per view |");
+    println!("|---|---|---|---|---|---|---|---|");
     let sizes: &[(u32, u32)] = if quick { &[(160, 120)] } else { &[(640, 480), (1600, 1200)] };
     for &(w, h) in sizes {
-        let r = run(&scene, cams(w, h), 512.0, Publish::Deltas, false);
-        println!("| {w}x{h} | {} | {:.2} | {:.0} | {:.0} |", r.views, r.views as f64 / r.secs, r.median, r.p90);
+        for (feed, label) in [(Feed::Window, "flow control"), (Feed::AllQueued, "all queued")] {
+            let r = run(&scene, cams(w, h), 512.0, Publish::Deltas, feed);
+            let per_view = r.secs * 1e3 / r.views as f64;
+            println!(
+                "| {w}x{h} | {label} | {} | {:.2} | {per_view:.0} | {:.0} | {:.0} | {:.1} |",
+                r.views,
+                r.views as f64 / r.secs,
+                r.median,
+                r.p90,
+                r.p90 / per_view
+            );
+        }
     }
 }

@@ -486,13 +486,11 @@ fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> Ses
 /// Applies the command-line fusion overrides to a configuration.
 fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     if let Some(v) = f.voxel_size {
-        cfg.tsdf.voxel_size = v;
-        cfg.tsdf.truncation = 4.0 * v;
+        cfg.set_voxel_size(v);
     }
     if let Some(t) = f.truncation {
-        cfg.tsdf.truncation = t;
+        cfg.set_truncation(t);
     }
-    cfg.mesh.max_crossing_jump = 1.5 * cfg.tsdf.truncation;
     if let Some(d) = f.depth_max {
         cfg.tsdf.depth_max = d;
     }
@@ -702,32 +700,6 @@ fn nothing_integrated(report: &pipeline::PipelineReport, out: &Path) -> String {
     format!("{why}; {} was not written", out.display())
 }
 
-/// The internal-renderer source: the scene, then one view per camera.
-fn render_source(scene: GaussianScene, cams: Vec<Camera>) -> impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send {
-    move |tx, stop| {
-        if tx.send(Input::Scene { scene, sequence: 0 }).is_err() {
-            return Ok(());
-        }
-        for (i, camera) in cams.into_iter().enumerate() {
-            if stop.load(Ordering::SeqCst) || tx.send(Input::View(ViewFrame { sequence: i as u64, camera, priors: None })).is_err() {
-                break;
-            }
-        }
-        Ok(())
-    }
-}
-
-fn replay_source(path: PathBuf) -> impl FnOnce(crossbeam::channel::Sender<Input>, &AtomicBool) -> anygs2mesh::Result<()> + Send {
-    move |tx, stop| {
-        let st = replay(&path, |i| !stop.load(Ordering::SeqCst) && tx.send(i).is_ok())?;
-        tracing::info!("replayed {} messages: {} scenes, {} views, {} rejected", st.messages, st.scenes, st.views, st.rejected);
-        match st.damaged {
-            Some(d) => Err(anygs2mesh::Error::input(&path, d)),
-            None => Ok(()),
-        }
-    }
-}
-
 /// The session's depth source for a `--depth` choice (`weights` defaults to the shipped ones).
 fn depth_mode(
     depth: DepthArg,
@@ -789,228 +761,262 @@ fn main() -> Result<()> {
     let matches = Cli::command().mut_subcommands(negative_ok).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     match cli.command {
-        Command::Mesh(a) => {
-            let scene = load(&a.scene)?;
-            let cams = cameras(&a.cameras, &scene)?;
-            let cfg = session_config(&a.fusion, &scene, &cams);
-            eprintln!("{}", describe_settings(&scene, &cfg));
-            let render = cfg.render;
-            let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
-            let total = Some(cams.len() as u64);
-            run_pipeline(render_source(scene, cams), pc, &a.sinks, total)?;
-        }
-        Command::Render(a) => {
-            let scene = load(&a.scene)?;
-            let cams = cameras(&a.cameras, &scene)?;
-            let cam = cams.get(a.view).with_context(|| format!("--view {} but there are {} cameras", a.view, cams.len()))?;
-            let settings = anygs2mesh::render::RenderSettings { depth: gaussian_depth(a.gaussian_depth), ..Default::default() };
-            let t = Instant::now();
-            let out = render(&scene, cam, &settings);
-            eprintln!(
-                "rendered view {} '{}' {}x{} in {:.1} ms ({} visible Gaussians, {} tile intersections)",
-                a.view,
-                cam.name,
-                cam.width,
-                cam.height,
-                t.elapsed().as_secs_f64() * 1e3,
-                out.visible,
-                out.intersections
-            );
-            write_render_outputs(&out, &a.out)?;
-            eprintln!("wrote rgb.png, depth_median.npy, depth_expected.npy, normal.npy, alpha.npy, mask.npy to {}", a.out.display());
-        }
+        Command::Mesh(a) => run_mesh(a)?,
+        Command::Render(a) => run_render(a)?,
         Command::Eval(a) => cli::eval::run_eval(&a)?,
         Command::Sample { out } => write_sample(&out)?,
-        Command::Demo { out, recording, depth, weights } => {
-            if !recording.is_file() {
-                bail!("{} not found: run the demo from the repository root (or pass --recording)", recording.display());
-            }
-            std::fs::create_dir_all(&out)?;
-            let sinks = SinkArgs {
-                out: out.join("mesh.ply"),
-                rrd: Some(out.join("demo.rrd")),
-                connect: None,
-                spawn: false,
-                publish_mesh: None,
-                mesh_log: None,
-                region_every: 4,
-                record: None,
-                report_json: false,
-            };
-            // A coarser grid than the default (extent/256) keeps the per-view meshes in the
-            // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
-            let pc = PipelineConfig {
-                adjust: Box::new(move |c| {
-                    c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default());
-                    c.tsdf.voxel_size *= 2.0;
-                    c.tsdf.truncation *= 2.0;
-                    c.mesh.max_crossing_jump *= 2.0;
-                }),
-                ..Default::default()
-            };
-            let mesh = run_pipeline(replay_source(recording.clone()), pc, &sinks, None)?;
-            let gt = synth::sample_scene().ground_truth(192);
-            let r = evaluate(&mesh, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
-            print_eval(&r, false)?;
-            eprintln!("mesh: {}; view the reconstruction view by view with `rerun {}`", out.join("mesh.ply").display(), out.join("demo.rrd").display());
-        }
-        Command::Serve(a) => {
-            let name = a.service.clone();
-            let opts = ServeOptions { idle_timeout: a.idle_timeout.map(std::time::Duration::from_secs_f64) };
-            // The mesh goes out on the service's own base name unless another is given.
-            let mut sinks = a.sinks.clone();
-            if sinks.publish_mesh.is_none() && !a.no_publish_mesh {
-                sinks.publish_mesh = Some(name.clone());
-            }
-            let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-            let mut pc = streaming_config(&a.fusion);
-            pc.processed = Some(processed.clone());
-            run_pipeline(move |tx, stop| serve(&name, tx, stop, opts, Some(processed)), pc, &sinks, None)?;
-        }
-        Command::Replay(a) => {
-            run_pipeline(replay_source(a.recording.clone()), streaming_config(&a.fusion), &a.sinks, None)?;
-        }
-        Command::Publish(a) => {
-            let p = TrainerPublisher::new(&a.service)?;
-            if !p.waiting_for_subscriber(std::time::Duration::from_secs_f64(a.wait)) {
-                bail!("no subscriber on '{}/views' after {} s: start `anygs2mesh serve --service {}` first", a.service, a.wait, a.service);
-            }
-            let period = a.rate.map(|r| std::time::Duration::from_secs_f64(1.0 / r.max(1e-3)));
-            let pace = |t: Instant| {
-                if let Some(d) = period {
-                    std::thread::sleep(d.saturating_sub(t.elapsed()));
-                }
-            };
-            let mut views = 0;
-            if let Some(rec) = &a.from {
-                let mut err = None;
-                replay(rec, |i| {
-                    let t = Instant::now();
-                    let r = match &i {
-                        Input::Scene { scene, sequence } => p.publish_scene(scene, *sequence),
-                        Input::View(v) => {
-                            views += 1;
-                            p.publish_view(v)
-                        }
-                        Input::Rejected { sequence, reason } => {
-                            eprintln!("skipping {sequence}: {reason}");
-                            Ok(())
-                        }
-                    };
-                    pace(t);
-                    r.map_err(|e| err = Some(e)).is_ok()
-                })?;
-                if let Some(e) = err {
-                    return Err(e.into());
-                }
-            } else {
-                let Some(path) = a.scene.clone() else { bail!("give a scene file or --from REC.mcap") };
-                let scene = load(&SceneArgs { scene: path, drop_invalid: a.drop_invalid })?;
-                let cams = cameras(&a.cameras, &scene)?;
-                p.publish_scene(&scene, 0)?;
-                let settings = anygs2mesh::render::RenderSettings::default();
-                for (i, camera) in cams.into_iter().enumerate() {
-                    let t = Instant::now();
-                    let priors = a.with_priors.then(|| render(&scene, &camera, &settings));
-                    p.publish_view(&ViewFrame { sequence: i as u64, camera, priors })?;
-                    views += 1;
-                    pace(t);
-                }
-            }
-            let acked = p.end(std::time::Duration::from_secs(60))?;
-            eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
-        }
+        Command::Demo { out, recording, depth, weights } => run_demo(out, recording, depth, weights)?,
+        Command::Serve(a) => run_serve(a)?,
+        Command::Replay(a) => run_replay(a)?,
+        Command::Publish(a) => run_publish(a)?,
         Command::Weights(w) => weights_command(w)?,
         Command::Fit(a) => cli::fit::run_fit(&a)?,
         Command::PhotoScene(a) => cli::fit::run_photo_scene(&a)?,
-        Command::Train(a) => {
-            let mut cfg = anygs2mesh::train::TrainConfig::new(preset(&a.config)?);
-            cfg.steps = a.steps;
-            cfg.warmup = a.warmup;
-            cfg.lr = a.lr;
-            cfg.seed = a.seed;
-            cfg.checkpoint_every = a.checkpoint_every.max(1);
-            cfg.init = a.init;
-            cfg.meshes = a.mesh;
-            cfg.scope = a.scope;
-            cfg.ablation = a.ablation;
-            cfg.model.trained_without = a.ablation;
-            if let Some(c) = &a.crop {
-                let (w, h) = parse_resolution(c).with_context(|| "--crop")?;
-                cfg.crop = Some((w as usize, h as usize));
-            }
-            for d in &a.scenes {
-                if d.join("scene.ply").is_file() {
-                    cfg.scenes.push(d.clone());
-                } else {
-                    let found = anygs2mesh::train::fitted::find_scenes(d)?;
-                    if found.is_empty() {
-                        bail!("--scenes {}: neither a fitted scene folder (scene.ply, cameras.json, depth/) nor a folder of them", d.display());
-                    }
-                    cfg.scenes.extend(found);
-                }
-            }
-            if let Some(v) = &a.views {
-                cfg.views = parse_count_range(v, "--views", 2)?;
-            } else if !cfg.scenes.is_empty() {
-                cfg.views = (8, 8);
-            }
-            let stop = install_ctrlc();
-            let s = anygs2mesh::train::train(&cfg, &a.out, a.rrd.as_deref(), true, &stop)?;
-            println!("ran {} steps; last {:?}; weights {}", s.steps_run, s.last, s.weights.display());
+        Command::Train(a) => run_train(a)?,
+        Command::GenScene { seed, index, split, views, resolution, gaussians, out } => run_gen_scene(seed, index, split, views, resolution, gaussians, out)?,
+        Command::Record(a) => run_record(a)?,
+    }
+    Ok(())
+}
+
+/// The `mesh` subcommand.
+fn run_mesh(a: MeshArgs) -> Result<()> {
+    let scene = load(&a.scene)?;
+    let cams = cameras(&a.cameras, &scene)?;
+    let cfg = session_config(&a.fusion, &scene, &cams);
+    eprintln!("{}", describe_settings(&scene, &cfg));
+    let render = cfg.render;
+    let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
+    let total = Some(cams.len() as u64);
+    run_pipeline(anygs2mesh::stream::sources::render_views(scene, cams), pc, &a.sinks, total)?;
+    Ok(())
+}
+
+/// The `render` subcommand.
+fn run_render(a: RenderArgs) -> Result<()> {
+    let scene = load(&a.scene)?;
+    let cams = cameras(&a.cameras, &scene)?;
+    let cam = cams.get(a.view).with_context(|| format!("--view {} but there are {} cameras", a.view, cams.len()))?;
+    let settings = anygs2mesh::render::RenderSettings { depth: gaussian_depth(a.gaussian_depth), ..Default::default() };
+    let t = Instant::now();
+    let out = render(&scene, cam, &settings);
+    eprintln!(
+        "rendered view {} '{}' {}x{} in {:.1} ms ({} visible Gaussians, {} tile intersections)",
+        a.view,
+        cam.name,
+        cam.width,
+        cam.height,
+        t.elapsed().as_secs_f64() * 1e3,
+        out.visible,
+        out.intersections
+    );
+    write_render_outputs(&out, &a.out)?;
+    eprintln!("wrote rgb.png, depth_median.npy, depth_expected.npy, normal.npy, alpha.npy, mask.npy to {}", a.out.display());
+    Ok(())
+}
+
+/// The `demo` subcommand.
+fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<PathBuf>) -> Result<()> {
+    if !recording.is_file() {
+        bail!("{} not found: run the demo from the repository root (or pass --recording)", recording.display());
+    }
+    std::fs::create_dir_all(&out)?;
+    let sinks = SinkArgs {
+        out: out.join("mesh.ply"),
+        rrd: Some(out.join("demo.rrd")),
+        connect: None,
+        spawn: false,
+        publish_mesh: None,
+        mesh_log: None,
+        region_every: 4,
+        record: None,
+        report_json: false,
+    };
+    // A coarser grid than the default (extent/256) keeps the per-view meshes in the
+    // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
+    let pc = PipelineConfig {
+        adjust: Box::new(move |c| {
+            c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default());
+            c.scale_voxel(2.0);
+        }),
+        ..Default::default()
+    };
+    let mesh = run_pipeline(anygs2mesh::stream::sources::replay_file(recording.clone()), pc, &sinks, None)?;
+    let gt = synth::sample_scene().ground_truth(192);
+    let r = evaluate(&mesh, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
+    print_eval(&r, false)?;
+    eprintln!("mesh: {}; view the reconstruction view by view with `rerun {}`", out.join("mesh.ply").display(), out.join("demo.rrd").display());
+    Ok(())
+}
+
+/// The `serve` subcommand.
+fn run_serve(a: ServeArgs) -> Result<()> {
+    let name = a.service.clone();
+    let opts = ServeOptions { idle_timeout: a.idle_timeout.map(std::time::Duration::from_secs_f64) };
+    // The mesh goes out on the service's own base name unless another is given.
+    let mut sinks = a.sinks.clone();
+    if sinks.publish_mesh.is_none() && !a.no_publish_mesh {
+        sinks.publish_mesh = Some(name.clone());
+    }
+    let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let mut pc = streaming_config(&a.fusion);
+    pc.processed = Some(processed.clone());
+    run_pipeline(move |tx, stop| serve(&name, tx, stop, opts, Some(processed)), pc, &sinks, None)?;
+    Ok(())
+}
+
+/// The `replay` subcommand.
+fn run_replay(a: ReplayArgs) -> Result<()> {
+    run_pipeline(anygs2mesh::stream::sources::replay_file(a.recording.clone()), streaming_config(&a.fusion), &a.sinks, None)?;
+    Ok(())
+}
+
+/// The `publish` subcommand.
+fn run_publish(a: PublishArgs) -> Result<()> {
+    let p = TrainerPublisher::new(&a.service)?;
+    if !p.waiting_for_subscriber(std::time::Duration::from_secs_f64(a.wait)) {
+        bail!("no subscriber on '{}/views' after {} s: start `anygs2mesh serve --service {}` first", a.service, a.wait, a.service);
+    }
+    let period = a.rate.map(|r| std::time::Duration::from_secs_f64(1.0 / r.max(1e-3)));
+    let pace = |t: Instant| {
+        if let Some(d) = period {
+            std::thread::sleep(d.saturating_sub(t.elapsed()));
         }
-        Command::GenScene { seed, index, split, views, resolution, gaussians, out } => {
-            use anygs2mesh::train::data;
-            let split = match split {
-                SplitArg::Train => data::Split::Train,
-                SplitArg::Eval => data::Split::Eval,
+    };
+    let mut views = 0;
+    if let Some(rec) = &a.from {
+        let mut err = None;
+        replay(rec, |i| {
+            let t = Instant::now();
+            let r = match &i {
+                Input::Scene { scene, sequence } => p.publish_scene(scene, *sequence),
+                Input::View(v) => {
+                    views += 1;
+                    p.publish_view(v)
+                }
+                Input::Rejected { sequence, reason } => {
+                    eprintln!("skipping {sequence}: {reason}");
+                    Ok(())
+                }
             };
-            let (w, h) = parse_resolution(&resolution)?;
-            let cfg = data::DataConfig { gaussians: (gaussians, gaussians), ..Default::default() };
-            let mut rng = data::sample_rng(split, seed, index);
-            let mesh = data::random_mesh(&mut rng, &cfg.meshes);
-            let scene = data::splat_mesh(&mesh, gaussians, &mut rng);
-            let (lo, hi) = mesh.bounds();
-            let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, fov_y_deg: 50.0, margin: 1.05 });
-            std::fs::create_dir_all(&out)?;
-            write_inria_ply(&scene, &out.join("scene.ply"))?;
-            write_cameras_json(&cams, &out.join("cameras.json"))?;
-            write_mesh(&mesh, &out.join("gt.obj"))?;
-            println!("wrote {} Gaussians, ground truth and {} cameras to {}", scene.len(), cams.len(), out.display());
+            pace(t);
+            r.map_err(|e| err = Some(e)).is_ok()
+        })?;
+        if let Some(e) = err {
+            return Err(e.into());
         }
-        Command::Record(a) => {
-            let scene = load(&a.scene)?;
-            let cams = cameras(&a.cameras, &scene)?;
-            // Written under a temporary name and renamed when complete (a special file such
-            // as a pipe is written in place).
-            let staging = anygs2mesh::error::staging_path(&a.out);
-            let target = staging.clone().unwrap_or_else(|| a.out.clone());
-            let write = || -> Result<()> {
-                let mut r = Recorder::create(&target)?;
-                r.write_scene(&scene, 0, 0)?;
-                let settings = anygs2mesh::render::RenderSettings::default();
-                for (i, camera) in cams.into_iter().enumerate() {
-                    let priors = (!a.no_priors).then(|| render(&scene, &camera, &settings));
-                    // 100 ms apart on the log timeline.
-                    r.write_view(&ViewFrame { sequence: i as u64, camera, priors }, (i as u64 + 1) * 100_000_000)?;
-                }
-                r.finish()?;
-                Ok(())
-            };
-            let res = write().and_then(|_| match &staging {
-                Some(tmp) => std::fs::rename(tmp, &a.out).with_context(|| format!("renaming {} to {}", tmp.display(), a.out.display())),
-                None => Ok(()),
-            });
-            if let Err(e) = res {
-                if let Some(tmp) = &staging {
-                    let _ = std::fs::remove_file(tmp);
-                }
-                return Err(e);
-            }
-            let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
-            eprintln!("wrote {} ({:.2} MB)", a.out.display(), size as f64 / 1e6);
+    } else {
+        let Some(path) = a.scene.clone() else { bail!("give a scene file or --from REC.mcap") };
+        let scene = load(&SceneArgs { scene: path, drop_invalid: a.drop_invalid })?;
+        let cams = cameras(&a.cameras, &scene)?;
+        p.publish_scene(&scene, 0)?;
+        let settings = anygs2mesh::render::RenderSettings::default();
+        for (i, camera) in cams.into_iter().enumerate() {
+            let t = Instant::now();
+            let priors = a.with_priors.then(|| render(&scene, &camera, &settings));
+            p.publish_view(&ViewFrame { sequence: i as u64, camera, priors })?;
+            views += 1;
+            pace(t);
         }
     }
+    let acked = p.end(std::time::Duration::from_secs(60))?;
+    eprintln!("published {views} views on '{}'{}", a.service, if acked { "" } else { " (no subscriber acknowledged the end)" });
+    Ok(())
+}
+
+/// The `train` subcommand.
+fn run_train(a: TrainArgs) -> Result<()> {
+    let mut cfg = anygs2mesh::train::TrainConfig::new(preset(&a.config)?);
+    cfg.steps = a.steps;
+    cfg.warmup = a.warmup;
+    cfg.lr = a.lr;
+    cfg.seed = a.seed;
+    cfg.checkpoint_every = a.checkpoint_every.max(1);
+    cfg.init = a.init;
+    cfg.meshes = a.mesh;
+    cfg.scope = a.scope;
+    cfg.ablation = a.ablation;
+    cfg.model.trained_without = a.ablation;
+    if let Some(c) = &a.crop {
+        let (w, h) = parse_resolution(c).with_context(|| "--crop")?;
+        cfg.crop = Some((w as usize, h as usize));
+    }
+    for d in &a.scenes {
+        if d.join("scene.ply").is_file() {
+            cfg.scenes.push(d.clone());
+        } else {
+            let found = anygs2mesh::train::fitted::find_scenes(d)?;
+            if found.is_empty() {
+                bail!("--scenes {}: neither a fitted scene folder (scene.ply, cameras.json, depth/) nor a folder of them", d.display());
+            }
+            cfg.scenes.extend(found);
+        }
+    }
+    if let Some(v) = &a.views {
+        cfg.views = parse_count_range(v, "--views", 2)?;
+    } else if !cfg.scenes.is_empty() {
+        cfg.views = (8, 8);
+    }
+    let stop = install_ctrlc();
+    let s = anygs2mesh::train::train(&cfg, &a.out, a.rrd.as_deref(), true, &stop)?;
+    println!("ran {} steps; last {:?}; weights {}", s.steps_run, s.last, s.weights.display());
+    Ok(())
+}
+
+/// The `gen-scene` subcommand.
+fn run_gen_scene(seed: u64, index: u64, split: SplitArg, views: usize, resolution: String, gaussians: usize, out: PathBuf) -> Result<()> {
+    use anygs2mesh::train::data;
+    let split = match split {
+        SplitArg::Train => data::Split::Train,
+        SplitArg::Eval => data::Split::Eval,
+    };
+    let (w, h) = parse_resolution(&resolution)?;
+    let cfg = data::DataConfig { gaussians: (gaussians, gaussians), ..Default::default() };
+    let mut rng = data::sample_rng(split, seed, index);
+    let mesh = data::random_mesh(&mut rng, &cfg.meshes);
+    let scene = data::splat_mesh(&mesh, gaussians, &mut rng);
+    let (lo, hi) = mesh.bounds();
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, fov_y_deg: 50.0, margin: 1.05 });
+    std::fs::create_dir_all(&out)?;
+    write_inria_ply(&scene, &out.join("scene.ply"))?;
+    write_cameras_json(&cams, &out.join("cameras.json"))?;
+    write_mesh(&mesh, &out.join("gt.obj"))?;
+    println!("wrote {} Gaussians, ground truth and {} cameras to {}", scene.len(), cams.len(), out.display());
+    Ok(())
+}
+
+/// The `record` subcommand.
+fn run_record(a: RecordArgs) -> Result<()> {
+    let scene = load(&a.scene)?;
+    let cams = cameras(&a.cameras, &scene)?;
+    // Written under a temporary name and renamed when complete (a special file such
+    // as a pipe is written in place).
+    let staging = anygs2mesh::error::staging_path(&a.out);
+    let target = staging.clone().unwrap_or_else(|| a.out.clone());
+    let write = || -> Result<()> {
+        let mut r = Recorder::create(&target)?;
+        r.write_scene(&scene, 0, 0)?;
+        let settings = anygs2mesh::render::RenderSettings::default();
+        for (i, camera) in cams.into_iter().enumerate() {
+            let priors = (!a.no_priors).then(|| render(&scene, &camera, &settings));
+            // 100 ms apart on the log timeline.
+            r.write_view(&ViewFrame { sequence: i as u64, camera, priors }, (i as u64 + 1) * 100_000_000)?;
+        }
+        r.finish()?;
+        Ok(())
+    };
+    let res = write().and_then(|_| match &staging {
+        Some(tmp) => std::fs::rename(tmp, &a.out).with_context(|| format!("renaming {} to {}", tmp.display(), a.out.display())),
+        None => Ok(()),
+    });
+    if let Err(e) = res {
+        if let Some(tmp) = &staging {
+            let _ = std::fs::remove_file(tmp);
+        }
+        return Err(e);
+    }
+    let size = std::fs::metadata(&a.out).map(|m| m.len()).unwrap_or(0);
+    eprintln!("wrote {} ({:.2} MB)", a.out.display(), size as f64 / 1e6);
     Ok(())
 }
 

@@ -62,20 +62,7 @@ fn run_replay(path: &Path) -> (Mesh, PipelineReport, anygs2mesh::Result<()>) {
 /// Runs the scene and one view per camera (internal renderer) through the pipeline into `sinks`.
 fn run_views(s: &GaussianScene, cams: Vec<Camera>, sinks: &mut [Box<dyn Sink + '_>]) -> (Mesh, PipelineReport) {
     let stop = AtomicBool::new(false);
-    let sc = s.clone();
-    pipeline::run(
-        move |tx, _| {
-            tx.send(Input::Scene { scene: sc, sequence: 0 }).ok();
-            for (i, c) in cams.into_iter().enumerate() {
-                tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c, priors: None })).ok();
-            }
-            Ok(())
-        },
-        PipelineConfig::default(),
-        sinks,
-        &stop,
-    )
-    .unwrap()
+    pipeline::run(anygs2mesh::stream::sources::render_views(s.clone(), cams), PipelineConfig::default(), sinks, &stop).unwrap()
 }
 
 #[test]

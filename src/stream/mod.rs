@@ -9,6 +9,7 @@ pub mod messages;
 pub mod pipeline;
 pub mod proto;
 mod session;
+pub mod sources;
 
 pub use session::{MinWeight, Reconstructor, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
 

@@ -82,6 +82,29 @@ impl SessionConfig {
     }
 }
 
+impl SessionConfig {
+    /// Sets the voxel size (scene units) and with it the default truncation (4 voxels) and
+    /// the false-surface jump rule (1.5 truncations), as [`TsdfConfig::for_extent`] and
+    /// [`MeshSettings::for_truncation`] derive them.
+    pub fn set_voxel_size(&mut self, voxel: f32) {
+        self.tsdf.voxel_size = voxel;
+        self.set_truncation(4.0 * voxel);
+    }
+
+    /// Sets the truncation distance (scene units) and the jump rule that follows it.
+    pub fn set_truncation(&mut self, truncation: f32) {
+        self.tsdf.truncation = truncation;
+        self.mesh.max_crossing_jump = MeshSettings::for_truncation(truncation).max_crossing_jump;
+    }
+
+    /// Scales voxel size, truncation and jump rule together (a coarser or finer volume
+    /// with the same shape of signed-distance band).
+    pub fn scale_voxel(&mut self, factor: f32) {
+        self.tsdf.voxel_size *= factor;
+        self.set_truncation(self.tsdf.truncation * factor);
+    }
+}
+
 /// A view as it arrives: a camera, and optionally priors that the source already has
 /// (a trainer's renders); missing priors are rendered from the scene.
 #[derive(Debug, Clone)]
