@@ -292,221 +292,104 @@ pub fn file_descriptor_set(files: &[&FileDef]) -> Vec<u8> {
     set.buf
 }
 
-/// The message and file definitions (mirroring `schemas/*.proto`).
+/// The message and file definitions: parsed from the `.proto` files in `schemas/` (built
+/// into the binary), the one source of truth for both the files users read and the
+/// descriptors embedded in every recording.
 pub mod schema {
-    use super::FieldType::*;
-    use super::{FieldDef, FileDef, MessageDef};
+    use super::{FieldDef, FieldType, FileDef, MessageDef};
+    use std::sync::OnceLock;
 
-    fn f(name: &'static str, number: u32, ty: super::FieldType) -> FieldDef {
-        FieldDef { name, number, ty, repeated: false }
-    }
-    fn r(name: &'static str, number: u32, ty: super::FieldType) -> FieldDef {
-        FieldDef { name, number, ty, repeated: true }
-    }
-    fn file(path: &'static str, package: &'static str, imports: Vec<&'static str>, messages: Vec<MessageDef>) -> FileDef {
-        FileDef { path, package, imports, messages }
-    }
-    fn msg(name: &'static str, fields: Vec<FieldDef>) -> MessageDef {
-        MessageDef { name, fields }
-    }
+    /// Every schema file, each after its dependencies.
+    const FILES: &[(&str, &str)] = &[
+        ("google/protobuf/timestamp.proto", include_str!("../../schemas/google/protobuf/timestamp.proto")),
+        ("foxglove/Vector3.proto", include_str!("../../schemas/foxglove/Vector3.proto")),
+        ("foxglove/Quaternion.proto", include_str!("../../schemas/foxglove/Quaternion.proto")),
+        ("foxglove/Point3.proto", include_str!("../../schemas/foxglove/Point3.proto")),
+        ("foxglove/Color.proto", include_str!("../../schemas/foxglove/Color.proto")),
+        ("foxglove/Pose.proto", include_str!("../../schemas/foxglove/Pose.proto")),
+        ("foxglove/RawImage.proto", include_str!("../../schemas/foxglove/RawImage.proto")),
+        ("foxglove/CameraCalibration.proto", include_str!("../../schemas/foxglove/CameraCalibration.proto")),
+        ("foxglove/FrameTransform.proto", include_str!("../../schemas/foxglove/FrameTransform.proto")),
+        ("foxglove/TriangleListPrimitive.proto", include_str!("../../schemas/foxglove/TriangleListPrimitive.proto")),
+        ("foxglove/SceneEntity.proto", include_str!("../../schemas/foxglove/SceneEntity.proto")),
+        ("foxglove/SceneEntityDeletion.proto", include_str!("../../schemas/foxglove/SceneEntityDeletion.proto")),
+        ("foxglove/SceneUpdate.proto", include_str!("../../schemas/foxglove/SceneUpdate.proto")),
+        ("anygs2mesh/GaussianScene.proto", include_str!("../../schemas/anygs2mesh/GaussianScene.proto")),
+        ("anygs2mesh/ViewInfo.proto", include_str!("../../schemas/anygs2mesh/ViewInfo.proto")),
+    ];
 
-    pub fn timestamp() -> FileDef {
-        file("google/protobuf/timestamp.proto", "google.protobuf", vec![], vec![msg("Timestamp", vec![f("seconds", 1, Int64), f("nanos", 2, Int32)])])
-    }
-    pub fn vector3() -> FileDef {
-        file("foxglove/Vector3.proto", "foxglove", vec![], vec![msg("Vector3", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double)])])
-    }
-    pub fn quaternion() -> FileDef {
-        file(
-            "foxglove/Quaternion.proto",
-            "foxglove",
-            vec![],
-            vec![msg("Quaternion", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double), f("w", 4, Double)])],
-        )
-    }
-    pub fn point3() -> FileDef {
-        file("foxglove/Point3.proto", "foxglove", vec![], vec![msg("Point3", vec![f("x", 1, Double), f("y", 2, Double), f("z", 3, Double)])])
-    }
-    pub fn color() -> FileDef {
-        file("foxglove/Color.proto", "foxglove", vec![], vec![msg("Color", vec![f("r", 1, Double), f("g", 2, Double), f("b", 3, Double), f("a", 4, Double)])])
-    }
-    pub fn pose() -> FileDef {
-        file(
-            "foxglove/Pose.proto",
-            "foxglove",
-            vec!["foxglove/Quaternion.proto", "foxglove/Vector3.proto"],
-            vec![msg("Pose", vec![f("position", 1, Message(".foxglove.Vector3")), f("orientation", 2, Message(".foxglove.Quaternion"))])],
-        )
-    }
-    pub fn raw_image() -> FileDef {
-        file(
-            "foxglove/RawImage.proto",
-            "foxglove",
-            vec!["google/protobuf/timestamp.proto"],
-            vec![msg(
-                "RawImage",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("frame_id", 7, String),
-                    f("width", 2, Fixed32),
-                    f("height", 3, Fixed32),
-                    f("encoding", 4, String),
-                    f("step", 5, Fixed32),
-                    f("data", 6, Bytes),
-                ],
-            )],
-        )
-    }
-    pub fn camera_calibration() -> FileDef {
-        file(
-            "foxglove/CameraCalibration.proto",
-            "foxglove",
-            vec!["google/protobuf/timestamp.proto"],
-            vec![msg(
-                "CameraCalibration",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("frame_id", 9, String),
-                    f("width", 2, Fixed32),
-                    f("height", 3, Fixed32),
-                    f("distortion_model", 4, String),
-                    r("D", 5, Double),
-                    r("K", 6, Double),
-                    r("R", 7, Double),
-                    r("P", 8, Double),
-                ],
-            )],
-        )
-    }
-    pub fn frame_transform() -> FileDef {
-        file(
-            "foxglove/FrameTransform.proto",
-            "foxglove",
-            vec!["foxglove/Quaternion.proto", "foxglove/Vector3.proto", "google/protobuf/timestamp.proto"],
-            vec![msg(
-                "FrameTransform",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("parent_frame_id", 2, String),
-                    f("child_frame_id", 3, String),
-                    f("translation", 4, Message(".foxglove.Vector3")),
-                    f("rotation", 5, Message(".foxglove.Quaternion")),
-                ],
-            )],
-        )
-    }
-    pub fn triangle_list() -> FileDef {
-        file(
-            "foxglove/TriangleListPrimitive.proto",
-            "foxglove",
-            vec!["foxglove/Color.proto", "foxglove/Point3.proto", "foxglove/Pose.proto"],
-            vec![msg(
-                "TriangleListPrimitive",
-                vec![
-                    f("pose", 1, Message(".foxglove.Pose")),
-                    r("points", 2, Message(".foxglove.Point3")),
-                    f("color", 3, Message(".foxglove.Color")),
-                    r("colors", 4, Message(".foxglove.Color")),
-                    r("indices", 5, Fixed32),
-                ],
-            )],
-        )
-    }
-    pub fn scene_entity() -> FileDef {
-        file(
-            "foxglove/SceneEntity.proto",
-            "foxglove",
-            vec!["foxglove/TriangleListPrimitive.proto", "google/protobuf/timestamp.proto"],
-            vec![msg(
-                "SceneEntity",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("frame_id", 2, String),
-                    f("id", 3, String),
-                    f("frame_locked", 5, Bool),
-                    r("triangles", 12, Message(".foxglove.TriangleListPrimitive")),
-                ],
-            )],
-        )
-    }
-    /// Foxglove's `type` is an enum (`MATCHING_ID = 0`, `ALL = 1`); declared here as the
-    /// wire-identical `int32`.
-    pub fn scene_entity_deletion() -> FileDef {
-        file(
-            "foxglove/SceneEntityDeletion.proto",
-            "foxglove",
-            vec!["google/protobuf/timestamp.proto"],
-            vec![msg("SceneEntityDeletion", vec![f("timestamp", 1, Message(".google.protobuf.Timestamp")), f("type", 2, Int32), f("id", 3, String)])],
-        )
-    }
-    pub fn scene_update() -> FileDef {
-        file(
-            "foxglove/SceneUpdate.proto",
-            "foxglove",
-            vec!["foxglove/SceneEntity.proto", "foxglove/SceneEntityDeletion.proto"],
-            vec![msg("SceneUpdate", vec![r("deletions", 1, Message(".foxglove.SceneEntityDeletion")), r("entities", 2, Message(".foxglove.SceneEntity"))])],
-        )
-    }
-    pub fn gaussian_scene() -> FileDef {
-        file(
-            "anygs2mesh/GaussianScene.proto",
-            "anygs2mesh",
-            vec!["google/protobuf/timestamp.proto"],
-            vec![msg(
-                "GaussianScene",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("sequence", 2, Uint64),
-                    f("count", 3, Uint32),
-                    f("sh_degree", 4, Uint32),
-                    f("means", 5, Bytes),
-                    f("scales", 6, Bytes),
-                    f("rotations", 7, Bytes),
-                    f("opacities", 8, Bytes),
-                    f("sh", 9, Bytes),
-                ],
-            )],
-        )
+    fn scalar(t: &str) -> Option<FieldType> {
+        Some(match t {
+            "double" => FieldType::Double,
+            "float" => FieldType::Float,
+            "int64" => FieldType::Int64,
+            "uint64" => FieldType::Uint64,
+            "int32" => FieldType::Int32,
+            "uint32" => FieldType::Uint32,
+            "fixed32" => FieldType::Fixed32,
+            "bool" => FieldType::Bool,
+            "string" => FieldType::String,
+            "bytes" => FieldType::Bytes,
+            _ => return None,
+        })
     }
 
-    pub fn view_info() -> FileDef {
-        file(
-            "anygs2mesh/ViewInfo.proto",
-            "anygs2mesh",
-            vec!["google/protobuf/timestamp.proto"],
-            vec![msg(
-                "ViewInfo",
-                vec![
-                    f("timestamp", 1, Message(".google.protobuf.Timestamp")),
-                    f("sequence", 2, Uint64),
-                    f("width", 3, Fixed32),
-                    f("height", 4, Fixed32),
-                    r("intrinsics", 5, Float),
-                    r("world_to_camera", 6, Float),
-                ],
-            )],
-        )
+    /// Parses the proto3 subset the schemas use: `syntax`, `package`, `import`, top-level
+    /// messages of (optionally `repeated`) scalar or message-typed fields, `//` comments.
+    /// Message types without a package are the file's own package.
+    pub fn parse(path: &'static str, text: &'static str) -> Result<FileDef, String> {
+        let mut package = "";
+        let mut imports = vec![];
+        let mut messages: Vec<MessageDef> = vec![];
+        let mut open: Option<MessageDef> = None;
+        for (n, raw) in text.lines().enumerate() {
+            let line = raw.split("//").next().unwrap_or("").trim();
+            let at = || format!("{path}:{}: '{}'", n + 1, raw.trim());
+            if line.is_empty() || line.starts_with("syntax ") {
+                continue;
+            }
+            if let Some(p) = line.strip_prefix("package ") {
+                package = p.trim_end_matches(';').trim();
+            } else if let Some(i) = line.strip_prefix("import ") {
+                imports.push(i.trim_end_matches(';').trim().trim_matches('"'));
+            } else if let Some(m) = line.strip_prefix("message ") {
+                if open.is_some() {
+                    return Err(format!("{}: nested messages are not supported", at()));
+                }
+                let name = m.trim_end_matches('{').trim();
+                open = Some(MessageDef { name, fields: vec![] });
+            } else if line == "}" {
+                messages.push(open.take().ok_or_else(|| format!("{}: '}}' outside a message", at()))?);
+            } else {
+                let m = open.as_mut().ok_or_else(|| format!("{}: a field outside a message", at()))?;
+                let (decl, number) = line.trim_end_matches(';').split_once('=').ok_or_else(|| format!("{}: expected 'type name = number;'", at()))?;
+                let number: u32 = number.trim().parse().map_err(|_| format!("{}: field number", at()))?;
+                let words: Vec<&'static str> = decl.split_whitespace().collect();
+                let (repeated, ty, name) = match words.as_slice() {
+                    ["repeated", t, n] => (true, *t, *n),
+                    [t, n] => (false, *t, *n),
+                    _ => return Err(format!("{}: expected '[repeated] type name = number;'", at())),
+                };
+                let ty = match scalar(ty) {
+                    Some(t) => t,
+                    None => {
+                        let full = if ty.contains('.') { format!(".{ty}") } else { format!(".{package}.{ty}") };
+                        FieldType::Message(Box::leak(full.into_boxed_str()))
+                    }
+                };
+                m.fields.push(FieldDef { name, number, ty, repeated });
+            }
+        }
+        if open.is_some() {
+            return Err(format!("{path}: a message is not closed"));
+        }
+        Ok(FileDef { path, package, imports, messages })
     }
 
-    /// Every file, each after its dependencies.
+    /// Every file, each after its dependencies (parsed once).
     pub fn all() -> Vec<FileDef> {
-        vec![
-            timestamp(),
-            vector3(),
-            quaternion(),
-            point3(),
-            color(),
-            pose(),
-            raw_image(),
-            camera_calibration(),
-            frame_transform(),
-            triangle_list(),
-            scene_entity(),
-            scene_entity_deletion(),
-            scene_update(),
-            gaussian_scene(),
-            view_info(),
-        ]
+        static ALL: OnceLock<Vec<FileDef>> = OnceLock::new();
+        ALL.get_or_init(|| FILES.iter().map(|(p, t)| parse(p, t).unwrap_or_else(|e| panic!("built-in schema: {e}"))).collect()).clone()
     }
 
     /// The descriptor set for the message `full_name` (e.g. `foxglove.RawImage`): its file
@@ -531,6 +414,41 @@ pub mod schema {
         // Dependencies before dependants: the order of `all()`.
         let files: Vec<&FileDef> = all.iter().filter(|f| need.contains(&f.path)).collect();
         super::file_descriptor_set(&files)
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn every_schema_parses_and_resolves_its_types() {
+            let all = all();
+            assert_eq!(all.len(), FILES.len());
+            let known: Vec<String> = all.iter().flat_map(|f| f.messages.iter().map(move |m| format!(".{}.{}", f.package, m.name))).collect();
+            for f in &all {
+                for d in &f.imports {
+                    assert!(all.iter().position(|g| g.path == *d) < all.iter().position(|g| g.path == f.path), "{}: import {d} after it", f.path);
+                }
+                for m in &f.messages {
+                    for fd in &m.fields {
+                        if let FieldType::Message(t) = fd.ty {
+                            assert!(known.iter().any(|k| k == t), "{}: {}.{} has unknown type {t}", f.path, m.name, fd.name);
+                        }
+                    }
+                }
+            }
+            let su = all.iter().find(|f| f.path == "foxglove/SceneUpdate.proto").unwrap();
+            let fields: Vec<(&str, u32, bool)> = su.messages[0].fields.iter().map(|f| (f.name, f.number, f.repeated)).collect();
+            assert_eq!(fields, vec![("deletions", 1, true), ("entities", 2, true)]);
+        }
+
+        #[test]
+        fn malformed_schemas_are_errors_with_the_line() {
+            let e = parse("x.proto", "message A {\n  double = 1;\n}\n").unwrap_err();
+            assert!(e.contains("x.proto:2"), "{e}");
+            assert!(parse("x.proto", "message A {\n  double x = one;\n}\n").unwrap_err().contains("field number"));
+            assert!(parse("x.proto", "message A {\n").unwrap_err().contains("not closed"));
+        }
     }
 }
 
