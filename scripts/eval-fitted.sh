@@ -19,8 +19,10 @@ BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
 runs=(median expected consistent)
-[ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full" "model:$WEIGHTS:without3d" "model:$WEIGHTS:without-shdr")
-[ -n "$INIT" ] && runs+=("model:$INIT:full")
+# model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
+# refined D*) and the confidence threshold; the product default is prior at 0.3.
+[ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full:prior:0.3" "model:$WEIGHTS:full:prior:0.5" "model:$WEIGHTS:full:refined:0.5" "model:$WEIGHTS:without3d:prior:0.3" "model:$WEIGHTS:without-shdr:refined:0.5")
+[ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.3")
 rows=()
 SPLIT=${SPLIT:-eval}
 for d in "$OUT"/"$SPLIT"/*/; do
@@ -28,10 +30,10 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    IFS=: read -r depth w abl <<< "$run"
+    IFS=: read -r depth w abl fuse conf <<< "$run"
     if [ "$depth" = model ]; then
-      label="model $(basename "$w" .safetensors) $abl"; key="net-$(basename "$w" .safetensors)-$abl"
-      extra=(--depth model --weights "$w" --ablation "$abl")
+      label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
+      extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf")
     else
       label=$depth; key=$depth; extra=(--depth "$depth")
     fi

@@ -21,4 +21,8 @@ export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
 # Formatting (rustfmt.toml): a diff fails the run before anything is built.
 cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
 cargo fmt --check
+# Lints ([lints] in Cargo.toml) and the API docs (broken links fail), then the tests.
+cargo clippy --version >/dev/null 2>&1 || rustup component add clippy
+cargo clippy --release --all-targets --locked -- -D warnings
+RUSTDOCFLAGS="-D warnings" cargo doc --release --no-deps --locked
 cargo test --release --all-targets --locked "$@"

@@ -87,12 +87,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
             f.sync_all()
         })
         .and_then(|_| std::fs::rename(&tmp, path))
-        .and_then(|_| {
+        .map(|_| {
             // Make the rename itself durable (best effort: not every filesystem syncs folders).
             if let Ok(d) = std::fs::File::open(dir) {
                 let _ = d.sync_all();
             }
-            Ok(())
         });
     if let Err(e) = res {
         let _ = std::fs::remove_file(&tmp);

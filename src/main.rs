@@ -346,6 +346,13 @@ struct FusionArgs {
     /// Switch a part of the network off (`--depth model`; for measuring what it is worth).
     #[arg(long, value_enum, default_value = "full")]
     ablation: anygs2mesh::model::Ablation,
+    /// `--depth model`: the depth fused where the network keeps a pixel: the prior (the
+    /// network as a learned filter) or its refined D*.
+    #[arg(long, value_enum, default_value = "prior")]
+    model_fuse: anygs2mesh::model::FusedDepth,
+    /// `--depth model`: pixels with a lower confidence are not fused (0..1).
+    #[arg(long, default_value_t = 0.5, value_parser = parse_unit)]
+    min_confidence: f32,
     /// Device of the network.
     #[arg(long, value_enum, default_value = "cpu")]
     device: anygs2mesh::model::ModelDevice,
@@ -510,7 +517,8 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
-    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation);
+    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence };
+    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation, fuse);
     cfg.render.depth = gaussian_depth(f.gaussian_depth);
 }
 
@@ -706,6 +714,7 @@ fn depth_mode(
     weights: Option<&Path>,
     device: anygs2mesh::model::ModelDevice,
     ablation: anygs2mesh::model::Ablation,
+    fuse: anygs2mesh::model::FuseRule,
 ) -> anygs2mesh::depth::DepthMode {
     use anygs2mesh::depth::DepthMode;
     match depth {
@@ -716,8 +725,15 @@ fn depth_mode(
             weights: weights.map(Path::to_path_buf).unwrap_or_else(anygs2mesh::model::default_weights),
             device,
             ablation,
+            fuse,
         }),
     }
+}
+
+/// A number in `[0, 1]`.
+fn parse_unit(s: &str) -> std::result::Result<f32, String> {
+    let v: f32 = s.parse().map_err(|_| format!("'{s}' is not a number"))?;
+    if (0.0..=1.0).contains(&v) { Ok(v) } else { Err(format!("{v} is outside 0..=1")) }
 }
 
 fn streaming_config(f: &FusionArgs) -> PipelineConfig {
@@ -836,7 +852,7 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
     // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
     let pc = PipelineConfig {
         adjust: Box::new(move |c| {
-            c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default());
+            c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default(), Default::default());
             c.scale_voxel(2.0);
         }),
         ..Default::default()

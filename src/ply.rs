@@ -226,7 +226,7 @@ pub fn parse_header(file: &Path, bytes: &[u8]) -> Result<PlyHeader> {
         let at = |m: &str| err(format!("header line {}: {m}: '{line}'", lineno + 1));
         match tok.next() {
             None => {}
-            Some("comment") | Some("obj_info") => comments.push(line.splitn(2, ' ').nth(1).unwrap_or("").to_string()),
+            Some("comment") | Some("obj_info") => comments.push(line.split_once(' ').map(|x| x.1).unwrap_or("").to_string()),
             Some("format") => {
                 format = Some(match tok.next() {
                     Some("ascii") => PlyFormat::Ascii,

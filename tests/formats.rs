@@ -176,7 +176,7 @@ fn bad_input_gives_errors_that_name_the_problem() {
 #[test]
 fn ascii_and_big_endian_ply_scenes_load_like_binary() {
     let row = good_row();
-    let mut ascii = format!("ply\nformat ascii 1.0\nelement vertex 1\n");
+    let mut ascii = "ply\nformat ascii 1.0\nelement vertex 1\n".to_string();
     // A different property order than the INRIA trainer's.
     let order = [10usize, 0, 1, 2, 13, 12, 11, 6, 7, 8, 9, 3, 4, 5];
     for &i in &order {

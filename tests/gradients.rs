@@ -144,7 +144,7 @@ fn fd_check(seed: u64, opaque: bool, sh_degree: u32) {
         slots.push(("opacity", 0));
         slots.extend((0..n_sh * 3).map(|a| ("sh", a)));
         for (kind, a) in slots {
-            let get = |p: &mut GaussianParams<f64>| -> *mut f64 {
+            fn get<'p>(p: &'p mut GaussianParams<f64>, kind: &str, i: usize, a: usize) -> &'p mut f64 {
                 match kind {
                     "mean" => &mut p.means[i][a],
                     "scale" => &mut p.log_scales[i][a],
@@ -152,7 +152,7 @@ fn fd_check(seed: u64, opaque: bool, sh_degree: u32) {
                     "opacity" => &mut p.opacity_logits[i],
                     _ => &mut p.sh[i * SH_STORED + a / 3][a % 3],
                 }
-            };
+            }
             let analytic = match kind {
                 "mean" => g.params.means[i][a],
                 "scale" => g.params.log_scales[i][a],
@@ -161,9 +161,9 @@ fn fd_check(seed: u64, opaque: bool, sh_degree: u32) {
                 _ => g.params.sh[i * SH_STORED + a / 3][a % 3],
             };
             let mut plus = params.clone();
-            unsafe { *get(&mut plus) += h };
+            *get(&mut plus, kind, i, a) += h;
             let mut minus = params.clone();
-            unsafe { *get(&mut minus) -= h };
+            *get(&mut minus, kind, i, a) -= h;
             let fp = grad::forward(&plus, &cam, &settings);
             let fm = grad::forward(&minus, &cam, &settings);
             // The tile sets, culling and pixel spans are piecewise constant: only compare

@@ -139,7 +139,6 @@ fn kv_cache_reports_per_layer_bytes_and_keeps_its_budget() {
     assert_eq!(state.cache.views[1].view, 3);
 
     // Reject: the third view is refused and the cache is unchanged
-    let mut c = c;
     c.kv.policy = KvPolicy::Reject;
     let net = Network { config: c.clone(), ..net };
     let mut state = StreamState::new(&c);
@@ -401,7 +400,12 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
     let path = dir.join("micro.safetensors");
     weights::save(&net, &path).unwrap();
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
-    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: path, device: Default::default(), ablation: Default::default() });
+    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
+        weights: path,
+        device: Default::default(),
+        ablation: Default::default(),
+        fuse: Default::default(),
+    });
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
     r

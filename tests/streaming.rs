@@ -183,7 +183,7 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     .unwrap();
     let d = st.damaged.expect("truncation is reported");
     assert!(d.contains("trunc.mcap") && d.contains("views delivered"), "{d}");
-    assert!(views >= 3 && views < 10, "{views} views before the cut");
+    assert!((3..10).contains(&views), "{views} views before the cut");
     let (mesh, report, outcome) = run_replay(&t);
     outcome.unwrap();
     assert!(report.source_error.as_deref().is_some_and(|e| e.contains("trunc.mcap")), "the damage is reported: {:?}", report.source_error);

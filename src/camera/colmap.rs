@@ -137,7 +137,7 @@ fn images_txt(file: &Path, bytes: &[u8]) -> Result<Vec<Image>> {
         if let Some(image_line) = expect_points.take() {
             // The 2D-point line (possibly empty) that follows each image line.
             let tok: Vec<&str> = line.split_whitespace().collect();
-            if tok.len() % 3 != 0 || tok.iter().any(|t| t.parse::<f64>().is_err()) {
+            if !tok.len().is_multiple_of(3) || tok.iter().any(|t| t.parse::<f64>().is_err()) {
                 return Err(at(&format!(
                     "expected the POINTS2D line of the image on line {} (X Y POINT3D_ID triples, or an empty line); images.txt holds two lines per image",
                     image_line + 1

@@ -24,10 +24,10 @@ pub(super) fn parse(file: &Path, root: &Value) -> Result<Vec<Camera>> {
         let at = |m: String| Error::input(file, format!("frames[{i}]: {m}"));
         let get = |k: &str| num(f, k).or_else(|| num(root, k));
         for k in ["k1", "k2", "k3", "k4", "p1", "p2"] {
-            if let Some(d) = get(k) {
-                if d != 0.0 {
-                    return Err(at(format!("distortion coefficient '{k}' = {d}: distorted cameras are not supported; undistort first")));
-                }
+            if let Some(d) = get(k)
+                && d != 0.0
+            {
+                return Err(at(format!("distortion coefficient '{k}' = {d}: distorted cameras are not supported; undistort first")));
             }
         }
         let name = f.get("file_path").and_then(Value::as_str).unwrap_or("").to_string();

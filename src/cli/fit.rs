@@ -275,10 +275,10 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
         loss_ema = if loss_ema.is_nan() { r.loss } else { loss_ema + a * (r.loss - loss_ema) };
         psnr_ema = if psnr_ema.is_nan() { r.psnr } else { psnr_ema + a * (r.psnr - psnr_ema) };
         bar.set_position(r.iteration as u64);
-        if r.iteration % 10 == 0 {
+        if r.iteration.is_multiple_of(10) {
             bar.set_message(format!("loss {loss_ema:.4} PSNR {psnr_ema:.2} dB, {} Gaussians, SH {}", r.gaussians, r.sh_degree));
         }
-        if t.json && r.iteration % 100 == 0 {
+        if t.json && r.iteration.is_multiple_of(100) {
             println!(
                 "{}",
                 serde_json::json!({"iteration": r.iteration, "loss": loss_ema, "psnr": psnr_ema, "gaussians": r.gaussians, "sh_degree": r.sh_degree,
@@ -286,13 +286,13 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
             );
         }
         if let Some(l) = live.as_mut()
-            && r.iteration % l.every == 0
+            && r.iteration.is_multiple_of(l.every)
             && !fitter.done()
         {
             let k = l.views_per_scene;
             l.publish(&fitter, views, Some(k))?;
         }
-        if t.checkpoint_every > 0 && r.iteration % t.checkpoint_every == 0 && !fitter.done() {
+        if t.checkpoint_every > 0 && r.iteration.is_multiple_of(t.checkpoint_every) && !fitter.done() {
             fitter.save_checkpoint(&ck, views.len())?;
             last_ck = r.iteration;
         }

@@ -9,12 +9,13 @@ use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
 /// Where a view's depth for fusion comes from.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum DepthMode {
     /// A depth rendered from the Gaussians (median or expected), masked by the render's
     /// validity mask.
     Prior(DepthChoice),
-    /// The AnyGS2Mesh network's refined depth `D*` (median depth as its prior `D0`).
+    /// The AnyGS2Mesh network (median depth as its prior `D0`): its confidence picks the
+    /// pixels that are fused, [`ModelSpec::fuse`] which depth they carry.
     Model(ModelSpec),
     /// A rendered depth kept only where previous views agree with it (multi-view
     /// geometric consistency, [`consistency`]): the non-learned baseline.
@@ -39,13 +40,16 @@ impl Default for ConsistencySpec {
 }
 
 /// Which weights the network loads and where it runs.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSpec {
     pub weights: PathBuf,
     pub device: ModelDevice,
     /// Parts switched off (evaluation only; `Full` in normal use).
     #[serde(default)]
     pub ablation: crate::model::Ablation,
+    /// Which pixels are fused and with which depth.
+    #[serde(default)]
+    pub fuse: crate::model::FuseRule,
 }
 
 /// The default is the consistency-filtered median depth: on fitted (rendering-oriented)

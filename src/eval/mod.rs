@@ -86,7 +86,7 @@ pub fn sample_surface(mesh: &Mesh, n: usize, seed: u64) -> Vec<(Vec3, u32)> {
 }
 
 /// Exact distance from `p` to triangle `abc` (Ericson, Real-Time Collision Detection
-/// 5.1.5), computed in f64 through [`surface_index::closest_point_on_triangle`].
+/// 5.1.5), computed in f64 (the closest point on the triangle, as the surface index computes it).
 pub fn point_triangle_distance(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> f32 {
     (p.as_dvec3() - surface_index::closest_point_on_triangle(p.as_dvec3(), a.as_dvec3(), b.as_dvec3(), c.as_dvec3())).length() as f32
 }
@@ -287,8 +287,7 @@ mod crop_tests {
             m.positions.extend([o, o + glam::Vec3::new(0.5, 0.0, 0.0), o + glam::Vec3::new(0.0, 0.5, 0.0)]);
             m.triangles.push([b, b + 1, b + 2]);
         }
-        let mut gt = Mesh::default();
-        gt.positions = vec![glam::Vec3::ZERO, glam::Vec3::new(1.0, 0.5, 0.0)];
+        let gt = Mesh { positions: vec![glam::Vec3::ZERO, glam::Vec3::new(1.0, 0.5, 0.0)], ..Default::default() };
         let (lo, hi) = padded_bounds(&gt, 0.1);
         let c = crop_to_box(&m, lo, hi);
         assert_eq!(c.triangles.len(), 1);

@@ -270,7 +270,7 @@ impl Fitter {
         self.adam.step(&mut self.params, &g.params, &lr);
         drop(g);
         let mut densify = None;
-        if it < sch.densify_until && it > sch.densify_from && it % sch.densify_every == 0 {
+        if it < sch.densify_until && it > sch.densify_from && it.is_multiple_of(sch.densify_every) {
             let after_reset = it > sch.opacity_reset_every;
             let max_count = self.config.max_gaussians.map_or(HARD_MAX_GAUSSIANS, |m| m + m / 4);
             let dp = DensifyParams {
@@ -284,7 +284,7 @@ impl Fitter {
             let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(self.config.seed.wrapping_add((it as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)));
             densify = Some(density::densify_and_prune(&mut self.params, &mut self.adam, &mut self.stats, &dp, &mut rng));
         }
-        if it < sch.densify_until && it % sch.opacity_reset_every == 0 {
+        if it < sch.densify_until && it.is_multiple_of(sch.opacity_reset_every) {
             density::reset_opacity(&mut self.params, &mut self.adam, 0.01);
         }
         self.iteration = it;

@@ -2,7 +2,7 @@
 //!
 //! Voxel `g` (a global integer index) samples the signed distance at world position
 //! `g * voxel_size`; block `B` holds voxels `8B .. 8B + 7`. Each voxel keeps a
-//! truncated signed distance along the camera ray (metres, positive in front of the
+//! truncated signed distance along the camera ray (scene units, positive in front of the
 //! surface, clamped to `+truncation`), an integration weight and a colour.
 //!
 //! Integration is projective: a voxel is projected into the depth map, and updated when
@@ -195,10 +195,10 @@ impl Tsdf {
         if depth.len() != w * h {
             return Err(Error::Config(format!("depth map has {} pixels, camera '{}' is {w}x{h}", depth.len(), camera.name)));
         }
-        if let Some(c) = color {
-            if c.len() != w * h * 3 {
-                return Err(Error::Config(format!("colour image has {} values, camera '{}' needs {}", c.len(), camera.name, w * h * 3)));
-            }
+        if let Some(c) = color
+            && c.len() != w * h * 3
+        {
+            return Err(Error::Config(format!("colour image has {} values, camera '{}' needs {}", c.len(), camera.name, w * h * 3)));
         }
         let cfg = self.config;
         let touched = self.candidate_blocks(camera, depth);
@@ -486,16 +486,16 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 let a = 1.0 / w1;
                 block.sdf[i] += (s - block.sdf[i]) * a;
                 // Colour only matters near the surface (voxblox does the same).
-                if s < trunc {
-                    if let Some(col) = ctx.color {
-                        let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
-                        let ca = 1.0 / cw;
-                        let px = pix[lx as usize];
-                        for ch in 0..3 {
-                            block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * ca;
-                        }
-                        block.color_weight[i] = cw;
+                if s < trunc
+                    && let Some(col) = ctx.color
+                {
+                    let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
+                    let ca = 1.0 / cw;
+                    let px = pix[lx as usize];
+                    for ch in 0..3 {
+                        block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * ca;
                     }
+                    block.color_weight[i] = cw;
                 }
                 block.weight[i] = w1;
                 updated += 1;

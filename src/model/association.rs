@@ -59,7 +59,7 @@ pub fn sample_depth(depth: &[f32], w: usize, h: usize, u: f32, v: f32) -> Option
 }
 
 /// Associates `points` (voxel token positions, world) with the `patch x patch` patches of
-/// `cam`'s image using prior depth `depth` (`W x H`, z in metres, 0 = invalid).
+/// `cam`'s image using prior depth `depth` (`H x W` row-major, camera z in scene units, 0 = invalid).
 pub fn associate(points: &[Vec3], cam: &Camera, depth: &[f32], patch: usize, k: usize, threshold: f32) -> PatchAssociation {
     let (w, h) = (cam.width as usize, cam.height as usize);
     let (rows, cols) = (h.div_ceil(patch), w.div_ceil(patch));

@@ -223,10 +223,10 @@ impl ModelConfig {
         if self.patch_size == 0 || self.dim == 0 || self.heads == 0 {
             return err("patch_size, dim and heads must be positive".into());
         }
-        if self.dim % self.heads != 0 {
+        if !self.dim.is_multiple_of(self.heads) {
             return err(format!("dim {} is not a multiple of heads {}", self.dim, self.heads));
         }
-        if self.head_dim() % 4 != 0 {
+        if !self.head_dim().is_multiple_of(4) {
             return err(format!("head dim {} must be a multiple of 4 (2-D RoPE)", self.head_dim()));
         }
         if self.window == 0 {

@@ -5,7 +5,7 @@
 //! `mu = mean + v * tanh(d_mu)` (stays within a voxel `v` of the aggregate), log-scales, a
 //! quaternion and an opacity logit. Depth per pixel composites the `K` nearest Gaussians
 //! front to back with 3DGS alpha (`min(0.99, o exp(-d^T S2D^-1 d / 2))`, EWA 2-D covariance
-//! + 0.3 px^2) and RaDe-GS's per-Gaussian plane depth `z(p) = (n . mu_c) / (n . r_p)`,
+//! plus 0.3 px^2) and RaDe-GS's per-Gaussian plane depth `z(p) = (n . mu_c) / (n . r_p)`,
 //! `n = S_cam^-1 mu_c`, clamped to `[0.5, 2] * z_centre`. The per-pixel lists are built on
 //! the CPU from detached values (like the CUDA rasteriser's binning); everything after the
 //! lists is differentiable.

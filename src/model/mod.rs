@@ -118,18 +118,55 @@ pub fn default_weights() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("tiny.safetensors")
 }
 
-/// Pixels whose confidence is below this are not fused.
+/// Pixels whose confidence is below this are not fused: the decision boundary the
+/// confidence was trained for (class-balanced cross-entropy of "within tau").
 pub const KEEP_CONFIDENCE: f32 = 0.5;
+
+/// Which depth the fused pixels carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum FusedDepth {
+    /// The prior `D0` (the Gaussians' median depth): the network acts as a learned filter.
+    /// On the validation scene its `D*` was worse than the prior it started from (README).
+    #[default]
+    Prior,
+    /// The network's refined `D*`.
+    Refined,
+}
+
+/// How the network's output becomes the depth that is fused.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct FuseRule {
+    pub depth: FusedDepth,
+    /// Pixels with a lower confidence are not fused (0..1).
+    pub min_confidence: f32,
+}
+
+impl Default for FuseRule {
+    /// The prior depth where the confidence reaches the trained boundary 0.5. On the
+    /// validation scene (woody) fusing the prior beat fusing `D*` (Chamfer 0.00624 vs
+    /// 0.00746); a threshold of 0.3 kept every pixel there, i.e. was no filter at all
+    /// (README, "The network on fitted 3DGS").
+    fn default() -> Self {
+        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE }
+    }
+}
 
 /// The depth fusion integrates from `D*` and its confidence (both `H x W`): `D*` where the
 /// confidence reaches [`KEEP_CONFIDENCE`] and the depth is positive and finite, else 0.
 pub fn fusion_depth(depth: &[f32], confidence: &[f32]) -> Vec<f32> {
-    depth.iter().zip(confidence).map(|(&d, &c)| if c >= KEEP_CONFIDENCE && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
+    fusion_depth_at(depth, confidence, KEEP_CONFIDENCE)
+}
+
+/// [`fusion_depth`] with the threshold `min_confidence`.
+pub fn fusion_depth_at(depth: &[f32], confidence: &[f32], min_confidence: f32) -> Vec<f32> {
+    depth.iter().zip(confidence).map(|(&d, &c)| if c >= min_confidence && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
 }
 
 /// The network inside a reconstruction session.
 pub struct DepthModel {
     pub network: Network,
+    /// Which pixels are fused and with which depth.
+    pub fuse: FuseRule,
     scene: Option<SceneContext>,
     state: StreamState,
 }
@@ -137,7 +174,7 @@ pub struct DepthModel {
 impl DepthModel {
     pub fn new(network: Network) -> Self {
         let state = StreamState::new(&network.config);
-        DepthModel { network, scene: None, state }
+        DepthModel { network, fuse: FuseRule::default(), scene: None, state }
     }
 
     /// Loads an own weight file.
@@ -163,10 +200,10 @@ impl DepthModel {
         self.scene.is_some()
     }
 
-    /// `D*` for one view from its rendered priors (median depth as `D0`), `W x H` metric
-    /// z-depth, 0 where the network rejects the pixel (confidence below
-    /// [`KEEP_CONFIDENCE`]) or the value is not a positive finite depth. The view joins the
-    /// KV cache and the agreement history.
+    /// The depth to fuse for one view from its rendered priors (median depth as `D0`),
+    /// `H x W` row-major metric z-depth: `D0` or `D*` ([`Self::fuse`]), 0 where the network
+    /// rejects the pixel (confidence below the rule's threshold) or the value is not a
+    /// positive finite depth. The view joins the KV cache and the agreement history.
     pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>, ModelError> {
         let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
         if (priors.width, priors.height) != (camera.width, camera.height) {
@@ -178,7 +215,11 @@ impl DepthModel {
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        Ok(fusion_depth(&util::to_vec(pred.depth), &util::to_vec(pred.confidence)))
+        let fused = match self.fuse.depth {
+            FusedDepth::Prior => depth,
+            FusedDepth::Refined => util::to_vec(pred.depth),
+        };
+        Ok(fusion_depth_at(&fused, &util::to_vec(pred.confidence), self.fuse.min_confidence))
     }
 
     /// KV-cache memory, per layer.

@@ -52,7 +52,7 @@ impl AnyGs2MeshNet {
     }
 }
 
-/// One view's priors as rendered from the Gaussians (all `W x H`, row-major). The normal
+/// One view's priors as rendered from the Gaussians (all `H x W`, row-major). The normal
 /// input plane is derived from the prior depth inside the network
 /// ([`crate::depth::normals`]), so rendered views, published views and training see the
 /// same normals whatever their source carries.
@@ -254,6 +254,7 @@ impl ShdrCrop {
 }
 
 /// Where causal layers get their past from.
+#[allow(clippy::large_enum_variant)] // one per pass, never stored in bulk
 enum Causal<'a> {
     Stream(&'a mut KvCache),
     /// All views at once: token counts, their concatenated RoPE tables and the

@@ -26,7 +26,7 @@ pub type Positions = Vec<[f32; 2]>;
 impl RopeTables {
     /// Tables for `batch` sequences of positions (all of the same length).
     pub fn new(batch: &[Positions], head_dim: usize, base: f32, device: &Device) -> Self {
-        assert!(head_dim % 4 == 0, "2-D RoPE needs head_dim % 4 == 0");
+        assert!(head_dim.is_multiple_of(4), "2-D RoPE needs head_dim % 4 == 0");
         let n = batch.first().map_or(0, |p| p.len());
         let half = head_dim / 2;
         let quarter = half / 2;

@@ -222,7 +222,7 @@ impl Level {
         let mut orders = Vec::with_capacity(ORDERS);
         let mut inverse = Vec::with_capacity(ORDERS);
         for code in &codes {
-            let keys: Vec<u64> = coords.iter().map(|c| code(c)).collect();
+            let keys: Vec<u64> = coords.iter().map(code).collect();
             let mut ord: Vec<u32> = (0..n as u32).collect();
             ord.sort_by_key(|&i| (keys[i as usize], i));
             let mut inv = vec![0u32; n];

@@ -169,7 +169,7 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
         let px_hi = ((sp.mean.x + sp.radius[0] - 0.5).floor().min(x1 as f32 - 1.0)) as i64;
         let py_lo = ((sp.mean.y - sp.radius[1] - 0.5).ceil().max(y0 as f32)) as u32;
         let py_hi = ((sp.mean.y + sp.radius[1] - 0.5).floor().min(y1 as f32 - 1.0)) as i64;
-        if (px_hi as i64) < px_lo as i64 || (py_hi as i64) < py_lo as i64 {
+        if px_hi < px_lo as i64 || py_hi < py_lo as i64 {
             continue;
         }
         // Beyond sigma_cut the alpha is below the threshold: solve the conic per row for
@@ -191,7 +191,7 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
             let dx_hi = (-half_b + root) / ca;
             let x_lo = ((sp.mean.x - dx_hi - 1.0).ceil()).max(px_lo as f32) as u32;
             let x_hi = ((sp.mean.x - dx_lo).floor() as i64).min(px_hi);
-            if (x_hi as i64) < x_lo as i64 {
+            if x_hi < x_lo as i64 {
                 continue;
             }
             for x in x_lo..=x_hi as u32 {

@@ -8,7 +8,7 @@ use std::path::Path;
 const RECORD: usize = 32;
 
 pub(super) fn decode(file: &Path, bytes: &[u8]) -> Result<RawGaussians> {
-    if bytes.len() % RECORD != 0 {
+    if !bytes.len().is_multiple_of(RECORD) {
         let n = bytes.len() / RECORD;
         return Err(Error::input(
             file,

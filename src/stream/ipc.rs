@@ -1,12 +1,13 @@
 //! iceoryx2 services (same-host shared memory): a trainer publishes the scene and views,
-//! `anygs2mesh serve` subscribes, and the partial mesh is published after every view.
+//! `anygs2mesh serve` subscribes, and the mesh goes out as region updates after every view.
 //!
-//! Services for a base name `N` (see `schemas/iceoryx2.md` for the byte layout):
+//! Services for a base name `N` (byte layout and protocol: `schemas/README.md`):
 //! `N/scene`, `N/views`, `N/mesh` (publish-subscribe of `[u8]` with a [`FrameHeader`] user
-//! header) and `N/events` (event ids [`EVENT_SCENE`], [`EVENT_VIEW`], [`EVENT_MESH`],
-//! [`EVENT_END`]). Scene and view streams are lossless (no safe overflow, the publisher
-//! waits for slow subscribers); the mesh stream keeps only the newest snapshots so a slow
-//! viewer never stalls reconstruction.
+//! header), `N/progress` and `N/heartbeat` (`u64`), and `N/events` (event ids
+//! [`EVENT_SCENE`] .. [`EVENT_FINAL_MESH`]). Scene and view streams are lossless (no safe
+//! overflow, the publisher waits for slow subscribers, credit flow control on views
+//! processed); the mesh stream drops the oldest updates of a client that falls behind
+//! (it asks for a keyframe), so a slow viewer never stalls reconstruction.
 
 use super::Input;
 use super::ViewFrame;
@@ -521,7 +522,7 @@ pub struct ServeOptions {
 }
 
 /// What `serve` reports to publishers as processed: the pipeline's counter of views done
-/// ([`crate::stream::PipelineConfig::processed`]), or `None` to report views taken.
+/// ([`crate::stream::pipeline::PipelineConfig::processed`]), or `None` to report views taken.
 pub type ProcessedCounter = Option<std::sync::Arc<std::sync::atomic::AtomicU64>>;
 
 /// Publishes `N/heartbeat` every [`HEARTBEAT_PERIOD`] from its own thread (so a server
@@ -662,11 +663,11 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
             let _ = notifier.notify_with_custom_event_id(EventId::new(EVENT_END_ACK));
             break;
         }
-        if let Some(t) = opts.idle_timeout {
-            if last.elapsed() > t {
-                tracing::info!("no sample for {t:?}: ending the stream");
-                break;
-            }
+        if let Some(t) = opts.idle_timeout
+            && last.elapsed() > t
+        {
+            tracing::info!("no sample for {t:?}: ending the stream");
+            break;
         }
     }
     Ok(())

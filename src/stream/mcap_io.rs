@@ -240,7 +240,7 @@ fn on_message(
     let topic = msg.topic;
     let reject = |reason: String| Input::Rejected { sequence: seq, reason: format!("{name}: {topic} sequence {seq}: {reason}") };
     if topic == TOPIC_SCENE {
-        match decode_scene(&msg.data, &name) {
+        match decode_scene(&msg.data, name) {
             Ok(s) => {
                 st.scenes += 1;
                 if !emit(Input::Scene { scene: s, sequence: seq }) {

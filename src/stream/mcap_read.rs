@@ -53,7 +53,7 @@ pub struct ReadReport {
 /// each; stops early when `on` returns false. Damage is collected in the report, never a
 /// panic or an unbounded allocation. `Err` only when the file does not start with the
 /// MCAP magic.
-pub fn read_messages<'a>(bytes: &'a [u8], mut on: impl FnMut(RawMessage<'_>) -> bool) -> Result<ReadReport, String> {
+pub fn read_messages(bytes: &[u8], mut on: impl FnMut(RawMessage<'_>) -> bool) -> Result<ReadReport, String> {
     if !bytes.starts_with(MAGIC) {
         return Err("not an MCAP file (it does not start with the MCAP magic)".into());
     }

@@ -142,6 +142,7 @@ impl Default for PipelineConfig {
     }
 }
 
+#[allow(clippy::large_enum_variant)] // a handful in flight (bounded channel)
 enum Fused {
     Scene(Arc<GaussianScene>),
     /// A view with its priors, and the milliseconds spent rendering them (0 if it came with priors).
@@ -369,10 +370,10 @@ fn fusion_stage(
                 }
                 // The priors stage renders from the scene; the network also needs it (its
                 // 3-D tokens), so only then does the session keep a copy.
-                if let Some(sess) = session.as_mut() {
-                    if matches!(sess.config().depth, crate::depth::DepthMode::Model(_)) {
-                        sess.set_scene((*s).clone());
-                    }
+                if let Some(sess) = session.as_mut()
+                    && matches!(sess.config().depth, crate::depth::DepthMode::Model(_))
+                {
+                    sess.set_scene((*s).clone());
                 }
             }
             Fused::View(v, render_ms) => {

@@ -176,6 +176,7 @@ impl Reconstructor {
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
                 let mut m = crate::model::DepthModel::load(&spec.weights, spec.device)?;
+                m.fuse = spec.fuse;
                 // Weights trained without a part always run without it; `--ablation`
                 // switches off more.
                 if spec.ablation != crate::model::Ablation::Full {
@@ -232,7 +233,7 @@ impl Reconstructor {
         Ok(())
     }
 
-    /// The depth map fused by the last successful `push_view` (`W x H`, 0 = invalid).
+    /// The depth map fused by the last successful `push_view` (`H x W` row-major, 0 = invalid).
     pub fn last_fused_depth(&self) -> &[f32] {
         &self.last_depth
     }

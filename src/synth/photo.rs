@@ -291,6 +291,30 @@ pub fn scene_textures(seed: u64) -> (SolidTexture, SolidTexture) {
     (SolidTexture::random(&mut rng, 6.0), SolidTexture::random(&mut rng, 1.5))
 }
 
+/// The mesh-to-splat version of a textured object (the easy case every earlier number
+/// was measured on): `count` thin surface-aligned disks, area-uniform, opacity 0.95,
+/// coloured by the texture (albedo, no lighting), SH degree 0.
+pub fn mesh_to_splat(mesh: &Mesh, texture: &SolidTexture, count: usize, seed: u64) -> crate::scene::GaussianScene {
+    use glam::Quat;
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    let sampler = super::surface::SurfaceSampler::new(mesh);
+    let sigma = 0.7 * (sampler.total_area / count.max(1) as f32).sqrt();
+    let mut s = crate::scene::GaussianScene { sh_degree: 0, ..Default::default() };
+    for _ in 0..count {
+        let smp = sampler.sample(&mut rng);
+        let (p, n) = (smp.position, smp.normal);
+        let q = (Quat::from_rotation_arc(Vec3::Z, if n == Vec3::ZERO { Vec3::Z } else { n })
+            * Quat::from_rotation_z(rng.random_range(0.0..std::f32::consts::TAU)))
+        .normalize();
+        s.means.push(p);
+        s.scales.push(Vec3::new(sigma, sigma, sigma * 0.05));
+        s.rotations.push(q);
+        s.opacities.push(0.95);
+        s.sh.push(texture.at(p).map(crate::scene::sh::rgb_to_dc));
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -319,28 +343,4 @@ mod tests {
             assert!(var > 0.002, "{var}");
         }
     }
-}
-
-/// The mesh-to-splat version of a textured object (the easy case every earlier number
-/// was measured on): `count` thin surface-aligned disks, area-uniform, opacity 0.95,
-/// coloured by the texture (albedo, no lighting), SH degree 0.
-pub fn mesh_to_splat(mesh: &Mesh, texture: &SolidTexture, count: usize, seed: u64) -> crate::scene::GaussianScene {
-    use glam::Quat;
-    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
-    let sampler = super::surface::SurfaceSampler::new(mesh);
-    let sigma = 0.7 * (sampler.total_area / count.max(1) as f32).sqrt();
-    let mut s = crate::scene::GaussianScene { sh_degree: 0, ..Default::default() };
-    for _ in 0..count {
-        let smp = sampler.sample(&mut rng);
-        let (p, n) = (smp.position, smp.normal);
-        let q = (Quat::from_rotation_arc(Vec3::Z, if n == Vec3::ZERO { Vec3::Z } else { n })
-            * Quat::from_rotation_z(rng.random_range(0.0..std::f32::consts::TAU)))
-        .normalize();
-        s.means.push(p);
-        s.scales.push(Vec3::new(sigma, sigma, sigma * 0.05));
-        s.rotations.push(q);
-        s.opacities.push(0.95);
-        s.sh.push(texture.at(p).map(crate::scene::sh::rgb_to_dc));
-    }
-    s
 }

@@ -5,8 +5,8 @@ use crate::camera::Camera;
 use crate::fusion::Mesh;
 use glam::{Vec2, Vec3};
 
-/// Ground-truth depth (`W x H`, z, 0 = background) and camera-frame unit normals
-/// (`W x H x 3`, facing the camera).
+/// Ground-truth depth (`H x W` row-major, camera z, 0 = background) and camera-frame unit normals
+/// (`H x W x 3`, facing the camera).
 #[derive(Debug, Clone)]
 pub struct GroundTruth {
     pub depth: Vec<f32>,
@@ -85,9 +85,11 @@ mod tests {
     #[test]
     fn a_plane_facing_the_camera_has_its_exact_depth() {
         let cam = Camera::from_cam_to_world("c".into(), 40, 30, [30.0, 30.0, 20.0, 15.0], Mat3::IDENTITY, Vec3::ZERO);
-        let mut m = Mesh::default();
-        m.positions = vec![Vec3::new(-5.0, -5.0, 2.0), Vec3::new(5.0, -5.0, 3.0), Vec3::new(5.0, 5.0, 3.0), Vec3::new(-5.0, 5.0, 2.0)];
-        m.triangles = vec![[0, 1, 2], [0, 2, 3]];
+        let m = Mesh {
+            positions: vec![Vec3::new(-5.0, -5.0, 2.0), Vec3::new(5.0, -5.0, 3.0), Vec3::new(5.0, 5.0, 3.0), Vec3::new(-5.0, 5.0, 2.0)],
+            triangles: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
         let gt = rasterize_mesh(&m, &cam);
         for y in 0..30 {
             for x in 0..40 {
