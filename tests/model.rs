@@ -404,7 +404,9 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
         weights: path,
         device: Default::default(),
         ablation: Default::default(),
-        fuse: Default::default(),
+        // D* itself is fused, so the past views' influence on it shows in the fused depth
+        // (the default fuses the prior where the network keeps a pixel).
+        fuse: anygs2mesh::model::FuseRule { depth: anygs2mesh::model::FusedDepth::Refined, min_confidence: anygs2mesh::model::KEEP_CONFIDENCE },
     });
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
