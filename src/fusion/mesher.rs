@@ -52,23 +52,7 @@ impl MeshSnapshot {
     /// Welds the block meshes by their global edge keys into one mesh with area-weighted
     /// vertex normals.
     pub fn assemble(&self) -> Mesh {
-        let tris: usize = self.blocks.iter().map(|(_, b)| b.triangles.len()).sum();
-        let mut mesh = Mesh { triangles: Vec::with_capacity(tris), ..Default::default() };
-        let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity_and_hasher(tris / 2 + 16, Default::default());
-        for (_, b) in &self.blocks {
-            let map: Vec<u32> = (0..b.keys.len())
-                .map(|i| {
-                    *ids.entry(b.keys[i]).or_insert_with(|| {
-                        mesh.positions.push(b.positions[i]);
-                        mesh.colors.push(b.colors[i]);
-                        (mesh.positions.len() - 1) as u32
-                    })
-                })
-                .collect();
-            mesh.triangles.extend(b.triangles.iter().map(|t| t.map(|i| map[i as usize])));
-        }
-        mesh.compute_normals();
-        mesh
+        super::regions::weld(self.blocks.iter().map(|(_, b)| &**b))
     }
 }
 

@@ -74,9 +74,10 @@ impl RegionUpdate {
 }
 
 /// Welds block meshes by their global edge keys into one mesh with normals.
-pub fn weld<'a>(blocks: impl Iterator<Item = &'a BlockMesh>) -> Mesh {
-    let mut mesh = Mesh::default();
-    let mut ids: HashMap<EdgeKey, u32> = HashMap::default();
+pub fn weld<'a>(blocks: impl Iterator<Item = &'a BlockMesh> + Clone) -> Mesh {
+    let tris: usize = blocks.clone().map(|b| b.triangles.len()).sum();
+    let mut mesh = Mesh { triangles: Vec::with_capacity(tris), ..Default::default() };
+    let mut ids: HashMap<EdgeKey, u32> = HashMap::with_capacity_and_hasher(tris / 2 + 16, Default::default());
     for b in blocks {
         let map: Vec<u32> = (0..b.keys.len())
             .map(|i| {

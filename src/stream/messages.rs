@@ -355,25 +355,10 @@ pub fn decode_mesh_update(b: &[u8]) -> Result<(Vec<String>, Vec<(String, Mesh)>)
     Ok((deleted, entities))
 }
 
-/// `foxglove.SceneUpdate` holding the mesh as one indexed, vertex-coloured triangle list.
+/// `foxglove.SceneUpdate` holding the mesh as one indexed, vertex-coloured triangle list
+/// (entity `mesh`).
 pub fn encode_mesh(mesh: &Mesh, t_ns: u64) -> Vec<u8> {
-    let mut tri = Encoder::new();
-    let mut pose = Encoder::new();
-    pose.message(1, &vec3(Vec3::ZERO)).message(2, &quat(Quat::IDENTITY));
-    tri.message(1, &pose);
-    for p in &mesh.positions {
-        tri.message(2, &vec3(*p));
-    }
-    for c in &mesh.colors {
-        let mut ce = Encoder::new();
-        ce.double(1, c[0] as f64).double(2, c[1] as f64).double(3, c[2] as f64).double(4, 1.0);
-        tri.message(4, &ce);
-    }
-    let idx: Vec<u32> = mesh.triangles.iter().flatten().copied().collect();
-    tri.packed_fixed32(5, &idx);
-    let mut ent = Encoder::new();
-    ent.message(1, &timestamp(t_ns)).string(2, "world").string(3, "mesh").message(12, &tri);
     let mut up = Encoder::new();
-    up.message(2, &ent);
+    up.message(2, &mesh_entity("mesh", mesh, t_ns));
     up.buf
 }
