@@ -21,7 +21,7 @@ import time
 import numpy as np
 import iceoryx2 as iox2
 
-from trainer_publisher import MAGIC, VERSION, FrameHeader
+from trainer_publisher import MAGIC, VERSION, FrameHeader, open_events
 
 KIND_MESH_REGIONS = 4
 MESH_KEYFRAME, MESH_FINAL = 1, 2
@@ -73,14 +73,7 @@ class MeshClient:
             .open_or_create()
         )
         self.sub = svc.subscriber_builder().create()
-        events = (
-            self.node.service_builder(iox2.ServiceName.new(f"{name}/events"))
-            .event()
-            .max_notifiers(8)
-            .max_listeners(8)
-            .open_or_create()
-        )
-        self.notifier = events.notifier_builder().create()
+        self.notifier = open_events(self.node, name).notifier_builder().create()
         self.regions = {}  # key -> (positions, triangles, colours)
         self.at = None  # the update the mesh equals, once synchronised
         self.final = False

@@ -61,6 +61,17 @@ class FrameHeader(ctypes.Structure):
 assert ctypes.sizeof(FrameHeader) == 112
 
 
+def open_events(node, name: str):
+    """The `NAME/events` service with the QoS anygs2mesh uses (it must match on every side)."""
+    return (
+        node.service_builder(iox2.ServiceName.new(f"{name}/events"))
+        .event()
+        .max_notifiers(8)
+        .max_listeners(8)
+        .open_or_create()
+    )
+
+
 class Publisher:
     """Publishes on `NAME/scene`, `NAME/views` and notifies `NAME/events`."""
 
@@ -69,13 +80,7 @@ class Publisher:
         self.node = iox2.NodeBuilder.new().create(iox2.ServiceType.Ipc)
         self.scene = self._publisher(f"{name}/scene", history=1)
         self.views = self._publisher(f"{name}/views", history=0)
-        events = (
-            self.node.service_builder(iox2.ServiceName.new(f"{name}/events"))
-            .event()
-            .max_notifiers(8)
-            .max_listeners(8)
-            .open_or_create()
-        )
+        events = open_events(self.node, name)
         self.notifier = events.notifier_builder().create()
         self.listener = events.listener_builder().create()
         self.progress = self._counter(f"{name}/progress")
