@@ -335,8 +335,38 @@ enum GaussianDepthArg {
     Center,
 }
 
+#[derive(Copy, Clone, ValueEnum)]
+enum BoundsFromArg {
+    /// The cameras when their axes converge and they see surfaces, else the Gaussians.
+    Auto,
+    /// Where the cameras look (the surfaces near their image centres).
+    Cameras,
+    /// The Gaussians' 1%-trimmed bounds.
+    Gaussians,
+}
+
+#[derive(Copy, Clone, ValueEnum)]
+enum BackgroundArg {
+    /// One resolution everywhere (memory grows with the background).
+    Keep,
+    /// Full resolution inside the region, the voxel growing with distance outside.
+    Coarse,
+    /// Integrate and mesh only the region of interest.
+    Drop,
+}
+
 #[derive(Args, Clone)]
 struct FusionArgs {
+    /// Region of interest, meshed at full resolution (extent / 512): `x,y,z..x,y,z` in
+    /// scene units (e.g. `--bounds=-1,-1,-1..1,1,1`); default: where the cameras look.
+    #[arg(long, value_parser = anygs2mesh::stream::roi::parse_bounds)]
+    bounds: Option<(glam::Vec3, glam::Vec3)>,
+    /// Where the default region of interest comes from.
+    #[arg(long, value_enum, default_value = "auto")]
+    bounds_from: BoundsFromArg,
+    /// What happens outside the region of interest.
+    #[arg(long, value_enum, default_value = "coarse")]
+    background: BackgroundArg,
     /// Which depth to fuse: a rendered prior, or the network's refined depth.
     #[arg(long, value_enum, default_value = "consistent")]
     depth: DepthArg,
@@ -359,13 +389,14 @@ struct FusionArgs {
     /// Per-Gaussian depth model of the rasterizer.
     #[arg(long, value_enum, default_value = "plane")]
     gaussian_depth: GaussianDepthArg,
-    /// Voxel edge (scene units); default: scene extent / 512.
+    /// Voxel edge (scene units, inside the region of interest); default: the region's extent / 512.
     #[arg(long)]
     voxel_size: Option<f32>,
     /// Truncation distance; default: 4 voxels.
     #[arg(long)]
     truncation: Option<f32>,
-    /// Ignore depths beyond this; default: farthest camera-to-bounds distance.
+    /// Ignore depths beyond this; default: none with `--background coarse`, else the
+    /// farthest camera-to-region distance.
     #[arg(long)]
     depth_max: Option<f32>,
     /// Weight cap per voxel.
@@ -485,9 +516,30 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
 }
 
 fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> SessionConfig {
-    let mut cfg = SessionConfig::for_scene(scene, cams);
+    let policy = bounds_policy(f);
+    let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
+    let roi = anygs2mesh::stream::RegionOfInterest::choose(scene, cams, &policy, &render);
+    let mut cfg = SessionConfig::for_region(roi, policy.background, Some(scene), cams);
     apply_overrides(f, &mut cfg);
     cfg
+}
+
+/// The region-of-interest policy of the command line.
+fn bounds_policy(f: &FusionArgs) -> anygs2mesh::stream::BoundsPolicy {
+    use anygs2mesh::stream::{Background, BoundsFrom};
+    anygs2mesh::stream::BoundsPolicy {
+        from: match f.bounds_from {
+            BoundsFromArg::Auto => BoundsFrom::Auto,
+            BoundsFromArg::Cameras => BoundsFrom::Cameras,
+            BoundsFromArg::Gaussians => BoundsFrom::Gaussians,
+        },
+        given: f.bounds,
+        background: match f.background {
+            BackgroundArg::Keep => Background::Keep,
+            BackgroundArg::Coarse => Background::Coarse,
+            BackgroundArg::Drop => Background::Drop,
+        },
+    }
 }
 
 /// Applies the command-line fusion overrides to a configuration.
@@ -739,7 +791,8 @@ fn parse_unit(s: &str) -> std::result::Result<f32, String> {
 fn streaming_config(f: &FusionArgs) -> PipelineConfig {
     let f = f.clone();
     let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
-    PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), render, ..Default::default() }
+    let bounds = bounds_policy(&f);
+    PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, ..Default::default() }
 }
 
 fn print_eval(r: &anygs2mesh::eval::EvalReport, json_only: bool) -> Result<()> {
@@ -800,7 +853,7 @@ fn run_mesh(a: MeshArgs) -> Result<()> {
     let scene = load(&a.scene)?;
     let cams = cameras(&a.cameras, &scene)?;
     let cfg = session_config(&a.fusion, &scene, &cams);
-    eprintln!("{}", describe_settings(&scene, &cfg));
+    eprintln!("{}", describe_settings(&cfg));
     let render = cfg.render;
     let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
     let total = Some(cams.len() as u64);

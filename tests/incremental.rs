@@ -3,7 +3,7 @@
 //! vertices), and the welded mesh of a closed surface is watertight.
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
-use anygs2mesh::fusion::{DepthSampling, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
+use anygs2mesh::fusion::{DepthSampling, GridSpace, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
 use anygs2mesh::render::{RenderOutput, RenderSettings, render};
 use proptest::prelude::*;
 use std::collections::HashMap;
@@ -45,9 +45,12 @@ proptest! {
         offset in -0.02f32..0.02,
         voxel_div in 48f32..96.0,
         nearest in any::<bool>(),
+        contracted in any::<bool>(),
     ) {
         let v = views();
         let voxel = v.extent / voxel_div;
+        // A contracted grid whose full-resolution cube cuts through the scene.
+        let space = if contracted { GridSpace::Contracted { centre: glam::Vec3::ZERO, radius: 0.25 * v.extent } } else { GridSpace::Uniform };
         let cfg = TsdfConfig {
             voxel_size: voxel,
             truncation: 4.0 * voxel,
@@ -56,6 +59,7 @@ proptest! {
             depth_max: 10.0,
             max_blocks: 1 << 20,
             sampling: if nearest { DepthSampling::Nearest } else { DepthSampling::Bilinear },
+            space,
         };
         let ms = MeshSettings::for_truncation(cfg.truncation);
         let mut tsdf = Tsdf::new(cfg).unwrap();
@@ -87,6 +91,18 @@ proptest! {
 /// exactly two triangles with opposite orientation.
 #[test]
 fn closed_surfaces_mesh_watertight() {
+    sphere_meshes_watertight(GridSpace::Uniform, 0.02);
+}
+
+/// The same across the seam of a contracted grid: the sphere (radius 0.4) crosses the
+/// boundary of the full-resolution cube (half-size 0.3) so its caps lie in the
+/// contracted part, and the welded mesh is still closed and on the sphere.
+#[test]
+fn surfaces_crossing_the_region_boundary_mesh_watertight() {
+    sphere_meshes_watertight(GridSpace::Contracted { centre: glam::Vec3::new(0.0, 0.05, 0.0), radius: 0.3 }, 0.03);
+}
+
+fn sphere_meshes_watertight(space: GridSpace, tolerance: f32) {
     // Integrate an analytic sphere seen from all around.
     let cams = orbit_cameras(glam::Vec3::splat(-0.5), glam::Vec3::splat(0.5), &OrbitSpec { count: 40, width: 96, height: 96, ..Default::default() });
     let voxel = 0.02;
@@ -98,6 +114,7 @@ fn closed_surfaces_mesh_watertight() {
         depth_max: 10.0,
         max_blocks: 1 << 20,
         sampling: DepthSampling::Bilinear,
+        space,
     };
     let mut tsdf = Tsdf::new(cfg).unwrap();
     let radius = 0.4f32;
@@ -142,7 +159,11 @@ fn closed_surfaces_mesh_watertight() {
     assert_eq!(misoriented, 0, "{misoriented} edges with inconsistent winding");
     // The surface is where the sphere is: vertices within a voxel of radius 0.4.
     let worst = mesh.positions.iter().map(|p| (p.length() - radius).abs()).fold(0f32, f32::max);
-    assert!(worst < voxel, "vertex off the sphere by {worst}");
+    assert!(worst < tolerance, "vertex off the sphere by {worst}");
+    if let GridSpace::Contracted { centre, radius: r } = space {
+        let outside = mesh.positions.iter().filter(|p| ((**p - centre) / r).abs().max_element() > 1.0).count();
+        assert!(outside > mesh.positions.len() / 10, "the test must cross the seam: {outside} of {} vertices outside", mesh.positions.len());
+    }
     // Normals point outward.
     let outward = mesh.positions.iter().zip(&mesh.normals).filter(|(p, n)| p.dot(**n) > 0.0).count();
     assert!(outward as f32 > 0.99 * mesh.positions.len() as f32);

@@ -5,10 +5,12 @@
 //! `[u, u+1) x [v, v+1)` and its centre is at `(u + 0.5, v + 0.5)`.
 
 mod colmap;
+mod focus;
 mod inria_json;
 mod orbit;
 mod transforms_json;
 
+pub use focus::{AxesFocus, optical_axes_focus};
 pub use orbit::{OrbitSpec, orbit_cameras};
 
 use crate::error::{Error, Result};

@@ -61,30 +61,7 @@ pub fn cap_scales(params: &mut GaussianParams<f32>, max: f32) {
 /// The point the cameras look at (least-squares closest point to every optical axis) and
 /// the largest camera distance from it.
 pub fn camera_focus(views: &[FitView]) -> (Vec3, f32) {
-    use faer::prelude::*;
-    // sum (I - d d^T) x = sum (I - d d^T) c
-    let mut a = faer::Mat::<f64>::zeros(3, 3);
-    let mut b = faer::Mat::<f64>::zeros(3, 1);
-    for v in views {
-        let c = v.camera.centre();
-        let d = (v.camera.rotation.transpose() * Vec3::Z).normalize();
-        for i in 0..3 {
-            for j in 0..3 {
-                let m = (i == j) as i32 as f64 - (d[i] * d[j]) as f64;
-                a[(i, j)] += m;
-                b[(i, 0)] += m * c[j] as f64;
-            }
-        }
-    }
-    let centroid = views.iter().map(|v| v.camera.centre()).sum::<Vec3>() / views.len().max(1) as f32;
-    // Regularise towards the camera centroid (parallel axes make A singular).
-    for i in 0..3 {
-        a[(i, i)] += 1e-6 * views.len() as f64;
-        b[(i, 0)] += 1e-6 * views.len() as f64 * centroid[i] as f64;
-    }
-    let x = a.full_piv_lu().solve(&b);
-    let focus = Vec3::new(x[(0, 0)] as f32, x[(1, 0)] as f32, x[(2, 0)] as f32);
-    let focus = if focus.is_finite() { focus } else { centroid };
+    let focus = crate::camera::optical_axes_focus(views.iter().map(|v| &v.camera)).map_or(Vec3::ZERO, |f| f.point);
     let radius = views.iter().map(|v| (v.camera.centre() - focus).length()).fold(0f32, f32::max);
     (focus, radius.max(1e-3))
 }

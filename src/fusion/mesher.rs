@@ -208,6 +208,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
         nb[d].map(|b| b.color[VoxelBlock::index(x % BLOCK, y % BLOCK, z % BLOCK)]).unwrap_or([0.0; 3])
     };
     let vs = tsdf.config().voxel_size;
+    let space = tsdf.config().space;
     let base = key * BLOCK;
     // Vertex slots per local edge: index (padded voxel) * 3 + axis.
     let mut slot = vec![u32::MAX; n * 3];
@@ -269,6 +270,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
                             let g = base + IVec3::new(ex, ey, ez);
                             let mut p = g.as_vec3() * vs;
                             p[axis as usize] += t * vs;
+                            let p = space.to_world(p);
                             let o1 = CORNERS[c1 as usize];
                             let ca = color_at(ex, ey, ez);
                             let cb = color_at(x + o1[0] as i32, y + o1[1] as i32, z + o1[2] as i32);

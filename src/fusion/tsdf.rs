@@ -1,9 +1,11 @@
 //! A persistent sparse TSDF of `8^3`-voxel blocks in a hash map (voxblox/nvblox style).
 //!
-//! Voxel `g` (a global integer index) samples the signed distance at world position
-//! `g * voxel_size`; block `B` holds voxels `8B .. 8B + 7`. Each voxel keeps a
-//! truncated signed distance along the camera ray (scene units, positive in front of the
-//! surface, clamped to `+truncation`), an integration weight and a colour.
+//! Voxel `g` (a global integer index) samples the signed distance at grid position
+//! `g * voxel_size`, which is the world position `space.to_world(g * voxel_size)` (the
+//! same point wherever the [`GridSpace`] is uniform; see [`super::space`]); block `B`
+//! holds voxels `8B .. 8B + 7`. Each voxel keeps a truncated signed distance along the
+//! camera ray (grid units = scene units inside the region of interest, positive in front
+//! of the surface, clamped to `+truncation`), an integration weight and a colour.
 //!
 //! Integration is projective: a voxel is projected into the depth map, and updated when
 //! it lies within `-truncation` behind the observed surface or anywhere in front of it
@@ -11,6 +13,7 @@
 //! so are the up to seven neighbours at `-x/-y/-z` whose marching cubes read the changed
 //! voxels on this block's minimum faces.
 
+use super::space::GridSpace;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use glam::{IVec3, Vec3};
@@ -51,12 +54,15 @@ pub struct TsdfConfig {
     /// Upper bound on allocated blocks (memory: about [`VoxelBlock::BYTES`] each).
     pub max_blocks: usize,
     pub sampling: DepthSampling,
+    /// Where the grid lies in the world (uniform, contracted outside a region of
+    /// interest, or cropped to it); sizes above are in grid units.
+    pub space: GridSpace,
 }
 
 impl TsdfConfig {
     /// Defaults for a scene whose extent (longest side of its bounds) is `extent`:
     /// voxel `extent / 512`, truncation 4 voxels, max weight 64, depths up to
-    /// `depth_max`, and a 4 GiB block budget.
+    /// `depth_max`, a 4 GiB block budget and a uniform grid.
     pub fn for_extent(extent: f32, depth_max: f32) -> Self {
         let voxel = (extent / 512.0).max(1e-6);
         TsdfConfig {
@@ -67,6 +73,7 @@ impl TsdfConfig {
             depth_max,
             max_blocks: (4usize << 30) / VoxelBlock::BYTES,
             sampling: DepthSampling::Bilinear,
+            space: GridSpace::Uniform,
         }
     }
 
@@ -91,6 +98,19 @@ impl TsdfConfig {
         }
         if self.max_blocks == 0 {
             return bad("--max-blocks", "0".into(), "at least one block is needed");
+        }
+        match self.space {
+            GridSpace::Uniform => {}
+            GridSpace::Contracted { centre, radius } => {
+                if !(centre.is_finite() && radius.is_finite() && radius > 0.0) {
+                    return bad("--bounds", format!("{centre}, radius {radius}"), "the region of interest must be finite with a size > 0");
+                }
+            }
+            GridSpace::Cropped { lo, hi } => {
+                if !(lo.is_finite() && hi.is_finite() && hi.cmpgt(lo).all()) {
+                    return bad("--bounds", format!("{lo}..{hi}"), "the region of interest must be finite with MIN < MAX on every axis");
+                }
+            }
         }
         Ok(())
     }
@@ -263,9 +283,17 @@ impl Tsdf {
         if far <= 0.0 {
             return vec![];
         }
+        // Outside a contracted region blocks grow faster with distance than pixel
+        // footprints (see `GridSpace`), so twice the far side of the region bounds the
+        // stride everywhere.
+        let far = match cfg.space.region() {
+            Some((lo, hi)) => far.min(2.0 * ((cam.centre() - (lo + hi) * 0.5).length() + (hi - lo).length() * 0.5)),
+            None => far,
+        };
         let stride = ((0.5 * block_m * cam.fx.min(cam.fy) / far).floor() as usize).clamp(1, 8);
         let step = 0.5 * block_m;
         let inv_voxel = 1.0 / cfg.voxel_size;
+        let space = cfg.space;
         let mut keys: Vec<BlockKey> = (0..h)
             .into_par_iter()
             .step_by(stride)
@@ -277,13 +305,44 @@ impl Tsdf {
                         continue;
                     }
                     let ray = cam.ray_cam(x as f32 + 0.5, y as f32 + 0.5);
-                    let (z0, z1) = ((d - cfg.truncation).max(cfg.depth_min.max(1e-6)), d + cfg.truncation);
-                    let n = ((z1 - z0) / step).ceil().max(1.0) as usize;
-                    for k in 0..=n {
-                        let z = z0 + (z1 - z0) * k as f32 / n as f32;
-                        let p = cam.to_world(ray * z) * inv_voxel;
-                        let g = p.floor().as_ivec3();
-                        out.push(Tsdf::split(g).0);
+                    let surface = cam.to_world(ray * d);
+                    if !space.admits(surface, cfg.truncation) {
+                        continue;
+                    }
+                    if !space.is_warped() {
+                        let (z0, z1) = ((d - cfg.truncation).max(cfg.depth_min.max(1e-6)), d + cfg.truncation);
+                        let n = ((z1 - z0) / step).ceil().max(1.0) as usize;
+                        for k in 0..=n {
+                            let z = z0 + (z1 - z0) * k as f32 / n as f32;
+                            let p = cam.to_world(ray * z) * inv_voxel;
+                            let g = p.floor().as_ivec3();
+                            out.push(Tsdf::split(g).0);
+                        }
+                        continue;
+                    }
+                    // Contracted: the band is `truncation` grid units either side of
+                    // the surface's grid point, walked along the ray's image in the grid
+                    // with steps of about half a block (adapted to the local scale).
+                    let ray_len = ray.length();
+                    let qs = space.to_grid(surface);
+                    out.push(Tsdf::split((qs * inv_voxel).floor().as_ivec3()).0);
+                    for dir in [-1.0f32, 1.0] {
+                        let (mut z, mut q) = (d, qs);
+                        let mut dz = step * space.min_scale_at(qs) / ray_len;
+                        for _ in 0..256 {
+                            let z1 = z + dir * dz;
+                            if z1 <= cfg.depth_min.max(1e-6) {
+                                break;
+                            }
+                            let q1 = space.to_grid(cam.to_world(ray * z1));
+                            out.push(Tsdf::split((q1 * inv_voxel).floor().as_ivec3()).0);
+                            if (q1 - qs).length() >= cfg.truncation {
+                                break;
+                            }
+                            let moved = (q1 - q).length().max(1e-12);
+                            dz *= (step / moved).clamp(0.25, 4.0);
+                            (z, q) = (z1, q1);
+                        }
                     }
                 }
                 out
@@ -294,14 +353,16 @@ impl Tsdf {
         keys
     }
 
-    /// Writes an analytic signed distance field `f` (scene units, negative inside) into the
-    /// voxels of `[lo, hi]`: each voxel within the truncation band gets `f` at its position
-    /// (`voxel index * voxel_size`), the weight `weight` and a grey colour; blocks with no
+    /// Writes an analytic signed distance field `f` (world units, negative inside) into the
+    /// voxels of the grid box `[lo, hi]` (grid coordinates; the world box where the grid
+    /// is uniform): each voxel within the truncation band gets `f` at its world position
+    /// (in grid units: divided by the local scale), the weight `weight` and a grey colour; blocks with no
     /// voxel in the band are not allocated. For tests and benchmarks of meshing without
     /// cameras. Fails without changing the volume past the block budget.
     pub fn fill_sdf(&mut self, lo: Vec3, hi: Vec3, f: impl Fn(Vec3) -> f32, weight: f32) -> Result<()> {
         let vs = self.config.voxel_size;
         let tr = self.config.truncation;
+        let space = self.config.space;
         let (glo, ghi) = ((lo / vs).floor().as_ivec3(), (hi / vs).ceil().as_ivec3());
         let (blo, bhi) = (Tsdf::split(glo).0, Tsdf::split(ghi).0);
         let mut filled = vec![];
@@ -315,7 +376,8 @@ impl Tsdf {
                         for y in 0..BLOCK {
                             for x in 0..BLOCK {
                                 let g = key * BLOCK + IVec3::new(x, y, z);
-                                let d = f(g.as_vec3() * vs);
+                                let q = g.as_vec3() * vs;
+                                let d = f(space.to_world(q)) / space.scale_at(q);
                                 if d.abs() < tr {
                                     let i = VoxelBlock::index(x, y, z);
                                     b.sdf[i] = d;
@@ -421,9 +483,24 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
     let az = cam.rotation * Vec3::new(0.0, 0.0, vs);
     let (w, h) = (cam.width as i32, cam.height as i32);
     let last = (w * h - 1) as usize;
+    // Where the grid is warped, positions are mapped voxel by voxel and distances are
+    // divided by the local scale (grid units, see `GridSpace`).
+    let space = cfg.space;
+    let warped = !space.is_identity_on(base.as_vec3() * vs, (base + IVec3::splat(BLOCK - 1)).as_vec3() * vs);
+    let mut inv_scale = [1f32; 8];
     for lz in 0..BLOCK {
         for ly in 0..BLOCK {
             let row = origin + ay * ly as f32 + az * lz as f32;
+            let mut cam_pos = [Vec3::ZERO; 8];
+            for lx in 0..8 {
+                cam_pos[lx] = if warped {
+                    let q = (base + IVec3::new(lx as i32, ly, lz)).as_vec3() * vs;
+                    inv_scale[lx] = 1.0 / space.scale_at(q);
+                    cam.to_camera(space.to_world(q))
+                } else {
+                    row + ax * lx as f32
+                };
+            }
             // Pass 1, branch free over the 8 voxels of the row (vectorised): project,
             // fetch the nearest pixel's depth, classify.
             let mut pz = [0f32; 8];
@@ -434,7 +511,7 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
             let mut dn = [0f32; 8];
             let mut rl = [0f32; 8];
             for lx in 0..8 {
-                let p = row + ax * lx as f32;
+                let p = cam_pos[lx];
                 let front = p.z > 1e-6;
                 let inv_z = 1.0 / p.z.max(1e-6);
                 let (xn, yn) = (p.x * inv_z, p.y * inv_z);
@@ -450,7 +527,7 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 vv[lx] = v;
                 pix[lx] = idx;
                 dn[lx] = d;
-                rl[lx] = (1.0 + xn * xn + yn * yn).sqrt();
+                rl[lx] = (1.0 + xn * xn + yn * yn).sqrt() * inv_scale[lx];
                 ok[lx] = inside && ctx.valid(d);
             }
             // Pass 2: update the voxels that saw a valid depth.
@@ -458,9 +535,11 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 if !ok[lx] {
                     continue;
                 }
+                // `ray_len` converts a z difference into a grid-unit distance along the ray.
                 let (ray_len, d_near) = (rl[lx], dn[lx]);
-                // Bilinear moves the depth by at most `trunc`: decide what we can from the
-                // nearest pixel and interpolate only inside the band.
+                // Bilinear moves the depth by at most `trunc` (so the grid distance by at
+                // most `trunc * ray_len`): decide what we can from the nearest pixel and
+                // interpolate only inside the band.
                 let sdf_near = (d_near - pz[lx]) * ray_len;
                 if sdf_near < -trunc - trunc * ray_len {
                     continue;
@@ -530,6 +609,7 @@ mod tests {
             depth_max: 5.0,
             max_blocks: 10_000,
             sampling: DepthSampling::Nearest,
+            space: GridSpace::Uniform,
         };
         let mut t = Tsdf::new(cfg).unwrap();
         let depth = vec![2.0f32; 32 * 32];
@@ -544,8 +624,16 @@ mod tests {
 
     #[test]
     fn budget_error_leaves_volume_untouched() {
-        let cfg =
-            TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks: 3, sampling: DepthSampling::Nearest };
+        let cfg = TsdfConfig {
+            voxel_size: 0.05,
+            truncation: 0.2,
+            max_weight: 10.0,
+            depth_min: 0.0,
+            depth_max: 5.0,
+            max_blocks: 3,
+            sampling: DepthSampling::Nearest,
+            space: GridSpace::Uniform,
+        };
         let mut t = Tsdf::new(cfg).unwrap();
         let e = t.integrate(&cam(), &vec![2.0f32; 32 * 32], None).unwrap_err();
         assert!(matches!(e, Error::BlockBudget { .. }), "{e}");

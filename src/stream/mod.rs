@@ -8,9 +8,11 @@ pub mod mcap_read;
 pub mod messages;
 pub mod pipeline;
 pub mod proto;
+pub mod roi;
 mod session;
 pub mod sources;
 
+pub use roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 pub use session::{MinWeight, Reconstructor, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
 
 use crate::scene::GaussianScene;

@@ -112,6 +112,9 @@ pub struct PipelineConfig {
     pub session: Option<SessionConfig>,
     /// Applied to a derived configuration (CLI overrides).
     pub adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
+    /// How a derived configuration chooses its region of interest and background (from
+    /// the first view: see [`SessionConfig::for_first_view`]).
+    pub bounds: super::BoundsPolicy,
     pub render: RenderSettings,
     /// Views held while no scene has arrived (beyond that they are rejected).
     pub hold_views: usize,
@@ -132,6 +135,7 @@ impl Default for PipelineConfig {
         PipelineConfig {
             session: None,
             adjust: Box::new(|_| {}),
+            bounds: Default::default(),
             render: RenderSettings::default(),
             hold_views: 64,
             record: None,
@@ -166,7 +170,7 @@ pub fn run(
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
     let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
-    let PipelineConfig { session, adjust, render: rs, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
+    let PipelineConfig { session, adjust, bounds, render: rs, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
     let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
         if let Some(c) = n {
             c.fetch_add(1, Ordering::SeqCst);
@@ -176,7 +180,7 @@ pub fn run(
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
         let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, rs, hold_views, record));
-        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, wants));
+        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, bounds, wants));
         // Sinks on this thread.
         let mut report = PipelineReport::default();
         let mut sink_err = None;
@@ -330,10 +334,12 @@ fn fusion_stage(
     tx: Sender<std::result::Result<FusedStep, (u64, String)>>,
     mut config: Option<SessionConfig>,
     adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
+    bounds: super::BoundsPolicy,
     wants: Wants,
 ) -> Result<FusionOutcome> {
     let mut session: Option<Reconstructor> = None;
     let mut tracker: Option<DeltaTracker> = None;
+    let mut pending_scene: Option<Arc<GaussianScene>> = None;
     let new_tracker = |c: &SessionConfig| {
         wants.delta.map(|(t, k)| {
             let mut t = t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
@@ -346,43 +352,43 @@ fn fusion_stage(
     for item in rx.iter() {
         match item {
             Fused::Scene(s) => {
+                // The volume is made at the first view (its camera says where to look);
+                // until then the newest scene waits.
+                if let Some(sess) = session.as_mut() {
+                    if sess.config().scene_update == super::SceneUpdate::Reset && sess.views() > 0 {
+                        sess.reset_volume()?;
+                        // Every published region must be compared (and removed if empty).
+                        if let Some(t) = tracker.as_mut() {
+                            t.invalidate_all();
+                        }
+                    }
+                    // The priors stage renders from the scene; the network also needs it
+                    // (its 3-D tokens), so only then does the session keep a copy.
+                    if matches!(sess.config().depth, crate::depth::DepthMode::Model(_)) {
+                        sess.set_scene((*s).clone());
+                    }
+                }
+                pending_scene = Some(s);
+            }
+            Fused::View(v, render_ms) => {
                 if session.is_none() {
-                    let cfg = match config.take() {
+                    let c = match config.take() {
                         Some(c) => c,
                         None => {
-                            let mut c = SessionConfig::for_scene(&s, &[]);
+                            let mut c = SessionConfig::for_first_view(pending_scene.as_deref(), &v.camera, v.priors.as_ref(), &bounds);
                             adjust(&mut c);
                             c
                         }
                     };
-                    tracing::info!("{}", super::describe_settings(&s, &cfg));
-                    tracker = new_tracker(&cfg);
-                    session = Some(Reconstructor::new(cfg)?);
-                } else if let Some(sess) = session.as_mut()
-                    && sess.config().scene_update == super::SceneUpdate::Reset
-                    && sess.views() > 0
-                {
-                    sess.reset_volume()?;
-                    // Every published region must be compared (and removed if empty).
-                    if let Some(t) = tracker.as_mut() {
-                        t.invalidate_all();
-                    }
-                }
-                // The priors stage renders from the scene; the network also needs it (its
-                // 3-D tokens), so only then does the session keep a copy.
-                if let Some(sess) = session.as_mut()
-                    && matches!(sess.config().depth, crate::depth::DepthMode::Model(_))
-                {
-                    sess.set_scene((*s).clone());
-                }
-            }
-            Fused::View(v, render_ms) => {
-                if session.is_none() {
-                    // Views that carry their own priors may come without a scene.
-                    let mut c = config.take().unwrap_or_else(|| default_config_for_view(&v));
-                    adjust(&mut c);
+                    tracing::info!("{}", super::describe_settings(&c));
                     tracker = new_tracker(&c);
-                    session = Some(Reconstructor::new(c)?);
+                    let mut sess = Reconstructor::new(c)?;
+                    if let Some(s) = pending_scene.as_ref()
+                        && matches!(sess.config().depth, crate::depth::DepthMode::Model(_))
+                    {
+                        sess.set_scene((**s).clone());
+                    }
+                    session = Some(sess);
                 }
                 let sess = session.as_mut().expect("created above");
                 match push(sess, tracker.as_mut(), v, render_ms, &tx, wants.mesh) {
@@ -397,22 +403,6 @@ fn fusion_stage(
         }
     }
     Ok((session, tracker, None))
-}
-
-/// Settings for a stream without a scene: sized from the first view's depth range.
-fn default_config_for_view(v: &ViewFrame) -> SessionConfig {
-    let p = v.priors.as_ref().expect("only views with priors come without a scene");
-    let far = p.depth_median.iter().copied().fold(0f32, f32::max).max(1e-3);
-    let extent = far; // a view's depth range bounds the visible extent
-    let tsdf = crate::fusion::TsdfConfig::for_extent(extent, 2.0 * far);
-    SessionConfig {
-        mesh: crate::fusion::MeshSettings::for_truncation(tsdf.truncation),
-        tsdf,
-        min_weight: super::MinWeight::Auto,
-        render: RenderSettings::default(),
-        depth: Default::default(),
-        scene_update: Default::default(),
-    }
 }
 
 /// Integrates one view and hands the step on. `Ok(false)` when the consumer is gone;

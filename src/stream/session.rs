@@ -2,6 +2,7 @@
 //! integrates one view at a time. Every source (internal renderer, replay, live stream)
 //! goes through [`Reconstructor::push_view`].
 
+use super::roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 use crate::camera::Camera;
 use crate::depth::DepthMode;
 use crate::error::{Error, Result};
@@ -58,19 +59,42 @@ pub struct SessionConfig {
     pub render: RenderSettings,
     pub depth: DepthMode,
     pub scene_update: SceneUpdate,
+    /// Where full resolution goes, and what the grid does outside it (`tsdf.space` is
+    /// derived from these).
+    pub roi: RegionOfInterest,
+    pub background: Background,
 }
 
 impl SessionConfig {
-    /// Defaults derived from the scene's robust bounds and the cameras: voxel = extent /
-    /// 512, truncation 4 voxels, depth range up to the farthest camera-to-bounds distance.
+    /// Defaults for a batch of known cameras: the region of interest where they look
+    /// ([`RegionOfInterest::choose`] with the default policy) and a contracted
+    /// background; see [`SessionConfig::for_region`].
     pub fn for_scene(scene: &GaussianScene, cameras: &[Camera]) -> Self {
-        let (lo, hi) = scene.robust_bounds(0.01);
-        let extent = (hi - lo).max_element().max(1e-6);
-        let centre = (lo + hi) * 0.5;
-        let radius = (hi - lo).length() * 0.5;
+        let policy = BoundsPolicy::default();
+        let roi = RegionOfInterest::choose(scene, cameras, &policy, &RenderSettings::default());
+        Self::for_region(roi, policy.background, Some(scene), cameras)
+    }
+
+    /// Settings for region `roi`: voxel = its extent / 512, truncation 4 voxels, the
+    /// grid space of `background`; depths reach as far as the background is kept
+    /// (unbounded when contracted; the farthest camera-to-box distance otherwise, the
+    /// box being the region with `Drop`, the region and the Gaussians' bounds with `Keep`).
+    pub fn for_region(roi: RegionOfInterest, background: Background, scene: Option<&GaussianScene>, cameras: &[Camera]) -> Self {
+        let extent = roi.extent().max(1e-6);
+        let (mut lo, mut hi) = (roi.lo, roi.hi);
+        if let (Background::Keep, Some(s)) = (background, scene) {
+            let (a, b) = s.robust_bounds(0.01);
+            (lo, hi) = (lo.min(a), hi.max(b));
+        }
+        let (centre, radius) = ((lo + hi) * 0.5, (hi - lo).length() * 0.5);
         let far = cameras.iter().map(|c| (c.centre() - centre).length() + radius).fold(0f32, f32::max);
-        let far = if far > 0.0 { far * 1.05 } else { 100.0 * extent };
-        let tsdf = TsdfConfig::for_extent(extent, far);
+        let far = match background {
+            Background::Coarse => f32::INFINITY,
+            _ if far > 0.0 => far * 1.05,
+            _ => 100.0 * extent,
+        };
+        let mut tsdf = TsdfConfig::for_extent(extent, far);
+        tsdf.space = roi.grid_space(background);
         SessionConfig {
             mesh: MeshSettings::for_truncation(tsdf.truncation),
             min_weight: MinWeight::Auto,
@@ -78,7 +102,30 @@ impl SessionConfig {
             render: RenderSettings::default(),
             depth: DepthMode::default(),
             scene_update: SceneUpdate::default(),
+            roi,
+            background,
         }
+    }
+
+    /// Settings for a live stream, made when its first view arrives (the only camera
+    /// known then): the region given or from the Gaussians when `policy` says so, else
+    /// from that view's priors ([`RegionOfInterest::from_view`]), else the Gaussians,
+    /// else the view's depth range. The region is never re-derived afterwards, so
+    /// nothing integrated is discarded.
+    pub fn for_first_view(scene: Option<&GaussianScene>, camera: &Camera, priors: Option<&RenderOutput>, policy: &BoundsPolicy) -> Self {
+        let from_view = || priors.and_then(|p| RegionOfInterest::from_view(camera, &p.depth_median, &p.mask));
+        let roi = match (policy.given, policy.from, scene) {
+            (Some((lo, hi)), _, _) => Some(RegionOfInterest { lo, hi, source: super::roi::RoiSource::Given }),
+            (None, BoundsFrom::Gaussians, Some(s)) => Some(RegionOfInterest::from_gaussians(s, "--bounds-from gaussians")),
+            _ => from_view(),
+        };
+        let roi = roi.or_else(|| scene.map(|s| RegionOfInterest::from_gaussians(s, "the first view sees no surface near its image centre")));
+        let roi = roi.unwrap_or_else(|| {
+            let far = priors.map_or(0.0, |p| p.depth_median.iter().copied().filter(|d| d.is_finite()).fold(0f32, f32::max)).max(1e-3);
+            let c = camera.to_world(Vec3::new(0.0, 0.0, 0.5 * far));
+            RegionOfInterest { lo: c - Vec3::splat(0.5 * far), hi: c + Vec3::splat(0.5 * far), source: super::roi::RoiSource::DepthRange }
+        });
+        Self::for_region(roi, policy.background, scene, std::slice::from_ref(camera))
     }
 }
 
@@ -350,17 +397,19 @@ impl Reconstructor {
     }
 }
 
-/// A one-line description of the volume settings, for users to check bounds and sizes.
-pub fn describe_settings(scene: &GaussianScene, cfg: &SessionConfig) -> String {
-    let (lo, hi) = scene.robust_bounds(0.01);
+/// A description of the volume settings, for users to check bounds and sizes: the
+/// region of interest and its origin, then the grid.
+pub fn describe_settings(cfg: &SessionConfig) -> String {
     let t = &cfg.tsdf;
-    let fmt = |v: Vec3| format!("[{:.4}, {:.4}, {:.4}]", v.x, v.y, v.z);
+    let background = match t.space {
+        crate::fusion::GridSpace::Uniform => "kept at full resolution (one uniform grid)",
+        crate::fusion::GridSpace::Contracted { .. } => "coarse (contracted grid: the voxel grows with distance outside the region)",
+        crate::fusion::GridSpace::Cropped { .. } => "dropped (nothing outside the region is integrated)",
+    };
     format!(
-        "scene bounds (1%-trimmed) {} .. {} (extent {:.4}); voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, \
-         max weight {}, min mesh weight {:?}, block budget {} ({:.0} MiB)",
-        fmt(lo),
-        fmt(hi),
-        (hi - lo).max_element(),
+        "{}\nbackground {background}; voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
+         block budget {} ({:.0} MiB)",
+        cfg.roi.describe(),
         t.voxel_size,
         t.truncation,
         t.depth_min,

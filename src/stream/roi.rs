@@ -1,0 +1,295 @@
+//! The region of interest: where the cameras look, meshed at full resolution; and what
+//! happens to everything outside it (the background).
+//!
+//! Real captures have Gaussians far beyond the object (walls, sky, floaters), so the
+//! robust bounds of all Gaussians are a poor guide to where detail is wanted. By default
+//! the region comes from the cameras: if their optical axes converge
+//! ([`AxesFocus::converges`]), it is the box around the surfaces they see near their
+//! image centres (median depth of a low-resolution render, the central half of each
+//! image); if they face outward (a room scanned from inside) or see nothing there, the
+//! Gaussians' 1 %-trimmed bounds. The voxel is `extent / 512` of the region, and
+//! [`Background`] says what the grid does outside it.
+
+use crate::camera::{AxesFocus, Camera, optical_axes_focus};
+use crate::fusion::GridSpace;
+use crate::render::{RenderSettings, render};
+use crate::scene::GaussianScene;
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// Which evidence the region of interest comes from (`--bounds-from`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BoundsFrom {
+    /// The cameras when their axes converge and they see surfaces, else the Gaussians.
+    #[default]
+    Auto,
+    /// The cameras; falls back to the Gaussians (saying why) only when the cameras see
+    /// no surface near their image centres.
+    Cameras,
+    /// The Gaussians' 1 %-trimmed bounds.
+    Gaussians,
+}
+
+/// What the volume does outside the region of interest (`--background`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Background {
+    /// One resolution everywhere: the background at full resolution (memory grows with
+    /// it; the block budget may stop the run).
+    Keep,
+    /// A contracted grid ([`GridSpace::Contracted`]): full resolution inside, the voxel
+    /// growing with distance outside, everything meshed in one seamless grid.
+    #[default]
+    Coarse,
+    /// Nothing outside the region is integrated or meshed.
+    Drop,
+}
+
+/// How a session chooses its region: `given` (`--bounds`) wins over `from`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BoundsPolicy {
+    pub from: BoundsFrom,
+    pub given: Option<(Vec3, Vec3)>,
+    pub background: Background,
+}
+
+/// Where a region of interest came from, for the user to check.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RoiSource {
+    /// `--bounds`.
+    Given,
+    /// The cameras: where their axes meet, and the surface points seen near the image
+    /// centres.
+    Cameras { focus: Vec3, cameras: usize, points: usize },
+    /// The first view of a live stream (the only camera known when the volume is made).
+    FirstView { camera: String, points: usize },
+    /// The Gaussians' trimmed bounds, and why the cameras were not used.
+    Gaussians { reason: String },
+    /// The first view's depth range (a stream without a scene whose view shows no
+    /// surface near its centre).
+    DepthRange,
+}
+
+/// An axis-aligned box, scene units, with its origin.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RegionOfInterest {
+    pub lo: Vec3,
+    pub hi: Vec3,
+    pub source: RoiSource,
+}
+
+/// Fewer surface points than this and the cameras are not trusted.
+const MIN_POINTS: usize = 64;
+/// Renders for the region use at most this many cameras, at most this many pixels a side.
+const MAX_CAMERAS: usize = 32;
+const MAX_SIDE: u32 = 96;
+
+impl RegionOfInterest {
+    /// Longest side (scene units).
+    pub fn extent(&self) -> f32 {
+        (self.hi - self.lo).max_element()
+    }
+
+    pub fn centre(&self) -> Vec3 {
+        (self.lo + self.hi) * 0.5
+    }
+
+    /// The grid space for `background`: a contracted grid is centred on the region with
+    /// the half of its longest side as radius (a cube of full resolution that holds the
+    /// box).
+    pub fn grid_space(&self, background: Background) -> GridSpace {
+        match background {
+            Background::Keep => GridSpace::Uniform,
+            Background::Coarse => GridSpace::Contracted { centre: self.centre(), radius: 0.5 * self.extent().max(1e-6) },
+            Background::Drop => GridSpace::Cropped { lo: self.lo, hi: self.hi },
+        }
+    }
+
+    /// One line: the box, its extent and where it came from.
+    pub fn describe(&self) -> String {
+        let f = |v: Vec3| format!("[{:.4}, {:.4}, {:.4}]", v.x, v.y, v.z);
+        let why = match &self.source {
+            RoiSource::Given => "given by --bounds".to_string(),
+            RoiSource::Cameras { focus, cameras, points } => {
+                format!("from the cameras: {cameras} optical axes converge at {}, box of {points} surface points seen near the image centres", f(*focus))
+            }
+            RoiSource::FirstView { camera, points } => format!("from the first view '{camera}': {points} surface points near its image centre"),
+            RoiSource::Gaussians { reason } => format!("the Gaussians' 1%-trimmed bounds ({reason})"),
+            RoiSource::DepthRange => "the first view's depth range (no surface near its image centre)".into(),
+        };
+        format!("region of interest {} .. {} (extent {:.4}), {why}", f(self.lo), f(self.hi), self.extent())
+    }
+
+    /// The Gaussians' 1 %-trimmed bounds.
+    pub fn from_gaussians(scene: &GaussianScene, reason: impl Into<String>) -> Self {
+        let (lo, hi) = scene.robust_bounds(0.01);
+        RegionOfInterest { lo, hi, source: RoiSource::Gaussians { reason: reason.into() } }
+    }
+
+    /// The region for a batch of known cameras, following `policy`.
+    pub fn choose(scene: &GaussianScene, cameras: &[Camera], policy: &BoundsPolicy, render: &RenderSettings) -> Self {
+        if let Some((lo, hi)) = policy.given {
+            return RegionOfInterest { lo, hi, source: RoiSource::Given };
+        }
+        match policy.from {
+            BoundsFrom::Gaussians => Self::from_gaussians(scene, "--bounds-from gaussians"),
+            BoundsFrom::Cameras => Self::from_cameras(scene, cameras, render, false).unwrap_or_else(|why| Self::from_gaussians(scene, why)),
+            BoundsFrom::Auto => Self::from_cameras(scene, cameras, render, true).unwrap_or_else(|why| Self::from_gaussians(scene, why)),
+        }
+    }
+
+    /// The box of the median-depth surfaces the cameras see near their image centres
+    /// (at most 32 cameras, rendered at most 96 px a side). With `need_convergence`,
+    /// cameras whose axes do not meet in front of them are refused. `Err` says why the
+    /// cameras were not used.
+    pub fn from_cameras(scene: &GaussianScene, cameras: &[Camera], settings: &RenderSettings, need_convergence: bool) -> Result<Self, String> {
+        let Some(focus) = optical_axes_focus(cameras) else {
+            return Err("no cameras".into());
+        };
+        if need_convergence && !focus.converges() {
+            return Err(outward_reason(&focus));
+        }
+        let step = cameras.len().div_ceil(MAX_CAMERAS).max(1);
+        let points: Vec<Vec3> = cameras
+            .par_iter()
+            .step_by(step)
+            .flat_map_iter(|cam| {
+                let small = downsized(cam);
+                let r = render(scene, &small, settings);
+                central_surface_points(&small, &r.depth_median, &r.mask)
+            })
+            .collect();
+        let (lo, hi) =
+            robust_box(&points, focus.point).ok_or_else(|| format!("the cameras see only {} surface points near their image centres", points.len()))?;
+        Ok(RegionOfInterest { lo, hi, source: RoiSource::Cameras { focus: focus.point, cameras: focus.cameras, points: points.len() } })
+    }
+
+    /// The region for a live stream's first view (its camera and median depth, `0` =
+    /// none): the box of its central surface points, grown to a cube of its longest
+    /// side that extends behind the surface (a single view sees only the front of an
+    /// object, which is about as deep as it is wide). `None` when it sees too little.
+    pub fn from_view(camera: &Camera, depth: &[f32], mask: &[bool]) -> Option<Self> {
+        let points = central_surface_points(camera, depth, mask);
+        let (lo, hi) = robust_box(&points, camera.centre())?;
+        let side = (hi - lo).max_element();
+        let forward = (camera.rotation.transpose() * Vec3::Z).normalize();
+        let centre = (lo + hi) * 0.5 + forward * (0.5 * side - 0.5 * (hi - lo).dot(forward.abs()));
+        Some(RegionOfInterest {
+            lo: centre - Vec3::splat(0.5 * side),
+            hi: centre + Vec3::splat(0.5 * side),
+            source: RoiSource::FirstView { camera: camera.name.clone(), points: points.len() },
+        })
+    }
+}
+
+fn outward_reason(f: &AxesFocus) -> String {
+    if f.cameras < 2 {
+        return "one camera: no convergence point".into();
+    }
+    format!(
+        "the cameras face outward: their axes' meeting point is in front of {:.0}% of them and missed by {:.3} (median distance {:.3})",
+        100.0 * f.in_front,
+        f.rms_miss,
+        f.median_distance
+    )
+}
+
+/// `camera` at most [`MAX_SIDE`] pixels a side (same field of view).
+fn downsized(camera: &Camera) -> Camera {
+    let s = (MAX_SIDE as f32 / camera.width.max(camera.height) as f32).min(1.0);
+    let (w, h) = (((camera.width as f32 * s).round() as u32).max(1), ((camera.height as f32 * s).round() as u32).max(1));
+    camera.resized(w, h)
+}
+
+/// World points of the valid depths in the central half of the image (`H x W` maps).
+fn central_surface_points(camera: &Camera, depth: &[f32], mask: &[bool]) -> Vec<Vec3> {
+    let (w, h) = (camera.width as usize, camera.height as usize);
+    if depth.len() != w * h || mask.len() != w * h {
+        return vec![];
+    }
+    let mut out = Vec::new();
+    for y in h / 4..(3 * h).div_ceil(4) {
+        for x in w / 4..(3 * w).div_ceil(4) {
+            let d = depth[y * w + x];
+            if mask[y * w + x] && d.is_finite() && d > 0.0 {
+                out.push(camera.to_world(camera.ray_cam(x as f32 + 0.5, y as f32 + 0.5) * d));
+            }
+        }
+    }
+    out
+}
+
+/// The box of `points` that ignores the far background and stray points: points more
+/// than 4 median distances from `anchor` are dropped, then each axis spans its 1st to
+/// 99th percentile, grown by 5 % of the longest side on every side.
+fn robust_box(points: &[Vec3], anchor: Vec3) -> Option<(Vec3, Vec3)> {
+    if points.len() < MIN_POINTS {
+        return None;
+    }
+    let mut dist: Vec<f32> = points.iter().map(|p| (*p - anchor).length()).collect();
+    let k = dist.len() / 2;
+    let median = *dist.select_nth_unstable_by(k, f32::total_cmp).1;
+    let near: Vec<Vec3> = points.iter().copied().filter(|p| (*p - anchor).length() <= 4.0 * median).collect();
+    if near.len() < MIN_POINTS {
+        return None;
+    }
+    let n = near.len();
+    let (k_lo, k_hi) = (n / 100, n - 1 - n / 100);
+    let mut lo = Vec3::ZERO;
+    let mut hi = Vec3::ZERO;
+    for axis in 0..3 {
+        let mut v: Vec<f32> = near.iter().map(|p| p[axis]).collect();
+        lo[axis] = *v.select_nth_unstable_by(k_lo, f32::total_cmp).1;
+        hi[axis] = *v.select_nth_unstable_by(k_hi, f32::total_cmp).1;
+    }
+    let margin = 0.05 * (hi - lo).max_element().max(1e-6);
+    Some((lo - Vec3::splat(margin), hi + Vec3::splat(margin)))
+}
+
+/// Parses `--bounds MIN..MAX`: `x,y,z..x,y,z` (scene units).
+pub fn parse_bounds(s: &str) -> Result<(Vec3, Vec3), String> {
+    let (a, b) = s.split_once("..").ok_or_else(|| format!("--bounds {s}: expected MIN..MAX, e.g. -1,-1,-1..1,1,1"))?;
+    let v = |t: &str| -> Result<Vec3, String> {
+        let c: Vec<&str> = t.split(',').map(str::trim).collect();
+        if c.len() != 3 {
+            return Err(format!("--bounds {s}: '{t}' needs three comma-separated numbers"));
+        }
+        let mut out = [0f32; 3];
+        for (o, x) in out.iter_mut().zip(&c) {
+            *o = x.parse::<f32>().map_err(|e| format!("--bounds {s}: '{x}': {e}"))?;
+            if !o.is_finite() {
+                return Err(format!("--bounds {s}: '{x}' is not finite"));
+            }
+        }
+        Ok(Vec3::from(out))
+    };
+    let (lo, hi) = (v(a)?, v(b)?);
+    if !hi.cmpgt(lo).all() {
+        return Err(format!("--bounds {s}: MIN must be below MAX on every axis"));
+    }
+    Ok((lo, hi))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounds_parse_and_errors_name_the_token() {
+        assert_eq!(parse_bounds("-1,-2,-3..1,2,3").unwrap(), (Vec3::new(-1.0, -2.0, -3.0), Vec3::new(1.0, 2.0, 3.0)));
+        assert!(parse_bounds("1,2,3").unwrap_err().contains("MIN..MAX"));
+        assert!(parse_bounds("0,0..1,1,1").unwrap_err().contains("'0,0'"));
+        assert!(parse_bounds("0,0,x..1,1,1").unwrap_err().contains("'x'"));
+        assert!(parse_bounds("0,0,0..1,-1,1").unwrap_err().contains("below"));
+        assert!(parse_bounds("0,0,0..1,inf,1").unwrap_err().contains("finite"));
+    }
+
+    #[test]
+    fn the_robust_box_ignores_a_far_background() {
+        let mut pts: Vec<Vec3> = (0..1000).map(|i| Vec3::new((i % 10) as f32 * 0.1, ((i / 10) % 10) as f32 * 0.1, (i / 100) as f32 * 0.1)).collect();
+        // 20 % of the points on a wall 100 units away.
+        pts.extend((0..250).map(|i| Vec3::new(i as f32, 0.0, 100.0)));
+        let (lo, hi) = robust_box(&pts, Vec3::splat(0.45)).unwrap();
+        assert!(lo.cmpge(Vec3::splat(-0.1)).all() && hi.cmple(Vec3::splat(1.0)).all(), "{lo} {hi}");
+        assert!(robust_box(&pts[..10], Vec3::ZERO).is_none());
+    }
+}

@@ -1,0 +1,203 @@
+//! Captures with a background: the region of interest comes from the cameras, the object
+//! is meshed at full resolution, and a background 100x the object's extent is meshed
+//! coarsely within the default block budget (or dropped), without costing the object
+//! accuracy.
+//!
+//! The scene is generated here: the sample object (mesh-to-splat, known geometry) inside
+//! an inward-facing box room whose side is 100 object extents, splatted the same way;
+//! 32 orbit cameras at 192x192 look at the object.
+
+use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
+use anygs2mesh::eval::{EvalReport, EvalSettings, crop_to_box, evaluate, padded_bounds};
+use anygs2mesh::fusion::{GridSpace, Mesh};
+use anygs2mesh::render::RenderSettings;
+use anygs2mesh::scene::GaussianScene;
+use anygs2mesh::stream::roi::RoiSource;
+use anygs2mesh::stream::{Background, BoundsFrom, BoundsPolicy, Reconstructor, RegionOfInterest, SessionConfig, ViewFrame};
+use anygs2mesh::synth::{self, photo};
+use glam::Vec3;
+
+struct Capture {
+    object: GaussianScene,
+    with_background: GaussianScene,
+    cameras: Vec<Camera>,
+    gt: Mesh,
+    object_extent: f32,
+}
+
+fn capture() -> Capture {
+    let s = synth::sample_scene();
+    let object = s.splats(&synth::SplatParams { count: 20_000, ..Default::default() });
+    let (lo, hi) = object.robust_bounds(0.005);
+    let object_extent = (hi - lo).max_element();
+    // The room: side 100 object extents (room_mesh has side 2 * ROOM_HALF), around the object.
+    let mut room = photo::room_mesh();
+    let k = 100.0 * object_extent / (2.0 * photo::ROOM_HALF);
+    let c = (lo + hi) * 0.5;
+    room.transform(|p| c + p * k);
+    let (_, texture) = photo::scene_textures(7);
+    let back = photo::mesh_to_splat(&room, &texture, 40_000, 11);
+    let mut with_background = object.clone();
+    with_background.means.extend(&back.means);
+    with_background.scales.extend(&back.scales);
+    with_background.rotations.extend(&back.rotations);
+    with_background.opacities.extend(&back.opacities);
+    with_background.sh.extend(&back.sh);
+    let cameras = orbit_cameras(lo, hi, &OrbitSpec { count: 32, width: 192, height: 192, ..Default::default() });
+    Capture { object, with_background, cameras, gt: s.ground_truth(192), object_extent }
+}
+
+fn reconstruct(scene: &GaussianScene, cfg: SessionConfig, cams: &[Camera]) -> (Mesh, usize) {
+    eprintln!("{}", anygs2mesh::stream::describe_settings(&cfg));
+    let mut s = Reconstructor::new(cfg).unwrap();
+    s.set_scene(scene.clone());
+    for (i, c) in cams.iter().enumerate() {
+        s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap_or_else(|e| panic!("view {i}: {e}"));
+    }
+    (s.mesh(), s.tsdf().block_count())
+}
+
+/// Chamfer and F-score of the part of `mesh` near the object (its ground truth's box,
+/// padded by 5 %).
+fn object_score(mesh: &Mesh, gt: &Mesh) -> EvalReport {
+    let (lo, hi) = padded_bounds(gt, 0.05);
+    evaluate(&crop_to_box(mesh, lo, hi), gt, &EvalSettings { samples: 100_000, threshold: 0.01, seed: 5 })
+}
+
+#[test]
+fn a_background_100x_the_object_meshes_coarsely_within_the_budget_without_costing_the_object() {
+    let cap = capture();
+    let policy = BoundsPolicy::default();
+    let render = RenderSettings::default();
+
+    // The region comes from the cameras and is about the object, not the room.
+    let roi = RegionOfInterest::choose(&cap.with_background, &cap.cameras, &policy, &render);
+    eprintln!("{}", roi.describe());
+    assert!(matches!(roi.source, RoiSource::Cameras { .. }), "{:?}", roi.source);
+    assert!(roi.extent() < 1.5 * cap.object_extent && roi.extent() > 0.8 * cap.object_extent, "extent {} vs object {}", roi.extent(), cap.object_extent);
+    let gaussian_roi = RegionOfInterest::choose(&cap.with_background, &cap.cameras, &BoundsPolicy { from: BoundsFrom::Gaussians, ..policy }, &render);
+    assert!(gaussian_roi.extent() > 50.0 * cap.object_extent, "the trimmed Gaussian bounds hold the room: {}", gaussian_roi.extent());
+
+    // Reference: the object alone, defaults.
+    let alone_cfg = SessionConfig::for_scene(&cap.object, &cap.cameras);
+    let alone_voxel = alone_cfg.tsdf.voxel_size;
+    let (alone, alone_blocks) = reconstruct(&cap.object, alone_cfg, &cap.cameras);
+    let r_alone = object_score(&alone, &cap.gt);
+
+    // With the room, defaults: coarse background, default block budget.
+    let cfg = SessionConfig::for_scene(&cap.with_background, &cap.cameras);
+    assert!(matches!(cfg.tsdf.space, GridSpace::Contracted { .. }));
+    assert!(cfg.tsdf.voxel_size < 1.2 * alone_voxel, "full resolution on the object: voxel {} vs {alone_voxel}", cfg.tsdf.voxel_size);
+    let budget = cfg.tsdf.max_blocks;
+    let (lo, hi) = (cfg.roi.lo, cfg.roi.hi);
+    let (mesh, blocks) = reconstruct(&cap.with_background, cfg, &cap.cameras);
+    let r = object_score(&mesh, &cap.gt);
+    let far = mesh.positions.iter().filter(|p| (**p - (lo + hi) * 0.5).abs().max_element() > 10.0 * cap.object_extent).count();
+    eprintln!(
+        "object alone: Chamfer {:.5} F {:.4} ({alone_blocks} blocks); with the room: Chamfer {:.5} F {:.4} ({blocks} blocks of {budget}, {} triangles, {far} vertices beyond 10 extents)",
+        r_alone.chamfer,
+        r_alone.fscore,
+        r.chamfer,
+        r.fscore,
+        mesh.triangles.len()
+    );
+    assert!(blocks <= budget);
+    assert!(r.chamfer <= 1.1 * r_alone.chamfer, "object Chamfer {} with the background vs {} without", r.chamfer, r_alone.chamfer);
+    assert!(r.fscore >= r_alone.fscore - 0.02, "object F-score {} vs {}", r.fscore, r_alone.fscore);
+    assert!(far > 1000, "the room is meshed (coarsely): {far} vertices far out");
+    // The room's walls are where they are: vertices beyond 10 extents lie near the walls
+    // (within a few coarse voxels).
+    let half = 50.0 * cap.object_extent;
+    let c = (cap.object.robust_bounds(0.005).0 + cap.object.robust_bounds(0.005).1) * 0.5;
+    let near_wall = mesh
+        .positions
+        .iter()
+        .filter(|p| (**p - c).abs().max_element() > 10.0 * cap.object_extent)
+        .filter(|p| {
+            let d = **p - c;
+            let floor = photo::ROOM_FLOOR * half / photo::ROOM_HALF;
+            (d.x.abs() - half).abs() < 0.1 * half
+                || (d.z.abs() - half).abs() < 0.1 * half
+                || (d.y + half).abs() < 0.1 * half
+                || (d.y - floor).abs() < 0.1 * half
+        })
+        .count();
+    assert!(near_wall as f32 > 0.9 * far as f32, "{near_wall} of {far} far vertices near the walls");
+
+    // Dropped: the object as before, nothing outside the region (plus the band).
+    let mut drop_cfg = SessionConfig::for_region(roi.clone(), Background::Drop, Some(&cap.with_background), &cap.cameras);
+    drop_cfg.depth = Default::default();
+    let margin = 2.0 * drop_cfg.tsdf.voxel_size * anygs2mesh::fusion::BLOCK as f32;
+    let (dropped, drop_blocks) = reconstruct(&cap.with_background, drop_cfg, &cap.cameras);
+    let rd = object_score(&dropped, &cap.gt);
+    eprintln!("dropped: Chamfer {:.5} F {:.4} ({drop_blocks} blocks)", rd.chamfer, rd.fscore);
+    let outside = dropped.positions.iter().filter(|p| !(p.cmpge(roi.lo - Vec3::splat(margin)).all() && p.cmple(roi.hi + Vec3::splat(margin)).all())).count();
+    assert_eq!(outside, 0, "{outside} vertices outside the region with --background drop");
+    assert!(rd.chamfer <= 1.1 * r_alone.chamfer, "dropped: object Chamfer {} vs {}", rd.chamfer, r_alone.chamfer);
+    assert!(drop_blocks < blocks);
+}
+
+#[test]
+fn keeping_the_background_at_full_resolution_exhausts_a_budget_the_coarse_grid_fits() {
+    let cap = capture();
+    let render = RenderSettings::default();
+    let roi = RegionOfInterest::choose(&cap.with_background, &cap.cameras, &BoundsPolicy::default(), &render);
+    // A budget the coarse session fits in with room to spare (twice what it needs)...
+    let cams = &cap.cameras[..8];
+    let mut coarse = SessionConfig::for_region(roi.clone(), Background::Coarse, Some(&cap.with_background), cams);
+    coarse.tsdf.max_blocks = 1 << 22;
+    let (_, needed) = reconstruct(&cap.with_background, coarse, cams);
+    // ...is exceeded by one uniform grid at the same resolution.
+    let mut keep = SessionConfig::for_region(roi, Background::Keep, Some(&cap.with_background), cams);
+    keep.tsdf.max_blocks = 2 * needed;
+    let mut s = Reconstructor::new(keep).unwrap();
+    s.set_scene(cap.with_background.clone());
+    let err = cams
+        .iter()
+        .enumerate()
+        .find_map(|(i, c)| s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).err())
+        .expect("a full-resolution background must exceed twice the coarse session's blocks");
+    assert!(err.to_string().contains("block budget"), "{err}");
+    eprintln!("coarse: {needed} blocks for 8 views; keep: {err}");
+}
+
+#[test]
+fn cameras_facing_outward_fall_back_to_the_gaussians_and_say_why() {
+    let cap = capture();
+    // Cameras at the object's centre looking out at the walls.
+    let c = (cap.object.robust_bounds(0.005).0 + cap.object.robust_bounds(0.005).1) * 0.5;
+    let cams: Vec<Camera> = (0..8)
+        .map(|i| {
+            let a = i as f32 * std::f32::consts::TAU / 8.0;
+            let forward = Vec3::new(a.cos(), 0.0, a.sin());
+            let right = Vec3::Y.cross(forward).normalize();
+            let c2w = glam::Mat3::from_cols(right, forward.cross(right), forward);
+            Camera::from_cam_to_world(format!("out{i}"), 64, 64, [40.0, 40.0, 32.0, 32.0], c2w, c + forward * 0.1)
+        })
+        .collect();
+    let roi = RegionOfInterest::choose(&cap.with_background, &cams, &BoundsPolicy::default(), &RenderSettings::default());
+    let RoiSource::Gaussians { reason } = &roi.source else { panic!("{:?}", roi.source) };
+    assert!(reason.contains("outward"), "{reason}");
+    assert!(roi.describe().contains("outward"));
+}
+
+#[test]
+fn a_live_session_takes_its_region_from_the_first_view() {
+    let cap = capture();
+    let cam = &cap.cameras[0];
+    let priors = anygs2mesh::render::render(&cap.with_background, cam, &RenderSettings::default());
+    let cfg = SessionConfig::for_first_view(Some(&cap.with_background), cam, Some(&priors), &BoundsPolicy::default());
+    eprintln!("{}", cfg.roi.describe());
+    assert!(matches!(cfg.roi.source, RoiSource::FirstView { .. }), "{:?}", cfg.roi.source);
+    let (lo, hi) = cap.object.robust_bounds(0.005);
+    let centre = (lo + hi) * 0.5;
+    assert!(cfg.roi.lo.cmple(centre).all() && cfg.roi.hi.cmpge(centre).all(), "the object's centre is inside the region");
+    assert!(cfg.roi.extent() < 2.0 * cap.object_extent, "extent {} vs object {}", cfg.roi.extent(), cap.object_extent);
+    assert!(matches!(cfg.tsdf.space, GridSpace::Contracted { .. }));
+    // --bounds wins; without a scene or a usable view the depth range sizes the volume.
+    let given = (Vec3::splat(-1.0), Vec3::splat(1.0));
+    let cfg = SessionConfig::for_first_view(None, cam, Some(&priors), &BoundsPolicy { given: Some(given), ..Default::default() });
+    assert_eq!((cfg.roi.lo, cfg.roi.hi, cfg.roi.source), (given.0, given.1, RoiSource::Given));
+    let cfg = SessionConfig::for_first_view(None, cam, None, &BoundsPolicy::default());
+    assert_eq!(cfg.roi.source, RoiSource::DepthRange);
+}
