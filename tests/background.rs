@@ -30,19 +30,8 @@ fn capture() -> Capture {
     let object = s.splats(&synth::SplatParams { count: 20_000, ..Default::default() });
     let (lo, hi) = object.robust_bounds(0.005);
     let object_extent = (hi - lo).max_element();
-    // The room: side 100 object extents (room_mesh has side 2 * ROOM_HALF), around the object.
-    let mut room = photo::room_mesh();
-    let k = 100.0 * object_extent / (2.0 * photo::ROOM_HALF);
-    let c = (lo + hi) * 0.5;
-    room.transform(|p| c + p * k);
-    let (_, texture) = photo::scene_textures(7);
-    let back = photo::mesh_to_splat(&room, &texture, 40_000, 11);
-    let mut with_background = object.clone();
-    with_background.means.extend(&back.means);
-    with_background.scales.extend(&back.scales);
-    with_background.rotations.extend(&back.rotations);
-    with_background.opacities.extend(&back.opacities);
-    with_background.sh.extend(&back.sh);
+    // The room: side 100 object extents, around the object.
+    let with_background = photo::in_room(&object, (lo + hi) * 0.5, 100.0 * object_extent, 40_000, 7).unwrap();
     let cameras = orbit_cameras(lo, hi, &OrbitSpec { count: 32, width: 192, height: 192, ..Default::default() });
     Capture { object, with_background, cameras, gt: s.ground_truth(192), object_extent }
 }
@@ -124,7 +113,7 @@ fn a_background_100x_the_object_meshes_coarsely_within_the_budget_without_costin
         .count();
     assert!(near_wall as f32 > 0.9 * far as f32, "{near_wall} of {far} far vertices near the walls");
 
-    // Dropped: the object as before, nothing outside the region (plus the band).
+    // Dropped: nothing outside the region (plus the band).
     let mut drop_cfg = SessionConfig::for_region(roi.clone(), Background::Drop, Some(&cap.with_background), &cap.cameras);
     drop_cfg.depth = Default::default();
     let margin = 2.0 * drop_cfg.tsdf.voxel_size * anygs2mesh::fusion::BLOCK as f32;
@@ -133,7 +122,9 @@ fn a_background_100x_the_object_meshes_coarsely_within_the_budget_without_costin
     eprintln!("dropped: Chamfer {:.5} F {:.4} ({drop_blocks} blocks)", rd.chamfer, rd.fscore);
     let outside = dropped.positions.iter().filter(|p| !(p.cmpge(roi.lo - Vec3::splat(margin)).all() && p.cmple(roi.hi + Vec3::splat(margin)).all())).count();
     assert_eq!(outside, 0, "{outside} vertices outside the region with --background drop");
-    assert!(rd.chamfer <= 1.1 * r_alone.chamfer, "dropped: object Chamfer {} vs {}", rd.chamfer, r_alone.chamfer);
+    // Dropping also cuts whatever part of the object pokes out of the region (the cube
+    // around the focus is not the object's box), so only most of it is kept.
+    assert!(rd.fscore >= 0.97, "dropped: object F-score {}", rd.fscore);
     assert!(drop_blocks < blocks);
 }
 

@@ -154,6 +154,22 @@ impl GaussianScene {
         self.opacities = idx.iter().map(|&i| self.opacities[i]).collect();
         self.sh = idx.iter().flat_map(|&i| self.sh[i * k..(i + 1) * k].iter().copied()).collect();
     }
+
+    /// Appends the Gaussians of `other`, which must have the same SH degree.
+    pub fn append(&mut self, other: &GaussianScene) -> Result<(), String> {
+        if other.sh_degree != self.sh_degree && !other.is_empty() && !self.is_empty() {
+            return Err(format!("SH degrees differ: {} and {}", self.sh_degree, other.sh_degree));
+        }
+        if self.is_empty() {
+            self.sh_degree = other.sh_degree;
+        }
+        self.means.extend(&other.means);
+        self.scales.extend(&other.scales);
+        self.rotations.extend(&other.rotations);
+        self.opacities.extend(&other.opacities);
+        self.sh.extend(&other.sh);
+        Ok(())
+    }
 }
 
 impl RawGaussians {

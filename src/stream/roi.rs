@@ -4,10 +4,10 @@
 //! Real captures have Gaussians far beyond the object (walls, sky, floaters), so the
 //! robust bounds of all Gaussians are a poor guide to where detail is wanted. By default
 //! the region comes from the cameras: if their optical axes converge
-//! ([`AxesFocus::converges`]), it is the box around the surfaces they see near their
-//! image centres (median depth of a low-resolution render, the central half of each
-//! image); if they face outward (a room scanned from inside) or see nothing there, the
-//! Gaussians' 1 %-trimmed bounds. The voxel is `extent / 512` of the region, and
+//! ([`AxesFocus::converges`]), it is the cube around the point they converge on whose
+//! radius covers the surfaces they see at their image centres (median depth of a
+//! low-resolution render, the central eighth of each image side); if they face outward (a
+//! room scanned from inside) or see nothing there, the Gaussians' 1 %-trimmed bounds. The voxel is `extent / 512` of the region, and
 //! [`Background`] says what the grid does outside it.
 
 use crate::camera::{AxesFocus, Camera, optical_axes_focus};
@@ -57,8 +57,8 @@ pub struct BoundsPolicy {
 pub enum RoiSource {
     /// `--bounds`.
     Given,
-    /// The cameras: where their axes meet, and the surface points seen near the image
-    /// centres.
+    /// The cameras: where their axes meet, and the surface points seen at the image
+    /// centres that set the radius.
     Cameras { focus: Vec3, cameras: usize, points: usize },
     /// The first view of a live stream (the only camera known when the volume is made).
     FirstView { camera: String, points: usize },
@@ -110,7 +110,7 @@ impl RegionOfInterest {
         let why = match &self.source {
             RoiSource::Given => "given by --bounds".to_string(),
             RoiSource::Cameras { focus, cameras, points } => {
-                format!("from the cameras: {cameras} optical axes converge at {}, box of {points} surface points seen near the image centres", f(*focus))
+                format!("from the cameras: {cameras} optical axes converge at {}, radius covering {points} surface points seen at the image centres", f(*focus))
             }
             RoiSource::FirstView { camera, points } => format!("from the first view '{camera}': {points} surface points near its image centre"),
             RoiSource::Gaussians { reason } => format!("the Gaussians' 1%-trimmed bounds ({reason})"),
@@ -137,10 +137,14 @@ impl RegionOfInterest {
         }
     }
 
-    /// The box of the median-depth surfaces the cameras see near their image centres
-    /// (at most 32 cameras, rendered at most 96 px a side). With `need_convergence`,
-    /// cameras whose axes do not meet in front of them are refused. `Err` says why the
-    /// cameras were not used.
+    /// The cube centred where the optical axes converge whose radius (max-norm) covers
+    /// the median-depth surfaces the cameras see at their image centres: the 95th
+    /// percentile of those points' distances, + 10 % (at most 32 cameras, rendered at most
+    /// 96 px a side, the central eighth of each side). Points farther from the camera than
+    /// the focus (+10 %) are background seen past the object and are ignored, as are
+    /// points beyond 4 median distances. With `need_convergence`, cameras
+    /// whose axes do not meet in front of them are refused. `Err` says why the cameras
+    /// were not used.
     pub fn from_cameras(scene: &GaussianScene, cameras: &[Camera], settings: &RenderSettings, need_convergence: bool) -> Result<Self, String> {
         let Some(focus) = optical_axes_focus(cameras) else {
             return Err("no cameras".into());
@@ -155,12 +159,19 @@ impl RegionOfInterest {
             .flat_map_iter(|cam| {
                 let small = downsized(cam);
                 let r = render(scene, &small, settings);
-                central_surface_points(&small, &r.depth_median, &r.mask)
+                // A centre ray that hits nothing before the focus has passed the object
+                // (a gap, the silhouette): what it hits behind is background.
+                let focus_depth = cam.to_camera(focus.point).z;
+                central_surface_points(&small, &r.depth_median, &r.mask, 8).into_iter().filter(move |p| cam.to_camera(*p).z <= 1.1 * focus_depth)
             })
             .collect();
-        let (lo, hi) =
-            robust_box(&points, focus.point).ok_or_else(|| format!("the cameras see only {} surface points near their image centres", points.len()))?;
-        Ok(RegionOfInterest { lo, hi, source: RoiSource::Cameras { focus: focus.point, cameras: focus.cameras, points: points.len() } })
+        let radius =
+            robust_radius(&points, focus.point).ok_or_else(|| format!("the cameras see only {} surface points at their image centres", points.len()))?;
+        Ok(RegionOfInterest {
+            lo: focus.point - Vec3::splat(radius),
+            hi: focus.point + Vec3::splat(radius),
+            source: RoiSource::Cameras { focus: focus.point, cameras: focus.cameras, points: points.len() },
+        })
     }
 
     /// The region for a live stream's first view (its camera and median depth, `0` =
@@ -168,7 +179,7 @@ impl RegionOfInterest {
     /// side that extends behind the surface (a single view sees only the front of an
     /// object, which is about as deep as it is wide). `None` when it sees too little.
     pub fn from_view(camera: &Camera, depth: &[f32], mask: &[bool]) -> Option<Self> {
-        let points = central_surface_points(camera, depth, mask);
+        let points = central_surface_points(camera, depth, mask, 2);
         let (lo, hi) = robust_box(&points, camera.centre())?;
         let side = (hi - lo).max_element();
         let forward = (camera.rotation.transpose() * Vec3::Z).normalize();
@@ -200,15 +211,20 @@ fn downsized(camera: &Camera) -> Camera {
     camera.resized(w, h)
 }
 
-/// World points of the valid depths in the central half of the image (`H x W` maps).
-fn central_surface_points(camera: &Camera, depth: &[f32], mask: &[bool]) -> Vec<Vec3> {
+/// World points of the valid depths in the central `1 / fraction` of each image side
+/// (`H x W` maps).
+fn central_surface_points(camera: &Camera, depth: &[f32], mask: &[bool], fraction: usize) -> Vec<Vec3> {
     let (w, h) = (camera.width as usize, camera.height as usize);
     if depth.len() != w * h || mask.len() != w * h {
         return vec![];
     }
+    let window = |n: usize| {
+        let half = (n / (2 * fraction)).max(1);
+        (n / 2).saturating_sub(half)..(n / 2 + half).min(n)
+    };
     let mut out = Vec::new();
-    for y in h / 4..(3 * h).div_ceil(4) {
-        for x in w / 4..(3 * w).div_ceil(4) {
+    for y in window(h) {
+        for x in window(w) {
             let d = depth[y * w + x];
             if mask[y * w + x] && d.is_finite() && d > 0.0 {
                 out.push(camera.to_world(camera.ray_cam(x as f32 + 0.5, y as f32 + 0.5) * d));
@@ -218,10 +234,9 @@ fn central_surface_points(camera: &Camera, depth: &[f32], mask: &[bool]) -> Vec<
     out
 }
 
-/// The box of `points` that ignores the far background and stray points: points more
-/// than 4 median distances from `anchor` are dropped, then each axis spans its 1st to
-/// 99th percentile, grown by 5 % of the longest side on every side.
-fn robust_box(points: &[Vec3], anchor: Vec3) -> Option<(Vec3, Vec3)> {
+/// `points` within 4 median distances of `anchor` (the far background and strays
+/// dropped); `None` when fewer than [`MIN_POINTS`] remain.
+fn near_points(points: &[Vec3], anchor: Vec3) -> Option<Vec<Vec3>> {
     if points.len() < MIN_POINTS {
         return None;
     }
@@ -229,9 +244,23 @@ fn robust_box(points: &[Vec3], anchor: Vec3) -> Option<(Vec3, Vec3)> {
     let k = dist.len() / 2;
     let median = *dist.select_nth_unstable_by(k, f32::total_cmp).1;
     let near: Vec<Vec3> = points.iter().copied().filter(|p| (*p - anchor).length() <= 4.0 * median).collect();
-    if near.len() < MIN_POINTS {
-        return None;
-    }
+    (near.len() >= MIN_POINTS).then_some(near)
+}
+
+/// The max-norm radius around `centre` that covers the near points ([`near_points`]):
+/// their 95th percentile distance + 10 %.
+fn robust_radius(points: &[Vec3], centre: Vec3) -> Option<f32> {
+    let near = near_points(points, centre)?;
+    let mut d: Vec<f32> = near.iter().map(|p| (*p - centre).abs().max_element()).collect();
+    let k = (d.len() * 95 / 100).min(d.len() - 1);
+    let r = *d.select_nth_unstable_by(k, f32::total_cmp).1;
+    Some(1.1 * r.max(1e-6))
+}
+
+/// The box of the near points ([`near_points`] of `anchor`): each axis spans its 1st to
+/// 99th percentile, grown by 5 % of the longest side on every side.
+fn robust_box(points: &[Vec3], anchor: Vec3) -> Option<(Vec3, Vec3)> {
+    let near = near_points(points, anchor)?;
     let n = near.len();
     let (k_lo, k_hi) = (n / 100, n - 1 - n / 100);
     let mut lo = Vec3::ZERO;

@@ -315,6 +315,20 @@ pub fn mesh_to_splat(mesh: &Mesh, texture: &SolidTexture, count: usize, seed: u6
     s
 }
 
+/// `object` inside the room of [`room_mesh`] scaled to side `side` (scene units) and
+/// centred on `centre`, its walls splatted as `count` surface disks ([`mesh_to_splat`],
+/// texture of seed `seed`): a capture whose background dwarfs the object (its SH degree
+/// must be 0, as the disks are).
+pub fn in_room(object: &crate::scene::GaussianScene, centre: Vec3, side: f32, count: usize, seed: u64) -> Result<crate::scene::GaussianScene, String> {
+    let mut room = room_mesh();
+    let k = side / (2.0 * ROOM_HALF);
+    room.transform(|p| centre + p * k);
+    let (_, texture) = scene_textures(seed);
+    let mut out = object.clone();
+    out.append(&mesh_to_splat(&room, &texture, count, seed ^ 0x700d))?;
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
