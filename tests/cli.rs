@@ -61,7 +61,7 @@ fn sample_render_mesh_eval() {
     let m = d.join("m.obj");
     let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "16", "--resolution", "160x160", "--depth", "expected", "-o", m.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("voxel") && err.contains("bounds"), "settings are printed: {err}");
+    assert!(err.contains("voxel") && err.contains("region of interest") && err.contains("from the cameras"), "settings are printed: {err}");
     let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
     let line = String::from_utf8_lossy(&e.stdout);
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();

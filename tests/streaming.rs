@@ -17,6 +17,14 @@ fn scene() -> GaussianScene {
     anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 12_000, ..Default::default() })
 }
 
+/// The settings a streaming session derives when `first` is its first view (the region of
+/// interest from that view's priors, as `SessionConfig::for_first_view` does), for batch
+/// sessions that must equal a stream.
+fn live_config(s: &GaussianScene, first: &Camera) -> SessionConfig {
+    let priors = render(s, first, &RenderSettings::default());
+    SessionConfig::for_first_view(Some(s), first, Some(&priors), &Default::default())
+}
+
 fn cams(s: &GaussianScene, n: usize) -> Vec<Camera> {
     let (lo, hi) = s.robust_bounds(0.005);
     orbit_cameras(lo, hi, &OrbitSpec { count: n, width: 96, height: 80, ..Default::default() })
@@ -152,7 +160,8 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
     .unwrap();
     let Input::Scene { scene: s, .. } = inputs.remove(0) else { panic!() };
     assert_eq!(cs.len(), inputs.len());
-    let mut sess = Reconstructor::new(SessionConfig::for_scene(&s, &[])).unwrap();
+    let Some(Input::View(first)) = inputs.first() else { panic!() };
+    let mut sess = Reconstructor::new(live_config(&s, &first.camera)).unwrap();
     sess.set_scene(s.clone());
     for i in inputs {
         let Input::View(v) = i else { panic!() };
@@ -574,7 +583,7 @@ fn a_killed_server_is_detected_by_its_publisher_and_its_log_replays_what_it_proc
     res.unwrap();
     let k = report.views_integrated as usize;
     assert!(k >= 3, "{k} views in the log");
-    let mut batch = Reconstructor::new(SessionConfig::for_scene(&s, &[])).unwrap();
+    let mut batch = Reconstructor::new(live_config(&s, &cs[0])).unwrap();
     batch.set_scene(s.clone());
     for (i, c) in cs.iter().take(k).enumerate() {
         batch.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
