@@ -599,19 +599,14 @@ mod tests {
         crate::camera::Camera::from_cam_to_world("t".into(), 32, 32, [32.0, 32.0, 16.0, 16.0], glam::Mat3::IDENTITY, Vec3::ZERO)
     }
 
+    /// Voxel 0.05, truncation 0.2, nearest-pixel depth, depths up to 5.
+    fn small(max_blocks: usize, space: GridSpace) -> TsdfConfig {
+        TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks, sampling: DepthSampling::Nearest, space }
+    }
+
     #[test]
     fn flat_wall_gives_signed_distances() {
-        let cfg = TsdfConfig {
-            voxel_size: 0.05,
-            truncation: 0.2,
-            max_weight: 10.0,
-            depth_min: 0.0,
-            depth_max: 5.0,
-            max_blocks: 10_000,
-            sampling: DepthSampling::Nearest,
-            space: GridSpace::Uniform,
-        };
-        let mut t = Tsdf::new(cfg).unwrap();
+        let mut t = Tsdf::new(small(10_000, GridSpace::Uniform)).unwrap();
         let depth = vec![2.0f32; 32 * 32];
         let r = t.integrate(&cam(), &depth, None).unwrap();
         assert!(r.voxels_updated > 0 && !r.dirty.is_empty());
@@ -623,18 +618,28 @@ mod tests {
     }
 
     #[test]
+    fn a_wall_in_the_contracted_part_stores_grid_unit_distances() {
+        // Region: the cube of radius 0.5 around z = 0.5; a wall at z = 3 (r = 5 radii,
+        // grid radius 2 - 1/5 = 1.8, grid z = 0.5 + 0.9 = 1.4).
+        let space = GridSpace::Contracted { centre: Vec3::new(0.0, 0.0, 0.5), radius: 0.5 };
+        let mut t = Tsdf::new(small(10_000, space)).unwrap();
+        t.integrate(&cam(), &vec![3.0f32; 32 * 32], None).unwrap();
+        // On the optical axis, the grid point 0.05 (one voxel) before the wall's image.
+        let q = Vec3::new(0.0, 0.0, 1.35);
+        let (b, l) = Tsdf::split((q / 0.05).round().as_ivec3());
+        let blk = t.block(b).expect("the wall's band is allocated");
+        let expected = (3.0 - space.to_world(q).z) / space.scale_at(q);
+        assert!(blk.weight[l] == 1.0 && (blk.sdf[l] - expected).abs() < 1e-3, "{} vs {expected}", blk.sdf[l]);
+        // The mesh of the wall is at z = 3 in the world.
+        let m = super::super::IncrementalMesher::full(&t, &super::super::MeshSettings::for_truncation(0.2)).assemble();
+        assert!(!m.positions.is_empty());
+        let off = m.positions.iter().filter(|p| p.x.abs() < 0.5 && p.y.abs() < 0.5).map(|p| (p.z - 3.0).abs()).fold(0f32, f32::max);
+        assert!(off < 0.05, "wall vertices off by {off}");
+    }
+
+    #[test]
     fn budget_error_leaves_volume_untouched() {
-        let cfg = TsdfConfig {
-            voxel_size: 0.05,
-            truncation: 0.2,
-            max_weight: 10.0,
-            depth_min: 0.0,
-            depth_max: 5.0,
-            max_blocks: 3,
-            sampling: DepthSampling::Nearest,
-            space: GridSpace::Uniform,
-        };
-        let mut t = Tsdf::new(cfg).unwrap();
+        let mut t = Tsdf::new(small(3, GridSpace::Uniform)).unwrap();
         let e = t.integrate(&cam(), &vec![2.0f32; 32 * 32], None).unwrap_err();
         assert!(matches!(e, Error::BlockBudget { .. }), "{e}");
         assert_eq!(t.block_count(), 0);
