@@ -46,41 +46,33 @@ impl GridSpace {
         matches!(self, GridSpace::Contracted { .. })
     }
 
+    /// For a point `p` (grid or world) in the contracted part: the centre, the radius, the
+    /// normalised offset `u = (p - centre) / radius` and its max-norm `|u| > 1`. `None`
+    /// where grid = world.
+    #[inline]
+    fn contracted_offset(&self, p: Vec3) -> Option<(Vec3, f32, Vec3, f32)> {
+        let GridSpace::Contracted { centre, radius } = *self else { return None };
+        let u = (p - centre) / radius;
+        let n = u.abs().max_element();
+        (n > 1.0).then_some((centre, radius, u, n))
+    }
+
     /// World position (scene units) of grid position `q`.
     #[inline]
     pub fn to_world(&self, q: Vec3) -> Vec3 {
-        match *self {
-            GridSpace::Contracted { centre, radius } => {
-                let u = (q - centre) / radius;
-                let n = u.abs().max_element();
-                if n <= 1.0 {
-                    return q;
-                }
-                let n = n.min(N_MAX);
-                // |u| = 2 - 1/r  =>  r = 1 / (2 - n); the direction u / n is kept.
-                let r = 1.0 / (2.0 - n);
-                centre + u * (radius * r / u.abs().max_element())
-            }
-            _ => q,
-        }
+        let Some((centre, radius, u, n)) = self.contracted_offset(q) else { return q };
+        // |u| = 2 - 1/r  =>  r = 1 / (2 - n); the direction u / n is kept.
+        let r = 1.0 / (2.0 - n.min(N_MAX));
+        centre + u * (radius * r / n)
     }
 
     /// Grid position of world position `x`; the inverse of [`GridSpace::to_world`]
     /// (points beyond about 10^4 radii land on the grid's outer shell).
     #[inline]
     pub fn to_grid(&self, x: Vec3) -> Vec3 {
-        match *self {
-            GridSpace::Contracted { centre, radius } => {
-                let u = (x - centre) / radius;
-                let r = u.abs().max_element();
-                if r <= 1.0 {
-                    return x;
-                }
-                let n = (2.0 - 1.0 / r).min(N_MAX);
-                centre + u * (radius * n / r)
-            }
-            _ => x,
-        }
+        let Some((centre, radius, u, r)) = self.contracted_offset(x) else { return x };
+        let n = (2.0 - 1.0 / r).min(N_MAX);
+        centre + u * (radius * n / r)
     }
 
     /// The largest world length of a unit grid step at grid position `q` (`>= 1`; 1
@@ -88,34 +80,18 @@ impl GridSpace {
     /// this, and the truncation band reaches this much farther in the world.
     #[inline]
     pub fn scale_at(&self, q: Vec3) -> f32 {
-        match *self {
-            GridSpace::Contracted { centre, radius } => {
-                let n = ((q - centre) / radius).abs().max_element();
-                if n <= 1.0 {
-                    return 1.0;
-                }
-                let r = 1.0 / (2.0 - n.min(N_MAX));
-                r * r
-            }
-            _ => 1.0,
-        }
+        let Some((_, _, _, n)) = self.contracted_offset(q) else { return 1.0 };
+        let r = 1.0 / (2.0 - n.min(N_MAX));
+        r * r
     }
 
     /// The smallest world length of a unit grid step at grid position `q` (the
     /// tangential `r / n`, `>= 1`).
     #[inline]
     pub fn min_scale_at(&self, q: Vec3) -> f32 {
-        match *self {
-            GridSpace::Contracted { centre, radius } => {
-                let n = ((q - centre) / radius).abs().max_element();
-                if n <= 1.0 {
-                    return 1.0;
-                }
-                let n = n.min(N_MAX);
-                (1.0 / (2.0 - n) / n).max(1.0)
-            }
-            _ => 1.0,
-        }
+        let Some((_, _, _, n)) = self.contracted_offset(q) else { return 1.0 };
+        let n = n.min(N_MAX);
+        (1.0 / (2.0 - n) / n).max(1.0)
     }
 
     /// Whether the grid box `[lo, hi]` lies where grid = world (so positions are affine
