@@ -9,7 +9,7 @@
 //! the same for every mode), allocated blocks and MiB, triangles, and the object's
 //! Chamfer / F-score@0.01 (mesh cropped to the ground truth's box + 5 %).
 //!
-//! Run: `cargo bench --bench background`.
+//! Run: `cargo bench --bench background` (`cargo test` runs a smoke version: 8 views at 96x96).
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::eval::{EvalSettings, crop_to_box, evaluate, padded_bounds};
@@ -69,7 +69,11 @@ fn main() {
     let extent = (hi - lo).max_element();
     let room = photo::in_room(&object, (lo + hi) * 0.5, 100.0 * extent, 40_000, 7).unwrap();
     let gt = sample.ground_truth(192);
-    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 32, width: 256, height: 256, ..Default::default() });
+    // `cargo bench` passes --bench; `cargo test --all-targets` does not: then a smoke run
+    // (8 views at 96x96) that exercises every mode quickly.
+    let full = std::env::args().any(|a| a == "--bench");
+    let (views, side) = if full { (32, 256) } else { (8, 96) };
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: side, height: side, ..Default::default() });
     let render = RenderSettings::default();
     let policy = BoundsPolicy::default();
     let roi = RegionOfInterest::choose(&room, &cams, &policy, &render);
