@@ -13,9 +13,9 @@
 
 use anygs2mesh::camera::{OrbitSpec, orbit_cameras};
 use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
-use anygs2mesh::stream::ipc::{MeshPublisher, encode_mesh};
 use anygs2mesh::stream::pipeline::{self, MeshNeed, PipelineConfig, Sink, Step};
 use anygs2mesh::stream::{Input, SessionConfig, ViewFrame};
+use anygs2mesh::transport::ipc::{MeshPublisher, encode_mesh};
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -138,7 +138,7 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
                         break;
                     }
                     if feed == Feed::Window {
-                        while i as u64 >= done_count.load(Ordering::SeqCst) + anygs2mesh::stream::ipc::WINDOW {
+                        while i as u64 >= done_count.load(Ordering::SeqCst) + anygs2mesh::transport::ipc::WINDOW {
                             std::thread::sleep(std::time::Duration::from_millis(1));
                         }
                     }
@@ -213,7 +213,7 @@ fn main() {
     println!();
     println!(
         "Throughput and latency with flow control (at most {} views in flight, as `serve` counts them) and with every view queued, deltas published, default voxel (extent/512):",
-        anygs2mesh::stream::ipc::WINDOW
+        anygs2mesh::transport::ipc::WINDOW
     );
     println!();
     println!("| resolution | feed | views | views/s | time per view (ms) | latency median (ms) | p90 (ms) | p90 / time per view |");

@@ -35,7 +35,7 @@ class ServerGone(RuntimeError):
 
 
 class FrameHeader(ctypes.Structure):
-    """Matches `anygs2mesh::stream::ipc::FrameHeader` (112 bytes, C layout)."""
+    """Matches `anygs2mesh::transport::ipc::FrameHeader` (112 bytes, C layout)."""
 
     _fields_ = [
         ("magic", ctypes.c_uint32),

@@ -46,6 +46,10 @@ pub enum Error {
     /// A peer stopped responding (no heartbeat).
     #[error("{0}")]
     PeerGone(String),
+    /// Training cannot start or go on (a run directory that holds another run, a
+    /// checkpoint that does not load, a non-finite loss, settings that train nothing).
+    #[error("training: {0}")]
+    Training(String),
     /// A pipeline stage panicked (a bug: the panic message was printed above).
     #[error("the {0} thread panicked")]
     StagePanicked(&'static str),

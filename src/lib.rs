@@ -21,9 +21,11 @@ pub mod model;
 pub mod ply;
 pub mod render;
 pub mod scene;
+pub mod sinks;
 pub mod stream;
 pub mod synth;
 pub mod train;
+pub mod transport;
 pub mod viz;
 
 pub use error::{Error, Result};

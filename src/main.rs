@@ -8,11 +8,11 @@ use anygs2mesh::eval::{EvalSettings, evaluate};
 use anygs2mesh::fusion::{DepthSampling, write_mesh};
 use anygs2mesh::render::{DepthChoice, GaussianDepth, render, write_render_outputs};
 use anygs2mesh::scene::{GaussianScene, InvalidPolicy, LoadOptions, load_scene, write_inria_ply};
-use anygs2mesh::stream::ipc::{ServeOptions, TrainerPublisher, serve};
-use anygs2mesh::stream::mcap_io::{Recorder, replay};
 use anygs2mesh::stream::pipeline::{self, MeshNeed, PipelineConfig, Sink, Step, install_ctrlc};
 use anygs2mesh::stream::{Input, SessionConfig, ViewFrame, describe_settings};
 use anygs2mesh::synth;
+use anygs2mesh::transport::ipc::{ServeOptions, TrainerPublisher, serve};
+use anygs2mesh::transport::mcap_io::{Recorder, replay};
 use anygs2mesh::viz::{RerunSink, RerunTarget};
 use anyhow::{Context, Result, bail};
 use clap::{Args, CommandFactory, FromArgMatches, Parser, Subcommand, ValueEnum};
@@ -333,6 +333,10 @@ enum GaussianDepthArg {
     Plane,
     /// The Gaussian centre's depth (gsplat's D/ED).
     Center,
+    /// Where each Gaussian's density peaks along the pixel ray (flat: the plane; round: the centre).
+    Peak,
+    /// Plane and centre both rendered; `--depth consistent` keeps, per pixel, the one more previous views confirm.
+    Either,
 }
 
 #[derive(Copy, Clone, ValueEnum)]
@@ -517,7 +521,7 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
 
 fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> SessionConfig {
     let policy = bounds_policy(f);
-    let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
+    let render = render_settings(f.gaussian_depth);
     let roi = anygs2mesh::stream::RegionOfInterest::choose(scene, cams, &policy, &render);
     let mut cfg = SessionConfig::for_region(roi, policy.background, Some(scene), cams);
     apply_overrides(f, &mut cfg);
@@ -571,14 +575,19 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     };
     let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation, fuse);
-    cfg.render.depth = gaussian_depth(f.gaussian_depth);
+    let r = render_settings(f.gaussian_depth);
+    (cfg.render.depth, cfg.render.alt_depth) = (r.depth, r.alt_depth);
 }
 
-fn gaussian_depth(g: GaussianDepthArg) -> GaussianDepth {
-    match g {
-        GaussianDepthArg::Plane => GaussianDepth::Plane,
-        GaussianDepthArg::Center => GaussianDepth::Center,
-    }
+/// The render settings of `--gaussian-depth` (the rest default).
+fn render_settings(g: GaussianDepthArg) -> anygs2mesh::render::RenderSettings {
+    let (depth, alt_depth) = match g {
+        GaussianDepthArg::Plane => (GaussianDepth::Plane, None),
+        GaussianDepthArg::Center => (GaussianDepth::Center, None),
+        GaussianDepthArg::Peak => (GaussianDepth::Peak, None),
+        GaussianDepthArg::Either => (GaussianDepth::Plane, Some(GaussianDepth::Center)),
+    };
+    anygs2mesh::render::RenderSettings { depth, alt_depth, ..Default::default() }
 }
 
 /// Builds the sinks the flags ask for (`total`: views expected, when known).
@@ -594,10 +603,10 @@ fn make_sinks(a: &SinkArgs, total: Option<u64>) -> Result<Vec<Box<dyn Sink>>> {
         sinks.push(Box::new(RerunSink::new(&RerunTarget::Spawn)?));
     }
     if let Some(name) = &a.publish_mesh {
-        sinks.push(Box::new(anygs2mesh::stream::ipc::MeshPublisher::new(name)?));
+        sinks.push(Box::new(anygs2mesh::transport::ipc::MeshPublisher::new(name)?));
     }
     if let Some(p) = &a.mesh_log {
-        sinks.push(Box::new(anygs2mesh::stream::mcap_io::MeshLog::create(p)?));
+        sinks.push(Box::new(anygs2mesh::transport::mcap_io::MeshLog::create(p)?));
     }
     sinks.push(Box::new(Progress::new(a.report_json, total)));
     Ok(sinks)
@@ -790,7 +799,7 @@ fn parse_unit(s: &str) -> std::result::Result<f32, String> {
 
 fn streaming_config(f: &FusionArgs) -> PipelineConfig {
     let f = f.clone();
-    let render = anygs2mesh::render::RenderSettings { depth: gaussian_depth(f.gaussian_depth), ..Default::default() };
+    let render = render_settings(f.gaussian_depth);
     let bounds = bounds_policy(&f);
     PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, ..Default::default() }
 }
@@ -866,7 +875,7 @@ fn run_render(a: RenderArgs) -> Result<()> {
     let scene = load(&a.scene)?;
     let cams = cameras(&a.cameras, &scene)?;
     let cam = cams.get(a.view).with_context(|| format!("--view {} but there are {} cameras", a.view, cams.len()))?;
-    let settings = anygs2mesh::render::RenderSettings { depth: gaussian_depth(a.gaussian_depth), ..Default::default() };
+    let settings = render_settings(a.gaussian_depth);
     let t = Instant::now();
     let out = render(&scene, cam, &settings);
     eprintln!(

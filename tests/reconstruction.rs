@@ -80,3 +80,25 @@ fn generated_sample_matches_its_analytic_ground_truth() {
     let creams = mesh.colors.iter().filter(|c| c[0] > 0.85 && c[1] > 0.75).count();
     assert!(reds > 1000 && creams > 1000, "{reds} red, {creams} cream vertices");
 }
+
+/// The second median depth a render can carry (`alt_depth`) is the other definition's
+/// depth of the very same Gaussian: equal, bit for bit, to a render with that definition
+/// alone, while the primary plane is unchanged; and the two definitions do differ.
+#[test]
+fn the_alternative_median_depth_is_the_other_definition_of_the_same_gaussian() {
+    use anygs2mesh::render::{GaussianDepth, RenderSettings, render};
+    let (scene, _) = load_scene(&common::data_dir().join("splats/stanford_bunny_10k.ply"), LoadOptions::default()).unwrap();
+    let (lo, hi) = scene.robust_bounds(0.005);
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 3, width: 96, height: 80, ..Default::default() });
+    for cam in &cams {
+        let s = |depth, alt_depth| RenderSettings { depth, alt_depth, ..Default::default() };
+        let both = render(&scene, cam, &s(GaussianDepth::Plane, Some(GaussianDepth::Center)));
+        let plane = render(&scene, cam, &s(GaussianDepth::Plane, None));
+        let centre = render(&scene, cam, &s(GaussianDepth::Center, None));
+        assert!(plane.depth_median_alt.is_empty() && plane.masked_alt_median().is_none());
+        assert_eq!(both.depth_median, plane.depth_median);
+        assert_eq!(both.depth_median_alt, centre.depth_median);
+        let differ = plane.depth_median.iter().zip(&centre.depth_median).filter(|(a, b)| (*a - *b).abs() > 1e-4).count();
+        assert!(differ > 100, "plane and centre depth differ at only {differ} pixels");
+    }
+}

@@ -5,10 +5,10 @@ use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::fusion::{IncrementalMesher, Mesh, read_mesh};
 use anygs2mesh::render::{RenderSettings, render};
 use anygs2mesh::scene::GaussianScene;
-use anygs2mesh::stream::ipc::{self, FrameHeader, TrainerPublisher};
-use anygs2mesh::stream::mcap_io::{Recorder, replay};
 use anygs2mesh::stream::pipeline::{self, PipelineConfig, PipelineReport, Sink};
 use anygs2mesh::stream::{Input, Reconstructor, SessionConfig, ViewFrame};
+use anygs2mesh::transport::ipc::{self, FrameHeader, TrainerPublisher};
+use anygs2mesh::transport::mcap_io::{Recorder, replay};
 use std::path::Path;
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
@@ -315,6 +315,7 @@ fn rrd_decodes_with_the_rerun_python_sdk_and_carries_the_blueprint() {
     assert_eq!(v["blueprints"], 1, "the layout travels with the recording");
     assert!(v["blueprint_entities"].as_array().unwrap().iter().any(|e| e == "/viewport"), "{}", v["blueprint_entities"]);
     assert_eq!(v["rows"]["/world/camera/rgb"], 5);
+    assert_eq!(v["rows"]["/world/region_of_interest"], 1, "the region of interest is drawn once: {}", v["rows"]);
     // Every triangle lives in exactly one region: the regions' last rows hold the mesh.
     assert_eq!(v["triangles"].as_u64().unwrap() as usize, mesh.triangles.len(), "regions: {}", v["mesh_regions"]);
 }
@@ -327,7 +328,7 @@ fn the_mesh_log_rebuilds_the_final_mesh_from_scene_updates() {
     std::fs::write(&log, b"an older log").unwrap();
     let s = scene();
     let (mesh, _) = {
-        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::stream::mcap_io::MeshLog::create(&log).unwrap())];
+        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::transport::mcap_io::MeshLog::create(&log).unwrap())];
         run_views(&s, cams(&s, 6), &mut sinks)
     };
     let bytes = std::fs::read(&log).unwrap();
@@ -339,7 +340,7 @@ fn the_mesh_log_rebuilds_the_final_mesh_from_scene_updates() {
             "/mesh" => {
                 assert_eq!(m.channel.schema.as_ref().unwrap().name, "foxglove.SceneUpdate");
                 updates += 1;
-                let (deleted, entities) = anygs2mesh::stream::messages::decode_mesh_update(&m.data).unwrap();
+                let (deleted, entities) = anygs2mesh::transport::messages::decode_mesh_update(&m.data).unwrap();
                 let key = |id: &str| {
                     let n: Vec<i32> = id.trim_start_matches("mesh/").split('_').map(|x| x.parse().unwrap()).collect();
                     anygs2mesh::fusion::RegionKey([n[0], n[1], n[2]])
@@ -368,7 +369,7 @@ fn a_failed_run_leaves_an_existing_mesh_log_untouched() {
     let log = dir.path().join("mesh.mcap");
     std::fs::write(&log, b"an older log").unwrap();
     {
-        let _sink = anygs2mesh::stream::mcap_io::MeshLog::create(&log).unwrap();
+        let _sink = anygs2mesh::transport::mcap_io::MeshLog::create(&log).unwrap();
         // dropped without finishing: the run failed
     }
     assert_eq!(std::fs::read(&log).unwrap(), b"an older log");
@@ -648,7 +649,7 @@ fn ctrl_c_stops_serve_writes_the_mesh_and_exits_130() {
 #[test]
 fn proto_files_in_schemas_match_the_embedded_descriptors() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas");
-    for file in anygs2mesh::stream::proto::schema::all() {
+    for file in anygs2mesh::transport::proto::schema::all() {
         let text = std::fs::read_to_string(root.join(file.path)).unwrap_or_else(|e| panic!("schemas/{}: {e}", file.path));
         assert!(text.contains(&format!("package {};", file.package)), "{}", file.path);
         for m in &file.messages {

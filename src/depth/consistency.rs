@@ -16,6 +16,12 @@ use std::collections::VecDeque;
 pub const REPROJECTION_PX: f32 = 1.0;
 /// Relative depth disagreement allowed.
 pub const DEPTH_TOLERANCE: f32 = 0.01;
+/// How many more agreeing views the alternative depth hypothesis needs than the primary
+/// to replace it at a pixel ([`ConsistencyFilter::filter_choosing`]). With 1 (any
+/// majority) the centre depth replaced enough exact plane depths on the mesh-to-splat
+/// bunny to make its Chamfer 1.8x worse; with 2 it is 6 % worse, with 3 unchanged
+/// (README, "Which Gaussian depth").
+pub const ALTERNATIVE_MARGIN: u16 = 2;
 
 /// The recent views' cameras and depths, and the filter over them.
 #[derive(Debug, Clone)]
@@ -58,6 +64,30 @@ impl ConsistencyFilter {
             depth.iter().zip(&agree).map(|(&d, &a)| if (a as usize) < need { 0.0 } else { d }).collect()
         };
         self.remember(cam, depth);
+        out
+    }
+
+    /// Like [`Self::filter`] with two depth hypotheses per pixel (`primary` and
+    /// `alternative`, both `H x W` of `cam`, e.g. the plane and the centre median depth):
+    /// each pixel takes the alternative where at least [`ALTERNATIVE_MARGIN`] more
+    /// previous views agree with it than with the primary (the primary elsewhere and in
+    /// the first view), then needs `min(min_agree, views held)` agreeing views
+    /// like [`Self::filter`]. The chosen map (before the agreement threshold) is
+    /// remembered for the views that follow.
+    pub fn filter_choosing(&mut self, cam: &Camera, primary: &[f32], alternative: &[f32]) -> Vec<f32> {
+        if self.history.is_empty() || alternative.len() != primary.len() {
+            return self.filter(cam, primary);
+        }
+        let need = self.min_agree.min(self.history.len());
+        let (a0, a1) = (self.agreement(cam, primary), self.agreement(cam, alternative));
+        let mut chosen = Vec::with_capacity(primary.len());
+        let mut out = Vec::with_capacity(primary.len());
+        for i in 0..primary.len() {
+            let (d, a) = if a1[i] >= a0[i] + ALTERNATIVE_MARGIN { (alternative[i], a1[i]) } else { (primary[i], a0[i]) };
+            chosen.push(d);
+            out.push(if (a as usize) < need { 0.0 } else { d });
+        }
+        self.remember(cam, &chosen);
         out
     }
 
@@ -136,6 +166,36 @@ mod tests {
             }
         }
         d
+    }
+
+    fn cam_at(centre: Vec3) -> Camera {
+        Camera::from_cam_to_world(format!("c{}", centre.x), 40, 30, [40.0, 40.0, 20.0, 15.0], Mat3::IDENTITY, centre)
+    }
+
+    #[test]
+    fn each_pixel_takes_the_hypothesis_the_previous_views_confirm() {
+        let cams: Vec<Camera> = (0..4).map(|i| cam_at(Vec3::new(0.05 * i as f32, 0.0, 0.0))).collect();
+        let mut f = ConsistencyFilter::new(8, 2);
+        for c in &cams[..3] {
+            f.remember(c, &wall(c));
+        }
+        let c = &cams[3];
+        let truth = wall(c);
+        let n = truth.len();
+        // The primary hypothesis is right on the left half and 5 % off on the right half;
+        // the alternative the other way round.
+        let w = c.width as usize;
+        let off = |right: bool| truth.iter().enumerate().map(|(i, &d)| if ((i % w) >= w / 2) == right { d * 1.05 } else { d }).collect::<Vec<f32>>();
+        let (primary, alternative) = (off(true), off(false));
+        let out = f.filter_choosing(c, &primary, &alternative);
+        let right_kept = (0..n).filter(|&i| out[i] > 0.0 && (out[i] - truth[i]).abs() < 1e-4 * truth[i]).count();
+        assert!(right_kept > n * 8 / 10, "{right_kept} of {n} pixels kept at the true depth");
+        assert!(out.iter().zip(&truth).all(|(&o, &t)| o == 0.0 || (o - t).abs() < 1e-4 * t), "a wrong hypothesis was kept");
+        // The map remembered is the chosen one: a fifth view sees the true wall confirmed.
+        let c5 = cam_at(Vec3::new(0.25, 0.0, 0.0));
+        let agree = f.agreement(&c5, &wall(&c5));
+        let confirmed = agree.iter().filter(|&&a| a >= 4).count();
+        assert!(confirmed > n * 7 / 10, "{confirmed} of {n} pixels confirmed by all 4 views (the chosen map included)");
     }
 
     #[test]

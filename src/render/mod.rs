@@ -27,6 +27,12 @@ pub enum GaussianDepth {
     /// The camera-frame z of the Gaussian's centre, constant over its footprint
     /// (gsplat's `"D"`/`"ED"` render modes).
     Center,
+    /// The depth where the Gaussian's density peaks along the pixel ray (the ray-Gaussian
+    /// intersection of Gaussian Opacity Fields): `t = (d' S^-1 mu) / (d' S^-1 d)` for the ray
+    /// `t d` with `d.z = 1`, clamped like `Plane`. It becomes the plane intersection as a
+    /// Gaussian flattens and the centre's projection onto the ray as it becomes round, so
+    /// it needs no choice between the two per Gaussian.
+    Peak,
 }
 
 /// Rasterizer constants. Defaults follow gsplat (`eps2d = 0.3`, near plane 0.01,
@@ -48,6 +54,10 @@ pub struct RenderSettings {
     pub background: [f32; 3],
     /// Depth definition for the depth outputs.
     pub depth: GaussianDepth,
+    /// A second definition whose median depth is rendered too
+    /// ([`RenderOutput::depth_median_alt`]): the other hypothesis that the `consistent`
+    /// depth chooses between per pixel. `None`: not rendered.
+    pub alt_depth: Option<GaussianDepth>,
     /// The mask is set where accumulated alpha reaches this value.
     pub mask_alpha: f32,
 }
@@ -62,6 +72,7 @@ impl Default for RenderSettings {
             near: 0.01,
             background: [0.0; 3],
             depth: GaussianDepth::Plane,
+            alt_depth: None,
             mask_alpha: 0.5,
         }
     }
@@ -83,6 +94,10 @@ pub struct RenderOutput {
     pub depth_expected: Vec<f32>,
     /// Depth of the Gaussian at which accumulated opacity first reaches 0.5; 0 if never.
     pub depth_median: Vec<f32>,
+    /// The median depth under [`RenderSettings::alt_depth`] (the same Gaussian as
+    /// `depth_median`, another depth definition), `H x W`; empty when not requested (and
+    /// for priors that arrive from outside).
+    pub depth_median_alt: Vec<f32>,
     /// Alpha-blended unit normals (each Gaussian's shortest axis, facing the camera),
     /// world frame, `H x W x 3`; zero where alpha is 0.
     pub normal: Vec<f32>,
@@ -112,6 +127,11 @@ impl RenderOutput {
             DepthChoice::Expected => &self.depth_expected,
         };
         d.iter().zip(&self.mask).map(|(&z, &m)| if m { z } else { 0.0 }).collect()
+    }
+
+    /// [`Self::depth_median_alt`] masked by `mask`, or `None` when it was not rendered.
+    pub fn masked_alt_median(&self) -> Option<Vec<f32>> {
+        (self.depth_median_alt.len() == self.mask.len()).then(|| self.depth_median_alt.iter().zip(&self.mask).map(|(&z, &m)| if m { z } else { 0.0 }).collect())
     }
 }
 

@@ -23,6 +23,11 @@ pub struct ProjectedSplat {
     pub z: f32,
     /// Plane depth: `z(px, py) = numer / (da px + db py + dc)`, clamped to `z +- z_lim`.
     pub plane: [f32; 4],
+    /// Peak depth (`GaussianDepth::Peak`), zeros under the other models: the first nine
+    /// entries are the columns of `W`, the last three `m`, where `w = W (px, py, 1)` is the
+    /// pixel ray `d` whitened by the Gaussian (`|w|^2 = d' S^-1 d` up to a constant
+    /// factor) and `m` its centre whitened the same way; then `z = (w . m) / (w . w)`.
+    pub peak: [f32; 12],
     pub z_lim: f32,
     /// Unit normal facing the camera, world frame.
     pub normal: Vec3,
@@ -43,6 +48,13 @@ impl ProjectedSplat {
             GaussianDepth::Plane => {
                 let den = self.plane[1] * px + self.plane[2] * py + self.plane[3];
                 if den < -1e-6 { (self.plane[0] / den).clamp(self.z - self.z_lim, self.z + self.z_lim) } else { self.z }
+            }
+            GaussianDepth::Peak => {
+                let c = &self.peak;
+                let w = [c[0] * px + c[3] * py + c[6], c[1] * px + c[4] * py + c[7], c[2] * px + c[5] * py + c[8]];
+                let ww = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+                let wm = w[0] * c[9] + w[1] * c[10] + w[2] * c[11];
+                if ww > 1e-20 { (wm / ww).clamp(self.z - self.z_lim, self.z + self.z_lim) } else { self.z }
             }
         }
     }
@@ -141,6 +153,7 @@ fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, 
     }
     let n_c = cam.rotation * n;
     let plane = [n_c.dot(p), n_c.x / cam.fx, n_c.y / cam.fy, n_c.z - n_c.x * cam.cx / cam.fx - n_c.y * cam.cy / cam.fy];
+    let peak = if s.depth == GaussianDepth::Peak { peak_coefficients(cam, rot, sc, p) } else { [0.0; 12] };
     Some(ProjectedSplat {
         mean,
         conic,
@@ -149,10 +162,100 @@ fn project_one(scene: &GaussianScene, i: usize, cam: &Camera, cam_centre: Vec3, 
         color,
         z: p.z,
         plane,
+        peak,
         z_lim: 3.0 * sc.max_element(),
         normal: n,
         radius: [rx, ry],
         tiles,
         index: i as u32,
     })
+}
+
+/// The coefficients of [`GaussianDepth::Peak`] for a Gaussian with world rotation `rot`,
+/// scales `sc` (scene units) and camera-frame centre `p`.
+///
+/// `M = diag(s_min / s) rot' R_cam'` whitens camera-frame vectors (scaled by the smallest
+/// axis so every entry is at most 1 in magnitude; the peak depth is invariant to that
+/// factor). The pixel ray is `d = K^-1 (px, py, 1)` (`d.z = 1`, so the ray parameter is the
+/// camera z), and `M d` is folded into one 3x3 map of `(px, py, 1)`.
+fn peak_coefficients(cam: &Camera, rot: Mat3, sc: Vec3, p: Vec3) -> [f32; 12] {
+    let s_min = sc.min_element().max(1e-12);
+    // Rows of M: axis k of the Gaussian in the camera frame, times s_min / s_k.
+    let axes = cam.rotation * rot;
+    let rows = [axes.col(0) * (s_min / sc.x.max(1e-12)), axes.col(1) * (s_min / sc.y.max(1e-12)), axes.col(2) * (s_min / sc.z.max(1e-12))];
+    // M d = M[:,0] (px - cx) / fx + M[:,1] (py - cy) / fy + M[:,2]; column j of M is (rows[0][j], rows[1][j], rows[2][j]).
+    let col = |j: usize| Vec3::new(rows[0][j], rows[1][j], rows[2][j]);
+    let (c0, c1, c2) = (col(0) / cam.fx, col(1) / cam.fy, col(2));
+    let c2 = c2 - c0 * cam.cx - c1 * cam.cy;
+    let m = Vec3::new(rows[0].dot(p), rows[1].dot(p), rows[2].dot(p));
+    [c0.x, c0.y, c0.z, c1.x, c1.y, c1.z, c2.x, c2.y, c2.z, m.x, m.y, m.z]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Quat;
+
+    fn camera() -> Camera {
+        Camera::from_cam_to_world("c".into(), 64, 48, [60.0, 58.0, 31.0, 23.5], Mat3::IDENTITY, Vec3::ZERO)
+    }
+
+    fn one_gaussian(mean: Vec3, scale: Vec3, rotation: Quat) -> GaussianScene {
+        GaussianScene { means: vec![mean], scales: vec![scale], rotations: vec![rotation], opacities: vec![0.9], sh_degree: 0, sh: vec![[0.5; 3]] }
+    }
+
+    fn project(scene: &GaussianScene, depth: GaussianDepth) -> ProjectedSplat {
+        let s = RenderSettings { depth, ..Default::default() };
+        project_scene(scene, &camera(), &s)[0]
+    }
+
+    /// The ray parameter (camera z) of the density maximum along the pixel ray, by a dense search.
+    fn brute_force_peak(scene: &GaussianScene, px: f32, py: f32) -> f32 {
+        let cam = camera();
+        let d = Vec3::new((px - cam.cx) / cam.fx, (py - cam.cy) / cam.fy, 1.0);
+        let r = cam.rotation * Mat3::from_quat(scene.rotations[0]);
+        let inv = r * Mat3::from_diagonal(scene.scales[0].recip() * scene.scales[0].recip()) * r.transpose();
+        let mu = cam.to_camera(scene.means[0]);
+        let maha = |t: f32| (d * t - mu).dot(inv * (d * t - mu));
+        let (mut best, mut best_t) = (f32::INFINITY, 0.0);
+        for k in 0..=200_000 {
+            let t = 1.0 + 2.0 * k as f32 / 200_000.0;
+            let m = maha(t);
+            if m < best {
+                (best, best_t) = (m, t);
+            }
+        }
+        best_t
+    }
+
+    #[test]
+    fn peak_depth_is_the_density_maximum_along_the_ray() {
+        let rot = Quat::from_euler(glam::EulerRot::XYZ, 0.7, -0.4, 0.3);
+        let scene = one_gaussian(Vec3::new(0.1, -0.05, 2.0), Vec3::new(0.2, 0.05, 0.12), rot);
+        let sp = project(&scene, GaussianDepth::Peak);
+        for (px, py) in [(40.0, 20.0), (33.5, 22.0), (45.0, 30.0), (38.0, 15.5)] {
+            let got = sp.depth_at(px, py, GaussianDepth::Peak);
+            let want = brute_force_peak(&scene, px, py);
+            assert!((got - want).abs() < 2e-4, "pixel ({px}, {py}): peak {got} vs brute force {want}");
+            assert!((got - sp.z).abs() > 1e-3 || (px, py) == (sp.mean.x, sp.mean.y), "the peak should vary over the footprint");
+        }
+    }
+
+    #[test]
+    fn peak_depth_is_the_plane_for_a_flat_gaussian_and_the_centre_for_a_round_one() {
+        let rot = Quat::from_euler(glam::EulerRot::XYZ, 0.5, 0.6, 0.0);
+        let flat = one_gaussian(Vec3::new(0.0, 0.0, 2.0), Vec3::new(0.2, 0.15, 1e-5), rot);
+        let (peak, plane) = (project(&flat, GaussianDepth::Peak), project(&flat, GaussianDepth::Plane));
+        let round = one_gaussian(Vec3::new(0.05, 0.0, 2.0), Vec3::splat(0.1), rot);
+        let round_peak = project(&round, GaussianDepth::Peak);
+        let cam = camera();
+        for (px, py) in [(36.0, 25.0), (28.0, 20.0), (31.5, 30.0)] {
+            let (a, b) = (peak.depth_at(px, py, GaussianDepth::Peak), plane.depth_at(px, py, GaussianDepth::Plane));
+            assert!((a - b).abs() < 1e-4 * b, "flat at ({px}, {py}): peak {a} vs plane {b}");
+            let d = Vec3::new((px - cam.cx) / cam.fx, (py - cam.cy) / cam.fy, 1.0);
+            let projection = d.dot(Vec3::new(0.05, 0.0, 2.0)) / d.dot(d);
+            let c = round_peak.depth_at(px, py, GaussianDepth::Peak);
+            assert!((c - projection).abs() < 1e-5, "round at ({px}, {py}): peak {c} vs the centre's projection {projection}");
+        }
+    }
 }

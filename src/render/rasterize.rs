@@ -62,6 +62,8 @@ struct TileState {
     trans: [f32; PX],
     dsum: [f32; PX],
     dmed: [f32; PX],
+    /// Median depth under `RenderSettings::alt_depth` (0 when not requested).
+    dmed_alt: [f32; PX],
     nsum: [glam::Vec3; PX],
     done: [bool; PX],
 }
@@ -74,6 +76,7 @@ impl TileState {
         self.trans = [1.0; PX];
         self.dsum = [0.0; PX];
         self.dmed = [0.0; PX];
+        self.dmed_alt = [0.0; PX];
         self.nsum = [glam::Vec3::ZERO; PX];
         self.done = [false; PX];
     }
@@ -92,11 +95,14 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
         alpha: vec![0.0; npx],
         depth_expected: vec![0.0; npx],
         depth_median: vec![0.0; npx],
+        depth_median_alt: Vec::new(),
         normal: vec![0.0; npx * 3],
         mask: vec![false; npx],
         visible: splats.len(),
         intersections: bins.items.len(),
     };
+    // Rendered into always (one plane), kept only when asked for.
+    let mut alt = vec![0.0f32; npx];
     // Each band of TILE image rows is contiguous in every plane: render bands in parallel
     // straight into the output.
     let band = (TILE * w) as usize;
@@ -107,13 +113,15 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
         .zip(out.depth_median.par_chunks_mut(band))
         .zip(out.normal.par_chunks_mut(band * 3))
         .zip(out.mask.par_chunks_mut(band))
+        .zip(alt.par_chunks_mut(band))
         .enumerate()
-        .for_each(|(ty, (((((rgb, alpha), d_exp), d_med), normal), mask))| {
+        .for_each(|(ty, ((((((rgb, alpha), d_exp), d_med), normal), mask), d_alt))| {
             let mut st = Box::new(TileState {
                 rgb: [[0.0; 3]; PX],
                 trans: [1.0; PX],
                 dsum: [0.0; PX],
                 dmed: [0.0; PX],
+                dmed_alt: [0.0; PX],
                 nsum: [glam::Vec3::ZERO; PX],
                 done: [false; PX],
             });
@@ -141,11 +149,15 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
                             normal[3 * p..3 * p + 3].copy_from_slice(&n.to_array());
                         }
                         d_med[p] = st.dmed[l];
+                        d_alt[p] = st.dmed_alt[l];
                         mask[p] = a >= s.mask_alpha && st.dmed[l] > 0.0;
                     }
                 }
             }
         });
+    if s.alt_depth.is_some() {
+        out.depth_median_alt = alt;
+    }
     out
 }
 
@@ -155,7 +167,7 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
 /// are skipped there too) at a fraction of the work on a CPU.
 #[allow(clippy::too_many_arguments)]
 fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32, h: u32, s: &RenderSettings, st: &mut TileState) {
-    let TileState { rgb, trans, dsum, dmed, nsum, done } = st;
+    let TileState { rgb, trans, dsum, dmed, dmed_alt, nsum, done } = st;
     let (x0, y0) = (tx * TILE, ty * TILE);
     let (x1, y1) = ((x0 + TILE).min(w), (y0 + TILE).min(h));
     let mut remaining = ((x1 - x0) * (y1 - y0)) as usize;
@@ -226,6 +238,9 @@ fn render_tile(splats: &[ProjectedSplat], list: &[u32], tx: u32, ty: u32, w: u32
                 nsum[l] += sp.normal * wgt;
                 if t > 0.5 && next_t <= 0.5 {
                     dmed[l] = z;
+                    if let Some(alt) = s.alt_depth {
+                        dmed_alt[l] = sp.depth_at(px, py, alt);
+                    }
                 }
                 trans[l] = next_t;
             }

@@ -1,13 +1,10 @@
-//! Streaming: the session, the staged pipeline, and the edge adapters that feed it (MCAP
-//! replay, iceoryx2, the internal renderer) or consume it (iceoryx2 mesh publisher, Rerun,
-//! MCAP logs).
+//! Streaming core: the session (priors -> depth -> fusion -> meshing of one view at a
+//! time), the staged pipeline that runs it, the region of interest, and the sources that
+//! render views internally. It never knows where a view came from: the transports that
+//! feed it or consume it (iceoryx2, MCAP) are adapters in [`crate::transport`], and
+//! every sink is listed in [`crate::sinks`].
 
-pub mod ipc;
-pub mod mcap_io;
-pub mod mcap_read;
-pub mod messages;
 pub mod pipeline;
-pub mod proto;
 pub mod roi;
 mod session;
 pub mod sources;

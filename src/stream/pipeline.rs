@@ -3,7 +3,6 @@
 //! the ones before it wait; nothing is queued without bound and nothing is dropped).
 //! View i+1 renders while view i fuses.
 
-use super::mcap_io::Recorder;
 use super::session::{Reconstructor, SessionConfig, StepReport};
 use super::{Input, ViewFrame};
 use crate::camera::Camera;
@@ -12,6 +11,7 @@ use crate::fusion::regions::RegionKey;
 use crate::fusion::{DeltaKind, DeltaTolerance, DeltaTracker, Mesh, MeshDelta};
 use crate::render::{RenderOutput, RenderSettings, render};
 use crate::scene::GaussianScene;
+use crate::transport::mcap_io::Recorder;
 use crossbeam::channel::{Receiver, Sender, bounded};
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -28,6 +28,8 @@ pub struct Step {
     pub mesh: Option<Arc<Mesh>>,
     /// The regions that changed with this view (when a sink asked for deltas).
     pub update: Option<Arc<MeshUpdate>>,
+    /// The session's region of interest (meshed at full resolution; fixed for the session).
+    pub region: super::RegionOfInterest,
 }
 
 /// A mesh delta with its regions welded: what sinks publish ([`crate::fusion::regions`]
@@ -71,6 +73,7 @@ struct FusedStep {
     fused_depth: Vec<f32>,
     snapshot: Option<crate::fusion::MeshSnapshot>,
     delta: Option<MeshDelta>,
+    region: super::RegionOfInterest,
 }
 
 /// A consumer of steps (iceoryx2 mesh publisher, Rerun, MCAP mesh log, ...).
@@ -189,7 +192,7 @@ pub fn run(
                 Ok(f) => {
                     let mesh = f.snapshot.map(|s| Arc::new(s.assemble()));
                     let update = f.delta.as_ref().map(|d| Arc::new(MeshUpdate::from_delta(d)));
-                    let step = Step { report: f.report, camera: f.camera, priors: f.priors, fused_depth: f.fused_depth, mesh, update };
+                    let step = Step { report: f.report, camera: f.camera, priors: f.priors, fused_depth: f.fused_depth, mesh, update, region: f.region };
                     report.views_integrated += 1;
                     for s in sinks.iter_mut() {
                         if let Err(e) = s.on_step(&step) {
@@ -429,7 +432,8 @@ fn push(
                 super::Remeshed::Blocks(b) => t.update(sess.mesher(), b, seq),
                 super::Remeshed::All => t.update_all(sess.mesher(), seq),
             });
-            Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot, delta })).is_ok())
+            let region = sess.config().roi.clone();
+            Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot, delta, region })).is_ok())
         }
         Err(e @ Error::BlockBudget { .. }) => Err(e),
         Err(e) => Ok(tx.send(Err((seq, e.to_string()))).is_ok()),

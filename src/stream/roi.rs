@@ -104,6 +104,17 @@ impl RegionOfInterest {
         }
     }
 
+    /// A few words for where the region came from (labels, e.g. in the Rerun viewer).
+    pub fn source_name(&self) -> &'static str {
+        match self.source {
+            RoiSource::Given => "--bounds",
+            RoiSource::Cameras { .. } => "from the cameras",
+            RoiSource::FirstView { .. } => "from the first view",
+            RoiSource::Gaussians { .. } => "the Gaussians' bounds",
+            RoiSource::DepthRange => "the first view's depth range",
+        }
+    }
+
     /// One line: the box, its extent and where it came from.
     pub fn describe(&self) -> String {
         let f = |v: Vec3| format!("[{:.4}, {:.4}, {:.4}]", v.x, v.y, v.z);

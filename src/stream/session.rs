@@ -338,7 +338,10 @@ impl Reconstructor {
         };
         let t1 = Instant::now();
         let depth = match (&self.config.depth, self.consistency.as_mut()) {
-            (DepthMode::Consistent(spec), Some(filter)) => filter.filter(&frame.camera, &priors.masked_depth(spec.choice)),
+            (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median()) {
+                (crate::render::DepthChoice::Median, Some(alt)) => filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt),
+                _ => filter.filter(&frame.camera, &priors.masked_depth(spec.choice)),
+            },
             _ => match self.config.depth.select_prior(&priors) {
                 Some(d) => d,
                 None => self.model_depth(frame.sequence, &frame.camera, &priors)?,

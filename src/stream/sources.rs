@@ -1,11 +1,11 @@
 //! Sources for [`super::pipeline::run`]: a source sends [`Input`]s until its stream ends
-//! or the stop flag is set. Live iceoryx2 input is [`super::ipc::serve`].
+//! or the stop flag is set. Live iceoryx2 input is [`crate::transport::ipc::serve`].
 
-use super::mcap_io::replay;
 use super::{Input, ViewFrame};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::scene::GaussianScene;
+use crate::transport::mcap_io::replay;
 use crossbeam::channel::Sender;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -11,9 +11,9 @@
 use super::raster::GroundTruth;
 use crate::camera::{Camera, load_cameras};
 use crate::depth::normals::{NormalFrame, normals_from_depth};
+use crate::error::{Error, Result};
 use crate::render::read_npy_f32;
 use crate::scene::{GaussianScene, LoadOptions, load_scene};
-use anyhow::{Context, Result, bail};
 use rand::Rng;
 use std::path::{Path, PathBuf};
 
@@ -30,18 +30,21 @@ pub struct FittedScene {
 impl FittedScene {
     /// Loads a `photo-scene` folder; errors name the file and what is missing.
     pub fn load(dir: &Path) -> Result<Self> {
-        let (scene, _) = load_scene(&dir.join("scene.ply"), LoadOptions::default())
-            .with_context(|| format!("fitted scene {}: scene.ply (run photo-scene or gen-fitted-scenes.sh first)", dir.display()))?;
-        let cameras = load_cameras(&dir.join("cameras.json")).with_context(|| format!("fitted scene {}", dir.display()))?;
+        let ply = dir.join("scene.ply");
+        if !ply.is_file() {
+            return Err(Error::input(&ply, "not found: not a fitted scene folder (run photo-scene or scripts/gen-fitted-scenes.sh first)"));
+        }
+        let (scene, _) = load_scene(&ply, LoadOptions::default())?;
+        let cameras = load_cameras(&dir.join("cameras.json"))?;
         if cameras.len() < 2 {
-            bail!("fitted scene {}: {} camera(s), a sample needs at least 2", dir.display(), cameras.len());
+            return Err(Error::input(dir.join("cameras.json"), format!("{} camera(s), a training sample needs at least 2", cameras.len())));
         }
         let mut depth = Vec::with_capacity(cameras.len());
         for c in &cameras {
             let p = dir.join("depth").join(format!("{}.npy", c.name));
-            let (shape, d) = read_npy_f32(&p).with_context(|| format!("ground-truth depth of camera '{}'", c.name))?;
+            let (shape, d) = read_npy_f32(&p)?;
             if shape != [c.height as usize, c.width as usize] {
-                bail!("{}: shape {shape:?}, camera '{}' is {}x{}", p.display(), c.name, c.width, c.height);
+                return Err(Error::input(&p, format!("ground-truth depth of shape {shape:?}, camera '{}' is {}x{} (W x H)", c.name, c.width, c.height)));
             }
             depth.push(d.into_iter().map(|v| if v.is_finite() && v > 0.0 { v } else { 0.0 }).collect());
         }
@@ -79,8 +82,8 @@ pub fn ground_truth(s: &FittedScene, view: usize) -> GroundTruth {
 /// Every folder under `root` (one level) that holds a finished fit (`scene.ply`), sorted.
 pub fn find_scenes(root: &Path) -> Result<Vec<PathBuf>> {
     let mut out = vec![];
-    for e in std::fs::read_dir(root).with_context(|| format!("reading {}", root.display()))? {
-        let p = e?.path();
+    for e in std::fs::read_dir(root).map_err(|e| Error::io(root, e))? {
+        let p = e.map_err(|e| Error::io(root, e))?.path();
         if p.join("scene.ply").is_file() && p.join("cameras.json").is_file() {
             out.push(p);
         }

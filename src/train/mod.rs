@@ -15,11 +15,28 @@ pub mod fitted;
 pub mod loss;
 pub mod raster;
 
+use crate::error::{Error, Result};
 use crate::model::network::ViewInput;
 use crate::model::util::{float, to_vec};
 use crate::model::{ModelConfig, Network, weights};
 use crate::render::{DepthChoice, RenderSettings, render};
-use anyhow::{Context, Result, bail};
+
+/// A training error with `message`.
+fn fail(message: impl Into<String>) -> Error {
+    Error::Training(message.into())
+}
+
+/// Reads and parses the JSON file `path` (errors name it).
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::input(path, e.to_string()))
+}
+
+/// `value` as JSON text (a config or state this crate defines: it always serialises).
+fn to_json(value: &impl Serialize, pretty: bool) -> Result<String> {
+    let r = if pretty { serde_json::to_string_pretty(value) } else { serde_json::to_string(value) };
+    r.map_err(|e| fail(format!("serialising: {e}")))
+}
 use burn::module::{Module, ModuleVisitor, ParamId};
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::prelude::*;
@@ -120,8 +137,7 @@ impl TrainConfig {
     }
 
     fn data(&self) -> Result<DataConfig> {
-        let meshes =
-            self.meshes.iter().map(|p| crate::fusion::read_mesh(p).with_context(|| format!("training mesh {}", p.display()))).collect::<Result<Vec<_>>>()?;
+        let meshes = self.meshes.iter().map(|p| crate::fusion::read_mesh(p)).collect::<Result<Vec<_>>>()?;
         Ok(DataConfig { views: self.views, side: self.side, gaussians: self.gaussians, meshes })
     }
 }
@@ -202,32 +218,35 @@ pub struct TrainSummary {
 
 /// Runs (or resumes) training into `out`; stops after `cfg.steps` or when `stop` is set.
 pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, stop: &std::sync::atomic::AtomicBool) -> Result<TrainSummary> {
-    std::fs::create_dir_all(out.join("checkpoint")).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::create_dir_all(out.join("checkpoint")).map_err(|e| Error::io(out.join("checkpoint"), e))?;
     let cfg_path = out.join("train.json");
     if cfg_path.exists() {
-        let old: TrainConfig = serde_json::from_str(&std::fs::read_to_string(&cfg_path)?).with_context(|| format!("reading {}", cfg_path.display()))?;
-        if serde_json::to_value(&old.model)? != serde_json::to_value(&cfg.model)? || old.seed != cfg.seed {
-            bail!("{} holds a run with another model config or seed; use a new --out", out.display());
+        let old: TrainConfig = read_json(&cfg_path)?;
+        if to_json(&old.model, false)? != to_json(&cfg.model, false)? || old.seed != cfg.seed {
+            return Err(fail(format!("{} holds a run with another model config or seed; use a new --out", out.display())));
         }
     }
-    crate::error::write_atomic(&cfg_path, serde_json::to_string_pretty(cfg)?.as_bytes())?;
+    crate::error::write_atomic(&cfg_path, to_json(cfg, true)?.as_bytes())?;
     let data_cfg = cfg.data()?;
     let fitted: Vec<fitted::FittedScene> = cfg.scenes.iter().map(|d| fitted::FittedScene::load(d)).collect::<Result<_>>()?;
     if !fitted.is_empty() {
         tracing::info!("training on {} fitted scenes", fitted.len());
     }
     if cfg.ablation == crate::model::Ablation::WithoutShdr {
-        bail!("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d");
+        return Err(fail("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d"));
     }
     if cfg.model.trained_without != cfg.ablation {
-        bail!("the model config's trained_without ({:?}) must equal the training ablation ({:?})", cfg.model.trained_without, cfg.ablation);
+        return Err(fail(format!(
+            "the model config's trained_without ({:?}) must equal the training ablation ({:?})",
+            cfg.model.trained_without, cfg.ablation
+        )));
     }
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
     let mut net = Network::new(cfg.model.clone(), device.clone())?;
     let mut pretrained = vec![];
     if let Some(init) = &cfg.init {
-        let (src, reinit) = weights::load_upgrading(init, device.clone()).with_context(|| format!("--init {}", init.display()))?;
+        let (src, reinit) = weights::load_upgrading(init, device.clone())?;
         if !reinit.is_empty() {
             tracing::warn!("--init {}: older weight format, {} changed parameter(s) start fresh: {reinit:?}", init.display(), reinit.len());
         }
@@ -235,7 +254,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         let mut theirs = src.config.clone();
         theirs.trained_without = cfg.model.trained_without;
         if theirs != cfg.model {
-            bail!("--init {}: its config differs from the training config", init.display());
+            return Err(fail(format!("--init {}: its config differs from the training config", init.display())));
         }
         net.net = src.net;
         // With a frozen trunk the heads train at the full rate (the trunk is what was
@@ -260,21 +279,26 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let ck = out.join("checkpoint");
     let mut start = 0;
     if ck.join("state.json").exists() {
-        let st: State = serde_json::from_str(&std::fs::read_to_string(ck.join("state.json"))?)?;
-        let rec = ModuleRecord::load(ck.join("model.bpk")).map_err(|e| anyhow::anyhow!("checkpoint model: {e:?}"))?;
+        let st: State = read_json(&ck.join("state.json"))?;
+        let rec = ModuleRecord::load(ck.join("model.bpk")).map_err(|e| fail(format!("checkpoint model {}: {e:?}", ck.join("model.bpk").display())))?;
         net.net = net.net.load_record(rec);
         freeze(&mut net, cfg.scope);
-        optim = optim.load(ck.join("optim.bpk")).map_err(|e| anyhow::anyhow!("checkpoint optimiser: {e:?}"))?;
+        optim = optim.load(ck.join("optim.bpk")).map_err(|e| fail(format!("checkpoint optimiser {}: {e:?}", ck.join("optim.bpk").display())))?;
         start = st.step;
         tracing::info!("resuming {} at step {start}", out.display());
     }
     let csv_path = out.join("metrics.csv");
-    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path)?;
-    if csv.metadata()?.len() == 0 {
-        writeln!(csv, "{CSV_HEADER}")?;
+    let io = |e| Error::io(&csv_path, e);
+    let mut csv = std::fs::OpenOptions::new().create(true).append(true).open(&csv_path).map_err(io)?;
+    if csv.metadata().map_err(io)?.len() == 0 {
+        writeln!(csv, "{CSV_HEADER}").map_err(io)?;
     }
     let rec = match rrd {
-        Some(p) => Some(rerun::RecordingStreamBuilder::new("anygs2mesh-train").save(p).map_err(|e| anyhow::anyhow!("rerun: {e}"))?),
+        Some(p) => Some(rerun::RecordingStreamBuilder::new("anygs2mesh-train").save(p).map_err(|e| Error::Transport {
+            transport: "rerun",
+            what: format!("recording {}", p.display()),
+            message: e.to_string(),
+        })?),
         None => None,
     };
     let bar = if progress { indicatif::ProgressBar::new(cfg.steps) } else { indicatif::ProgressBar::hidden() };
@@ -312,7 +336,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
             m.views,
             m.pixels,
             m.ms
-        )?;
+        )
+        .map_err(|e| Error::io(&csv_path, e))?;
         if let Some(r) = &rec {
             r.set_time_sequence("step", m.step as i64);
             for (k, v) in [
@@ -350,12 +375,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
 fn save_checkpoint(net: &Network, optim: &burn::optim::ModuleOptimizer, ck: &Path, step: u64, out: &Path) -> Result<()> {
     // write-then-rename so an interrupted save never leaves a broken checkpoint
     let tmp = ck.with_extension("tmp");
-    std::fs::create_dir_all(&tmp)?;
-    net.net.clone().into_record().save(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("saving checkpoint: {e:?}"))?;
-    optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("saving optimiser: {e:?}"))?;
-    std::fs::write(tmp.join("state.json"), serde_json::to_string(&State { step })?)?;
+    std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    net.net.clone().into_record().save(tmp.join("model.bpk")).map_err(|e| fail(format!("saving checkpoint {}: {e:?}", tmp.join("model.bpk").display())))?;
+    optim.save(tmp.join("optim.bpk")).map_err(|e| fail(format!("saving optimiser {}: {e:?}", tmp.join("optim.bpk").display())))?;
+    std::fs::write(tmp.join("state.json"), to_json(&State { step }, false)?).map_err(|e| Error::io(tmp.join("state.json"), e))?;
     let _ = std::fs::remove_dir_all(ck);
-    std::fs::rename(&tmp, ck)?;
+    std::fs::rename(&tmp, ck).map_err(|e| Error::io(ck, e))?;
     let plain = Network { net: net.net.clone().valid(), config: net.config.clone(), device: Device::flex(), ablation: Default::default(), shdr_crop: None };
     weights::save(&plain, &out.join("weights.safetensors"))?;
     Ok(())
@@ -461,7 +486,7 @@ fn train_step(
     let l = total_loss(&lviews, cfg.losses);
     let vals = [l.total.clone(), l.depth.clone(), l.confidence.clone(), l.normal.clone(), l.consistency.clone()].map(|t| to_vec(t.detach())[0]);
     if !vals[0].is_finite() {
-        bail!("non-finite loss {vals:?}");
+        return Err(fail(format!("non-finite loss at step {step} (total, depth, confidence, normal, consistency: {vals:?})")));
     }
     let t4 = Instant::now();
     let mut grads = GradientsParams::from_grads(l.total.backward(), &net.net);

@@ -32,6 +32,8 @@ pub struct RerunSink {
     /// For a file target: the temporary file being written and the final name it is
     /// renamed to by `finish` (a run that fails leaves an existing recording untouched).
     file: Option<(PathBuf, PathBuf)>,
+    /// Whether the region of interest has been logged (once, static).
+    region_logged: bool,
 }
 
 pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
@@ -59,7 +61,7 @@ impl RerunSink {
         };
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_DOWN()).map_err(rr)?;
         layout().send(&rec, rerun::blueprint::BlueprintActivation::default()).map_err(rr)?;
-        Ok(RerunSink { rec, file })
+        Ok(RerunSink { rec, file, region_logged: false })
     }
 
     fn depth(&self, path: &str, d: &[f32], w: u32, h: u32) -> Result<()> {
@@ -89,6 +91,14 @@ impl Sink for RerunSink {
     fn on_step(&mut self, s: &Step) -> Result<()> {
         let rec = &self.rec;
         rec.set_time_sequence("view", s.report.sequence as i64);
+        if !self.region_logged {
+            // The full-resolution box, once: it is fixed for the session.
+            let r = &s.region;
+            let boxes = rerun::Boxes3D::from_centers_and_half_sizes([r.centre()], [(r.hi - r.lo) * 0.5])
+                .with_labels([format!("region of interest ({})", r.source_name())]);
+            rec.log_static("world/region_of_interest", &boxes).map_err(rr)?;
+            self.region_logged = true;
+        }
         let c = &s.camera;
         let c2w = glam::Quat::from_mat3(&c.rotation.transpose());
         rec.log("world/camera", &rerun::Transform3D::from_translation_rotation(c.centre(), c2w)).map_err(rr)?;

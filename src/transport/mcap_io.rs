@@ -10,14 +10,14 @@
 //! write-ahead log.
 
 use super::messages::*;
-use super::pipeline::{MeshNeed, MeshUpdate, Sink, Step};
 use super::proto::schema::descriptor_set_for;
-use super::{Input, ViewFrame};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
 use crate::render::RenderOutput;
 use crate::scene::GaussianScene;
+use crate::stream::pipeline::{MeshNeed, MeshUpdate, Sink, Step};
+use crate::stream::{Input, ViewFrame};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -185,6 +185,7 @@ fn priors_from_images(camera: &Camera, rgb: Option<Vec<u8>>, depth: Vec<f32>) ->
         alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
         depth_expected: depth.clone(),
         depth_median: depth,
+        depth_median_alt: Vec::new(),
         normal,
         mask,
         visible: 0,

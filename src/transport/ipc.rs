@@ -9,15 +9,15 @@
 //! processed); the mesh stream drops the oldest updates of a client that falls behind
 //! (it asks for a keyframe), so a slow viewer never stalls reconstruction.
 
-use super::Input;
-use super::ViewFrame;
-use super::pipeline::{MeshNeed, MeshUpdate};
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
 use crate::fusion::regions::{DeltaKind, RegionKey, RegionMeshes};
 use crate::render::RenderOutput;
 use crate::scene::GaussianScene;
+use crate::stream::Input;
+use crate::stream::ViewFrame;
+use crate::stream::pipeline::{MeshNeed, MeshUpdate};
 use core::time::Duration;
 use iceoryx2::prelude::*;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -307,6 +307,7 @@ pub fn decode_view(h: &FrameHeader, payload: &[u8]) -> std::result::Result<ViewF
             alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
             depth_expected: depth.clone(),
             depth_median: depth,
+            depth_median_alt: Vec::new(),
             // normals derived from the depth (world frame), as the network was trained on
             normal,
             mask,
@@ -830,11 +831,11 @@ impl MeshPublisher {
     }
 }
 
-impl super::pipeline::Sink for MeshPublisher {
+impl crate::stream::pipeline::Sink for MeshPublisher {
     fn mesh_need(&self) -> MeshNeed {
         MeshNeed::Delta
     }
-    fn on_step(&mut self, step: &super::pipeline::Step) -> Result<()> {
+    fn on_step(&mut self, step: &crate::stream::pipeline::Step) -> Result<()> {
         self.publish(step.update.as_ref().expect("asked for deltas"))
     }
     fn finish(&mut self, _mesh: &Mesh, final_update: Option<&MeshUpdate>) -> Result<()> {
