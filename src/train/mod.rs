@@ -277,6 +277,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         .with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Norm(1.0)))
         .init();
     let ck = out.join("checkpoint");
+    recover_checkpoint(&ck)?;
     let mut start = 0;
     if ck.join("state.json").exists() {
         let st: State = read_json(&ck.join("state.json"))?;
@@ -372,15 +373,36 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     Ok(TrainSummary { steps_run: ran, last, weights: out.join("weights.safetensors") })
 }
 
+/// Puts back the previous checkpoint when a save was killed between its two renames
+/// (`checkpoint` missing or incomplete, `checkpoint.old` complete).
+fn recover_checkpoint(ck: &Path) -> Result<()> {
+    let old = ck.with_extension("old");
+    if !ck.join("state.json").exists() && old.join("state.json").exists() {
+        let _ = std::fs::remove_dir_all(ck);
+        std::fs::rename(&old, ck).map_err(|e| Error::io(&old, e))?;
+        tracing::warn!("{}: the last checkpoint save was interrupted; resuming from the one before it", ck.display());
+    }
+    Ok(())
+}
+
 fn save_checkpoint(net: &Network, optim: &burn::optim::ModuleOptimizer, ck: &Path, step: u64, out: &Path) -> Result<()> {
-    // write-then-rename so an interrupted save never leaves a broken checkpoint
+    // Write-then-rename so an interrupted save never leaves a broken checkpoint: the new
+    // one is complete in `checkpoint.tmp`, the old one moves to `checkpoint.old` before
+    // the new one takes its name, and is removed last; a kill between the two renames
+    // leaves `checkpoint.old`, which `recover_checkpoint` puts back.
     let tmp = ck.with_extension("tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     net.net.clone().into_record().save(tmp.join("model.bpk")).map_err(|e| fail(format!("saving checkpoint {}: {e:?}", tmp.join("model.bpk").display())))?;
     optim.save(tmp.join("optim.bpk")).map_err(|e| fail(format!("saving optimiser {}: {e:?}", tmp.join("optim.bpk").display())))?;
     std::fs::write(tmp.join("state.json"), to_json(&State { step }, false)?).map_err(|e| Error::io(tmp.join("state.json"), e))?;
-    let _ = std::fs::remove_dir_all(ck);
+    let old = ck.with_extension("old");
+    let _ = std::fs::remove_dir_all(&old);
+    if ck.exists() {
+        std::fs::rename(ck, &old).map_err(|e| Error::io(ck, e))?;
+    }
     std::fs::rename(&tmp, ck).map_err(|e| Error::io(ck, e))?;
+    let _ = std::fs::remove_dir_all(&old);
     let plain = Network { net: net.net.clone().valid(), config: net.config.clone(), device: Device::flex(), ablation: Default::default(), shdr_crop: None };
     weights::save(&plain, &out.join("weights.safetensors"))?;
     Ok(())
@@ -619,5 +641,30 @@ fn move_grad(from: &mut GradientsParams, to: &mut GradientsParams, id: ParamId, 
                 to.register::<4>(id, g)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_save_killed_between_its_renames_resumes_from_the_previous_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let ck = dir.path().join("checkpoint");
+        let old = ck.with_extension("old");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("state.json"), r#"{"step":40}"#).unwrap();
+        // `train` creates an empty `checkpoint` folder before it looks.
+        std::fs::create_dir_all(&ck).unwrap();
+        recover_checkpoint(&ck).unwrap();
+        let st: State = read_json(&ck.join("state.json")).unwrap();
+        assert_eq!(st.step, 40);
+        assert!(!old.exists());
+        // A complete checkpoint is left alone, whatever else lies beside it.
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("state.json"), r#"{"step":20}"#).unwrap();
+        recover_checkpoint(&ck).unwrap();
+        assert_eq!(read_json::<State>(&ck.join("state.json")).unwrap().step, 40);
     }
 }
