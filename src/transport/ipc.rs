@@ -13,7 +13,6 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
 use crate::fusion::regions::{DeltaKind, RegionKey, RegionMeshes};
-use crate::render::RenderOutput;
 use crate::scene::GaussianScene;
 use crate::stream::Input;
 use crate::stream::ViewFrame;
@@ -298,22 +297,7 @@ pub fn decode_view(h: &FrameHeader, payload: &[u8]) -> std::result::Result<ViewF
         if depth.iter().any(|d| !d.is_finite()) {
             return Err("depth plane holds non-finite values".into());
         }
-        let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0).collect();
-        let normal = crate::depth::normals::normals_from_depth(&camera, &depth, crate::depth::normals::NormalFrame::World);
-        Some(RenderOutput {
-            width: w,
-            height: hh,
-            rgb: if rgb_len > 0 { payload[..rgb_len].iter().map(|&v| v as f32 / 255.0).collect() } else { vec![0.5; 3 * npx] },
-            alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
-            depth_expected: depth.clone(),
-            depth_median: depth,
-            depth_median_alt: Vec::new(),
-            // normals derived from the depth (world frame), as the network was trained on
-            normal,
-            mask,
-            visible: 0,
-            intersections: 0,
-        })
+        Some(super::priors_from_images(&camera, (rgb_len > 0).then(|| &payload[..rgb_len]), depth))
     } else {
         None
     };

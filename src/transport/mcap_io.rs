@@ -14,7 +14,6 @@ use super::proto::schema::descriptor_set_for;
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::Mesh;
-use crate::render::RenderOutput;
 use crate::scene::GaussianScene;
 use crate::stream::pipeline::{MeshNeed, MeshUpdate, Sink, Step};
 use crate::stream::{Input, ViewFrame};
@@ -166,33 +165,6 @@ pub struct ReplayStats {
     pub damaged: Option<String>,
 }
 
-/// Priors from a view's own images: RGB and depth (mask = depth > 0), normals derived
-/// from the depth (world frame, [`crate::depth::normals`]) as the network expects.
-fn priors_from_images(camera: &Camera, rgb: Option<Vec<u8>>, depth: Vec<f32>) -> RenderOutput {
-    let (w, h) = (camera.width, camera.height);
-    let n = (w * h) as usize;
-    let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0 && d.is_finite()).collect();
-    let depth: Vec<f32> = depth.iter().zip(&mask).map(|(&d, &m)| if m { d } else { 0.0 }).collect();
-    let rgb = match rgb {
-        Some(b) => b.iter().map(|&v| v as f32 / 255.0).collect(),
-        None => vec![0.5; n * 3],
-    };
-    let normal = crate::depth::normals::normals_from_depth(camera, &depth, crate::depth::normals::NormalFrame::World);
-    RenderOutput {
-        width: w,
-        height: h,
-        rgb,
-        alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
-        depth_expected: depth.clone(),
-        depth_median: depth,
-        depth_median_alt: Vec::new(),
-        normal,
-        mask,
-        visible: 0,
-        intersections: 0,
-    }
-}
-
 /// Replays `path`, sending every scene and view to `emit` in recording order; a view that
 /// cannot be decoded is sent as [`Input::Rejected`]. Stops early (returning what it
 /// delivered) if `emit` returns false. A damaged file is read around its damage (a damaged
@@ -304,7 +276,7 @@ fn on_message(
         }
         let priors = match p.depth {
             Some(d) if d.len() == (w * h) as usize && p.rgb.as_ref().is_none_or(|r| r.len() == (w * h * 3) as usize) => {
-                Some(priors_from_images(&camera, p.rgb, d))
+                Some(super::priors_from_images(&camera, p.rgb.as_deref(), d))
             }
             Some(_) => {
                 st.rejected += 1;

@@ -8,3 +8,35 @@ pub mod mcap_io;
 pub mod mcap_read;
 pub mod messages;
 pub mod proto;
+
+use crate::camera::Camera;
+use crate::render::RenderOutput;
+
+/// Priors from a view's own images (a replayed or published view): RGB (`H x W x 3` bytes;
+/// mid-grey without) and depth (camera z; valid where finite and > 0, 0 elsewhere), alpha
+/// and mask from the depth, normals derived from it (world frame,
+/// [`crate::depth::normals`]) as the network expects; no second median depth.
+pub(crate) fn priors_from_images(camera: &Camera, rgb: Option<&[u8]>, depth: Vec<f32>) -> RenderOutput {
+    let (w, h) = (camera.width, camera.height);
+    let n = (w * h) as usize;
+    let mask: Vec<bool> = depth.iter().map(|&d| d > 0.0 && d.is_finite()).collect();
+    let depth: Vec<f32> = depth.iter().zip(&mask).map(|(&d, &m)| if m { d } else { 0.0 }).collect();
+    let rgb = match rgb {
+        Some(b) => b.iter().map(|&v| v as f32 / 255.0).collect(),
+        None => vec![0.5; n * 3],
+    };
+    let normal = crate::depth::normals::normals_from_depth(camera, &depth, crate::depth::normals::NormalFrame::World);
+    RenderOutput {
+        width: w,
+        height: h,
+        rgb,
+        alpha: mask.iter().map(|&m| m as u8 as f32).collect(),
+        depth_expected: depth.clone(),
+        depth_median: depth,
+        depth_median_alt: Vec::new(),
+        normal,
+        mask,
+        visible: 0,
+        intersections: 0,
+    }
+}
