@@ -519,13 +519,22 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
     Ok(cams)
 }
 
-fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> SessionConfig {
+/// Flag combinations that would silently do nothing are errors.
+fn check_fusion_args(f: &FusionArgs) -> Result<()> {
+    if matches!(f.gaussian_depth, GaussianDepthArg::Either) && !matches!(f.depth, DepthArg::Consistent) {
+        bail!("--gaussian-depth either chooses between two depths by multi-view agreement: it needs --depth consistent (the default)");
+    }
+    Ok(())
+}
+
+fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> Result<SessionConfig> {
+    check_fusion_args(f)?;
     let policy = bounds_policy(f);
     let render = render_settings(f.gaussian_depth);
     let roi = anygs2mesh::stream::RegionOfInterest::choose(scene, cams, &policy, &render);
     let mut cfg = SessionConfig::for_region(roi, policy.background, Some(scene), cams);
     apply_overrides(f, &mut cfg);
-    cfg
+    Ok(cfg)
 }
 
 /// The region-of-interest policy of the command line.
@@ -797,11 +806,12 @@ fn parse_unit(s: &str) -> std::result::Result<f32, String> {
     if (0.0..=1.0).contains(&v) { Ok(v) } else { Err(format!("{v} is outside 0..=1")) }
 }
 
-fn streaming_config(f: &FusionArgs) -> PipelineConfig {
+fn streaming_config(f: &FusionArgs) -> Result<PipelineConfig> {
+    check_fusion_args(f)?;
     let f = f.clone();
     let render = render_settings(f.gaussian_depth);
     let bounds = bounds_policy(&f);
-    PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, ..Default::default() }
+    Ok(PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, ..Default::default() })
 }
 
 fn print_eval(r: &anygs2mesh::eval::EvalReport, json_only: bool) -> Result<()> {
@@ -861,7 +871,7 @@ fn main() -> Result<()> {
 fn run_mesh(a: MeshArgs) -> Result<()> {
     let scene = load(&a.scene)?;
     let cams = cameras(&a.cameras, &scene)?;
-    let cfg = session_config(&a.fusion, &scene, &cams);
+    let cfg = session_config(&a.fusion, &scene, &cams)?;
     eprintln!("{}", describe_settings(&cfg));
     let render = cfg.render;
     let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
@@ -937,7 +947,7 @@ fn run_serve(a: ServeArgs) -> Result<()> {
         sinks.publish_mesh = Some(name.clone());
     }
     let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let mut pc = streaming_config(&a.fusion);
+    let mut pc = streaming_config(&a.fusion)?;
     pc.processed = Some(processed.clone());
     run_pipeline(move |tx, stop| serve(&name, tx, stop, opts, Some(processed)), pc, &sinks, None)?;
     Ok(())
@@ -945,7 +955,7 @@ fn run_serve(a: ServeArgs) -> Result<()> {
 
 /// The `replay` subcommand.
 fn run_replay(a: ReplayArgs) -> Result<()> {
-    run_pipeline(anygs2mesh::stream::sources::replay_file(a.recording.clone()), streaming_config(&a.fusion), &a.sinks, None)?;
+    run_pipeline(anygs2mesh::stream::sources::replay_file(a.recording.clone()), streaming_config(&a.fusion)?, &a.sinks, None)?;
     Ok(())
 }
 

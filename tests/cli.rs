@@ -107,8 +107,11 @@ fn errors_are_clear_and_fail_the_command() {
         assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
     }
     // Fusion settings name the flag and the value (negative numbers parse without '=').
-    for (args, needle) in [(vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"), (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001")]
-    {
+    for (args, needle) in [
+        (vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"),
+        (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001"),
+        (vec!["--gaussian-depth", "either", "--depth", "median"], "it needs --depth consistent"),
+    ] {
         let mut a = vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/tmp/never-written.ply"];
         a.extend(args.iter());
         let o = run(&a);
