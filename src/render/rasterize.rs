@@ -101,11 +101,13 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
         visible: splats.len(),
         intersections: bins.items.len(),
     };
-    // Rendered into always (one plane), kept only when asked for.
-    let mut alt = vec![0.0f32; npx];
+    // The second median depth only when asked for (no plane, no writes otherwise).
+    let mut alt = vec![0.0f32; if s.alt_depth.is_some() { npx } else { 0 }];
     // Each band of TILE image rows is contiguous in every plane: render bands in parallel
     // straight into the output.
     let band = (TILE * w) as usize;
+    let mut alt_bands: Vec<Option<&mut [f32]>> =
+        if s.alt_depth.is_some() { alt.chunks_mut(band).map(Some).collect() } else { (0..tiles_y).map(|_| None).collect() };
     out.rgb
         .par_chunks_mut(band * 3)
         .zip(out.alpha.par_chunks_mut(band))
@@ -113,7 +115,7 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
         .zip(out.depth_median.par_chunks_mut(band))
         .zip(out.normal.par_chunks_mut(band * 3))
         .zip(out.mask.par_chunks_mut(band))
-        .zip(alt.par_chunks_mut(band))
+        .zip(alt_bands.par_iter_mut())
         .enumerate()
         .for_each(|(ty, ((((((rgb, alpha), d_exp), d_med), normal), mask), d_alt))| {
             let mut st = Box::new(TileState {
@@ -149,15 +151,16 @@ pub(super) fn rasterize(splats: &[ProjectedSplat], cam: &Camera, s: &RenderSetti
                             normal[3 * p..3 * p + 3].copy_from_slice(&n.to_array());
                         }
                         d_med[p] = st.dmed[l];
-                        d_alt[p] = st.dmed_alt[l];
+                        if let Some(d) = d_alt.as_deref_mut() {
+                            d[p] = st.dmed_alt[l];
+                        }
                         mask[p] = a >= s.mask_alpha && st.dmed[l] > 0.0;
                     }
                 }
             }
         });
-    if s.alt_depth.is_some() {
-        out.depth_median_alt = alt;
-    }
+    drop(alt_bands);
+    out.depth_median_alt = alt;
     out
 }
 
