@@ -5,7 +5,7 @@
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
-#   [SPLIT=val] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scene)
+#   [SPLIT=val] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scenes)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -20,7 +20,7 @@ MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
 runs=(median expected consistent)
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
-# refined D*) and the confidence threshold; the product default is prior at 0.3.
+# refined D*) and the confidence threshold; the product default is prior at 0.5.
 [ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full:prior:0.3" "model:$WEIGHTS:full:prior:0.5" "model:$WEIGHTS:full:refined:0.5" "model:$WEIGHTS:without3d:prior:0.3" "model:$WEIGHTS:without-shdr:refined:0.5")
 [ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.3")
 rows=()
@@ -44,13 +44,14 @@ for d in "$OUT"/"$SPLIT"/*/; do
         || { echo "mesh $name $label failed: see $d/eval-$key.log" >&2; exit 1; }
       t1=$(date +%s.%N)
       views=$(python3 -c "import json; print(len(json.load(open('$d/cameras.json'))))" 2>/dev/null || echo 64)
-      a=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --threshold 0.005 --samples 100000 --json 2>/dev/null)
-      b=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --threshold 0.01 --samples 100000 --json 2>/dev/null)
+      a=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --thresholds 0.005,0.01 --samples 100000 --json 2>/dev/null)
+      b=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --thresholds 0.005,0.01 --samples 100000 --seen-from "$d/cameras.json" --json 2>/dev/null)
       python3 - "$a" "$b" "$t0" "$t1" "$views" > "$s.tmp" <<'PY'
 import json, sys
 a, b = json.loads(sys.argv[1]), json.loads(sys.argv[2])
 t = (float(sys.argv[4]) - float(sys.argv[3])) / int(sys.argv[5])
-print(json.dumps({"chamfer": a["chamfer"], "f005": a["fscore"], "f01": b["fscore"], "s_per_view": t}))
+f = lambda r: [x["fscore"] for x in r["fscores"]]
+print(json.dumps({"chamfer": a["chamfer"], "f005": f(a)[0], "f01": f(a)[1], "chamfer_seen": b["chamfer"], "f01_seen": f(b)[1], "s_per_view": t}))
 PY
       mv "$s.tmp" "$s"
     fi
@@ -67,16 +68,18 @@ for scene, label, js in rows:
     by[scene][label] = json.loads(js)
     if label not in labels:
         labels.append(label)
-print("| depth | " + " | ".join(f"{s} Chamfer | F@0.005 | F@0.01" for s in by) + " | mean Chamfer | mean F@0.005 | mean F@0.01 | s/view |")
-print("|---" * (2 + 3 * len(by) + 3) + "|")
+print("| depth | " + " | ".join(f"{s} Chamfer | F@0.005 | F@0.01" for s in by) + " | mean Chamfer | mean F@0.005 | mean F@0.01 | mean seen Chamfer | mean seen F@0.01 | s/view |")
+print("|---" * (2 + 3 * len(by) + 5) + "|")
 for l in labels:
-    cells, ch, f5, f1, t = [], [], [], [], []
+    cells, ch, f5, f1, t, cs, fs = [], [], [], [], [], [], []
     for s in by:
         r = by[s].get(l)
         if r is None:
             cells.append("- | - | -"); continue
         cells.append(f"{r['chamfer']:.5f} | {r['f005']:.3f} | {r['f01']:.3f}")
         ch.append(r["chamfer"]); f5.append(r["f005"]); f1.append(r["f01"]); t.append(r["s_per_view"])
+        if "chamfer_seen" in r:
+            cs.append(r["chamfer_seen"]); fs.append(r["f01_seen"])
     m = lambda v: sum(v) / len(v) if v else float("nan")
-    print(f"| {l} | " + " | ".join(cells) + f" | {m(ch):.5f} | {m(f5):.3f} | {m(f1):.3f} | {m(t):.2f} |")
+    print(f"| {l} | " + " | ".join(cells) + f" | {m(ch):.5f} | {m(f5):.3f} | {m(f1):.3f} | {m(cs):.5f} | {m(fs):.3f} | {m(t):.2f} |")
 PY

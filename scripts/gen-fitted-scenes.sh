@@ -7,8 +7,10 @@
 #
 # Splits (fixed; evaluation shapes are never used for training or for choosing anything):
 #   eval:  cow, suzanne, fandisk                       (seeds 1000+)
-#   val:   woody                                       (seeds 2000+; model selection)
-#   train: alligator, beetle, cheburashka, homer, rocker-arm, teapot, sample (seeds 0+)
+#   val:   woody, teapot                               (seeds 2000+; model selection: a
+#          zero-thickness sheet and a closed solid, since the two kinds of shape
+#          reward opposite depth rules)
+#   train: alligator, beetle, cheburashka, homer, rocker-arm, sample (seeds 0+)
 #   scripts/gen-fitted-scenes.sh train|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,8 +21,8 @@ PER=${2:-1}
 ITERS=${3:-1500}
 DATA=../shared/data/gt/train
 case "$SPLIT" in
-  train) SHAPES=(alligator beetle cheburashka homer rocker-arm teapot sample); BASE=0 ;;
-  val) SHAPES=(woody); BASE=2000 ;;
+  train) SHAPES=(alligator beetle cheburashka homer rocker-arm sample); BASE=0 ;;
+  val) SHAPES=(woody teapot); BASE=2000 ;;
   eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
   *) echo "split must be train, val or eval" >&2; exit 2 ;;
 esac

@@ -186,3 +186,46 @@ fn cli_rejects_meaningless_eval_settings() {
         assert!(!o.status.success() && err.contains(needle), "{args:?}: {err}");
     }
 }
+
+#[test]
+fn completeness_over_what_the_cameras_saw_ignores_the_far_side() {
+    // The prediction lacks the fifth of the bunny facing +z; three cameras on the -z side
+    // cannot see most of it, so masked completeness is far better and the seen share
+    // is well below 1, while accuracy (against the whole ground truth) is unchanged.
+    let dir = tempfile::tempdir().unwrap();
+    let gt = bunny();
+    let pred = cut(&gt, Vec3::Z, 0.8);
+    let (g, p, c) = (dir.path().join("gt.ply"), dir.path().join("pred.ply"), dir.path().join("cams.json"));
+    write_mesh(&gt, &g).unwrap();
+    write_mesh(&pred, &p).unwrap();
+    let cams: Vec<anygs2mesh::camera::Camera> = [-0.3f32, 0.0, 0.3]
+        .iter()
+        .enumerate()
+        .map(|(i, &x)| {
+            let centre = Vec3::new(x, 0.0, -2.5);
+            let f = (-centre).normalize();
+            let r = Vec3::Y.cross(f).normalize();
+            anygs2mesh::camera::Camera::from_cam_to_world(
+                format!("c{i}"),
+                160,
+                160,
+                [200.0, 200.0, 80.0, 80.0],
+                glam::Mat3::from_cols(r, f.cross(r), f),
+                centre,
+            )
+        })
+        .collect();
+    anygs2mesh::camera::write_cameras_json(&cams, &c).unwrap();
+    let (g, p, c) = (g.to_str().unwrap(), p.to_str().unwrap(), c.to_str().unwrap());
+    let full = json(&run(&["eval", p, "--gt", g, "--samples", "30000", "--json"]));
+    let seen = json(&run(&["eval", p, "--gt", g, "--samples", "30000", "--seen-from", c, "--json"]));
+    let f = |v: &serde_json::Value, k: &str| v[k].as_f64().unwrap();
+    assert!(full.get("gt_seen_fraction").is_none());
+    assert!(f(&seen, "gt_seen_fraction") > 0.3 && f(&seen, "gt_seen_fraction") < 0.7, "{seen}");
+    assert!(f(&full, "recall") < 0.85 && f(&seen, "recall") > 0.97, "{full}\n{seen}");
+    assert!(f(&seen, "completeness") < 0.25 * f(&full, "completeness"), "{full}\n{seen}");
+    assert_eq!(f(&seen, "accuracy"), f(&full, "accuracy"));
+    // A cameras file that is not there is an error naming it.
+    let o = run(&["eval", p, "--gt", g, "--seen-from", "/nonexistent/cams.json"]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("/nonexistent/cams.json"));
+}

@@ -56,6 +56,14 @@ pub struct EvalArgs {
     /// Applied after the alignment.
     #[arg(long, value_name = "MARGIN", allow_hyphen_values = true)]
     pub crop_to_gt: Option<f32>,
+    /// Measure completeness (and recall) only over the ground truth these cameras saw
+    /// (any format --cameras reads; in the prediction's frame, after --gt-transform and
+    /// the alignment): a z-buffer of the ground truth per camera at its resolution decides
+    /// what is visible (DTU-style observation mask; the underside of an object filmed from
+    /// above no longer counts against every method). Accuracy stays against the whole
+    /// ground truth.
+    #[arg(long, value_name = "CAMERAS")]
+    pub seen_from: Option<PathBuf>,
     /// Write the prediction coloured by its distance to the ground truth (precision) to
     /// OUT.ply, and the ground truth coloured by its distance to the prediction (recall)
     /// to OUT.gt.ply beside it; viridis from 0 to the threshold, red beyond.
@@ -133,6 +141,7 @@ fn check_args(a: &EvalArgs) -> Result<Vec<f32>> {
 /// Runs `eval`.
 pub fn run_eval(a: &EvalArgs) -> Result<()> {
     let thresholds = check_args(a)?;
+    let cameras = a.seen_from.as_deref().map(anygs2mesh::camera::load_cameras).transpose()?;
     let mut pred = read_mesh(&a.pred)?;
     let mut gt = read_mesh(&a.gt)?;
     let mut total = DMat4::IDENTITY;
@@ -167,7 +176,14 @@ pub fn run_eval(a: &EvalArgs) -> Result<()> {
         pred = crop_to_box(&pred, lo, hi);
         eprintln!("cropped the prediction to the ground truth's box + {m}: {} of {before} triangles kept", pred.triangles.len());
     }
-    let d = Distances::measure(&pred, &gt, a.samples, 7);
+    let d = match &cameras {
+        Some(cams) => {
+            let d = Distances::measure_seen(&pred, &gt, a.samples, 7, cams);
+            eprintln!("completeness over the ground truth {} cameras saw: {:.1} % of its surface", cams.len(), 100.0 * d.gt_seen_fraction.unwrap_or(0.0));
+            d
+        }
+        None => Distances::measure(&pred, &gt, a.samples, 7),
+    };
     let report = d.report(a.threshold);
     let fscores: Vec<FScore> = thresholds.iter().map(|&t| d.fscore(t)).collect();
     if !a.json {

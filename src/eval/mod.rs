@@ -11,10 +11,12 @@ mod align;
 mod error_mesh;
 mod surface_index;
 mod transform;
+mod visibility;
 
 pub use align::{AlignMode, AlignSettings, Alignment, Similarity, align, principal_frame, umeyama};
 pub use error_mesh::{ErrorColormap, error_colored};
 pub use transform::{MeshTransform, TransformFile, apply_matrix};
+pub use visibility::{VISIBILITY_DEPTH_TOLERANCE, depth_buffer, visible_from};
 
 use crate::fusion::Mesh;
 use glam::Vec3;
@@ -55,6 +57,10 @@ pub struct EvalReport {
     pub completeness_median: f64,
     pub pred_triangles: usize,
     pub gt_triangles: usize,
+    /// Share of the ground-truth samples the cameras saw, when completeness was measured
+    /// over the seen part only ([`Distances::measure_seen`]).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gt_seen_fraction: Option<f64>,
 }
 
 /// Area-uniform samples of `mesh` with the triangle each sample lies on.
@@ -133,6 +139,8 @@ pub struct Distances {
     pub completeness: Vec<f32>,
     pub pred_triangles: usize,
     pub gt_triangles: usize,
+    /// See [`EvalReport::gt_seen_fraction`].
+    pub gt_seen_fraction: Option<f64>,
 }
 
 impl Distances {
@@ -142,7 +150,23 @@ impl Distances {
         let ps = sample_surface(pred, samples, seed);
         let gs = sample_surface(gt, samples, seed.wrapping_add(1));
         let (accuracy, completeness) = if ps.is_empty() || gs.is_empty() { (vec![], vec![]) } else { (distances(&ps, gt, &gs), distances(&gs, pred, &ps)) };
-        Distances { accuracy, completeness, pred_triangles: pred.triangles.len(), gt_triangles: gt.triangles.len() }
+        Distances { accuracy, completeness, pred_triangles: pred.triangles.len(), gt_triangles: gt.triangles.len(), gt_seen_fraction: None }
+    }
+
+    /// Like [`Distances::measure`], but completeness (and recall) count only the
+    /// ground-truth samples at least one of `cameras` sees ([`visible_from`]); accuracy is
+    /// still the distance to the whole ground-truth surface. Both sides are empty when no
+    /// camera sees any of it.
+    pub fn measure_seen(pred: &Mesh, gt: &Mesh, samples: usize, seed: u64, cameras: &[crate::camera::Camera]) -> Self {
+        let ps = sample_surface(pred, samples, seed);
+        let gs = sample_surface(gt, samples, seed.wrapping_add(1));
+        let points: Vec<Vec3> = gs.iter().map(|(p, _)| *p).collect();
+        let seen = visible_from(gt, &points, cameras);
+        let gs_seen: Vec<(Vec3, u32)> = gs.iter().zip(&seen).filter(|(_, s)| **s).map(|(g, _)| *g).collect();
+        let fraction = gs_seen.len() as f64 / gs.len().max(1) as f64;
+        let (accuracy, completeness) =
+            if ps.is_empty() || gs_seen.is_empty() { (vec![], vec![]) } else { (distances(&ps, gt, &gs), distances(&gs_seen, pred, &ps)) };
+        Distances { accuracy, completeness, pred_triangles: pred.triangles.len(), gt_triangles: gt.triangles.len(), gt_seen_fraction: Some(fraction) }
     }
 
     /// Precision, recall and F-score at `threshold` (all 0 when a side is empty).
@@ -174,6 +198,7 @@ impl Distances {
             completeness_median: inf_or(median(&self.completeness)),
             pred_triangles: self.pred_triangles,
             gt_triangles: self.gt_triangles,
+            gt_seen_fraction: self.gt_seen_fraction,
         }
     }
 }
@@ -216,6 +241,24 @@ mod tests {
         let r = evaluate(&quad(0.02), &quad(0.0), &EvalSettings { samples: 5000, threshold: 0.01, seed: 1 });
         assert!((r.accuracy - 0.02).abs() < 1e-4 && (r.completeness - 0.02).abs() < 1e-4, "{r:?}");
         assert_eq!(r.fscore, 0.0);
+    }
+
+    #[test]
+    fn completeness_over_the_seen_part_ignores_what_no_camera_saw() {
+        // Ground truth: two parallel quads; the prediction has only the upper one, and the
+        // only camera looks down on it (the lower quad is hidden behind the upper).
+        let mut gt = quad(0.0);
+        let low = quad(1.0);
+        gt.triangles.extend(low.triangles.iter().map(|t| t.map(|i| i + 4)));
+        gt.positions.extend(low.positions);
+        let centre = Vec3::new(0.5, 0.5, -2.0);
+        let cam = crate::camera::Camera::from_cam_to_world("c".into(), 64, 64, [40.0, 40.0, 32.0, 32.0], glam::Mat3::IDENTITY, centre);
+        let full = Distances::measure(&quad(0.0), &gt, 4000, 3).report(0.01);
+        let seen = Distances::measure_seen(&quad(0.0), &gt, 4000, 3, &[cam]).report(0.01);
+        assert!((full.recall - 0.5).abs() < 0.05 && full.completeness > 0.4, "{full:?}");
+        assert!(seen.recall > 0.999 && seen.completeness < 1e-4, "{seen:?}");
+        assert!((seen.gt_seen_fraction.unwrap() - 0.5).abs() < 0.05);
+        assert_eq!(seen.accuracy, full.accuracy, "accuracy is against the whole ground truth");
     }
 
     #[test]
