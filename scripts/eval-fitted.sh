@@ -20,9 +20,14 @@ MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
 runs=(median expected consistent)
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
-# refined D*) and the confidence threshold; the product default is prior at 0.5.
-[ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full:prior:0.3" "model:$WEIGHTS:full:prior:0.5" "model:$WEIGHTS:full:refined:0.5" "model:$WEIGHTS:without3d:prior:0.3" "model:$WEIGHTS:without-shdr:refined:0.5")
-[ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.3")
+# refined D*), the confidence threshold and the multi-view check of the kept pixels
+# (none, or consistent); the product default is prior at 0.5 without a check.
+# (At 0.3 the shipped and the untrained confidence keep every pixel: those rows equal the
+# median's, measured last round, so they are not run.)
+[ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full:prior:0.5:none" "model:$WEIGHTS:full:refined:0.5:none"
+  "model:$WEIGHTS:full:prior:0.5:consistent" "model:$WEIGHTS:full:refined:0.5:consistent"
+  "model:$WEIGHTS:without3d:prior:0.5:none" "model:$WEIGHTS:without-shdr:refined:0.5:none")
+[ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.5:none")
 rows=()
 SPLIT=${SPLIT:-eval}
 for d in "$OUT"/"$SPLIT"/*/; do
@@ -30,10 +35,11 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    IFS=: read -r depth w abl fuse conf <<< "$run"
+    IFS=: read -r depth w abl fuse conf check <<< "$run"
     if [ "$depth" = model ]; then
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
-      extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf")
+      [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
+      extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf" --model-check "$check")
     else
       label=$depth; key=$depth; extra=(--depth "$depth")
     fi

@@ -387,6 +387,11 @@ struct FusionArgs {
     /// `--depth model`: pixels with a lower confidence are not fused (0..1).
     #[arg(long, default_value_t = 0.5, value_parser = parse_unit)]
     min_confidence: f32,
+    /// `--depth model`: a multi-view check of the pixels the network keeps (`consistent`:
+    /// they must also agree with the previous views' network output, as `--depth
+    /// consistent` checks the median).
+    #[arg(long, value_enum, default_value = "none")]
+    model_check: anygs2mesh::model::ModelCheck,
     /// Device of the network.
     #[arg(long, value_enum, default_value = "cpu")]
     device: anygs2mesh::model::ModelDevice,
@@ -582,7 +587,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
-    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence };
+    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence, check: f.model_check };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation, fuse);
     let r = render_settings(f.gaussian_depth);
     (cfg.render.depth, cfg.render.alt_depth) = (r.depth, r.alt_depth);

@@ -387,6 +387,11 @@ fn shipped_tiny_weights_load_and_fit_the_size_limit() {
 /// A session on the micro network with its depth head made to respond to its inputs (the
 /// init keeps `D2D` at the prior), so the KV cache's influence is visible in `D*`.
 fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> anygs2mesh::stream::Reconstructor {
+    micro_session_checked(dir, s, cams, anygs2mesh::model::ModelCheck::None)
+}
+
+/// [`micro_session`] with a multi-view check of the network's output.
+fn micro_session_checked(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera], check: anygs2mesh::model::ModelCheck) -> anygs2mesh::stream::Reconstructor {
     // The backend's RNG is global: seed and initialise under a lock, so the network (and
     // the size of the past views' influence) is the same on every run.
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
@@ -406,7 +411,7 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
         ablation: Default::default(),
         // D* itself is fused, so the past views' influence on it shows in the fused depth
         // (the default fuses the prior where the network keeps a pixel).
-        fuse: anygs2mesh::model::FuseRule { depth: anygs2mesh::model::FusedDepth::Refined, min_confidence: anygs2mesh::model::KEEP_CONFIDENCE },
+        fuse: anygs2mesh::model::FuseRule { depth: anygs2mesh::model::FusedDepth::Refined, check, ..Default::default() },
     });
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
@@ -440,6 +445,31 @@ fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_view
     // from 1e-3 to over 1e-2; seeded it is 9.6e-4. The network-level test above asserts
     // 1e-3 and 100x the measured streaming gap on D* itself.)
     assert!(gap > 5e-4, "earlier views changed D* by only {gap}");
+}
+
+#[test]
+fn the_consistent_check_filters_the_network_output_against_the_previous_views_output() {
+    // A session with `--model-check consistent` fuses exactly what the consistency filter
+    // makes of the unchecked session's fused depth, view by view (its history holds the
+    // network's output, not the prior).
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 4]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    let mut plain = micro_session(dir.path(), &s, &cams);
+    let mut checked = micro_session_checked(dir.path(), &s, &cams, anygs2mesh::model::ModelCheck::Consistent);
+    let spec = anygs2mesh::depth::ConsistencySpec::default();
+    let mut filter = anygs2mesh::depth::consistency::ConsistencyFilter::new(spec.previous as usize, spec.min_agree as usize);
+    let mut dropped = 0;
+    for i in 0..4 {
+        plain.push_view(frame(i)).unwrap();
+        checked.push_view(frame(i)).unwrap();
+        let unchecked = plain.last_fused_depth().to_vec();
+        let expect = filter.filter(&cams[i], &unchecked);
+        assert_eq!(checked.last_fused_depth(), &expect[..], "view {i}");
+        dropped += unchecked.iter().zip(&expect).filter(|(a, b)| **a > 0.0 && **b == 0.0).count();
+    }
+    assert!(dropped > 0, "the check dropped no pixel in 4 views");
 }
 
 #[test]

@@ -133,12 +133,26 @@ pub enum FusedDepth {
     Refined,
 }
 
+/// A multi-view check applied to the network's output before fusion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum ModelCheck {
+    /// The confidence alone decides.
+    #[default]
+    None,
+    /// The kept pixels must also agree with the previous views' network output, by the
+    /// test of `--depth consistent` (the previous 8 views, 2 agreeing).
+    Consistent,
+}
+
 /// How the network's output becomes the depth that is fused.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FuseRule {
     pub depth: FusedDepth,
     /// Pixels with a lower confidence are not fused (0..1).
     pub min_confidence: f32,
+    /// A multi-view check of the kept pixels (weights files of older builds lack it).
+    #[serde(default)]
+    pub check: ModelCheck,
 }
 
 impl Default for FuseRule {
@@ -147,7 +161,7 @@ impl Default for FuseRule {
     /// 0.00746); a threshold of 0.3 kept every pixel there, i.e. was no filter at all
     /// (README, "The network on fitted 3DGS").
     fn default() -> Self {
-        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE }
+        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::None }
     }
 }
 

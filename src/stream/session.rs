@@ -235,6 +235,10 @@ impl Reconstructor {
         };
         let consistency = match &config.depth {
             DepthMode::Consistent(c) => Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize)),
+            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => {
+                let c = crate::depth::ConsistencySpec::default();
+                Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize))
+            }
             _ => None,
         };
         Ok(Reconstructor {
@@ -344,7 +348,13 @@ impl Reconstructor {
             },
             _ => match self.config.depth.select_prior(&priors) {
                 Some(d) => d,
-                None => self.model_depth(frame.sequence, &frame.camera, &priors)?,
+                None => {
+                    let d = self.model_depth(frame.sequence, &frame.camera, &priors)?;
+                    match self.consistency.as_mut() {
+                        Some(filter) => filter.filter(&frame.camera, &d),
+                        None => d,
+                    }
+                }
             },
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
