@@ -192,3 +192,75 @@ fn a_live_session_takes_its_region_from_the_first_view() {
     let cfg = SessionConfig::for_first_view(None, cam, None, &BoundsPolicy::default());
     assert_eq!(cfg.roi.source, RoiSource::DepthRange);
 }
+
+/// A camera at `centre` looking at `target`, y down (OpenCV), `size` pixels square.
+fn look_at(name: String, centre: Vec3, target: Vec3, size: u32) -> Camera {
+    let f = (target - centre).normalize();
+    let r = Vec3::Y.cross(f).normalize();
+    let fl = size as f32 * 0.9;
+    Camera::from_cam_to_world(name, size, size, [fl, fl, size as f32 * 0.5, size as f32 * 0.5], glam::Mat3::from_cols(r, f.cross(r), f), centre)
+}
+
+#[test]
+fn a_live_region_grows_with_the_views_and_the_object_beyond_it_gets_full_resolution() {
+    // Two copies of the sample object side by side in the 100x room; a live stream's
+    // first view looks at the first copy only (its region: about that copy), later views
+    // sweep over to the second, 1.2 extents away. With growth the second copy is meshed
+    // at full resolution, without it coarsely; the first copy is the same either way.
+    let checker = synth::Checker { a: [0.85, 0.3, 0.2], b: [0.95, 0.85, 0.7], frequency: 8.0 };
+    let sphere = |x: f32| (synth::Primitive::Sphere { centre: Vec3::new(x, 0.0, 0.0), radius: 0.35 }, checker);
+    let e = 0.7;
+    let (a, shift) = (Vec3::ZERO, Vec3::new(1.1 * e, 0.0, 0.0));
+    let two = synth::SynthScene { parts: vec![sphere(0.0), sphere(shift.x)] };
+    let objects = two.splats(&synth::SplatParams { count: 20_000, ..Default::default() });
+    let scene = photo::in_room(&objects, a + 0.5 * shift, 100.0 * e, 40_000, 7).unwrap();
+    let gt_a = synth::SynthScene { parts: vec![sphere(0.0)] }.ground_truth(96);
+    let gt_b = synth::SynthScene { parts: vec![sphere(shift.x)] }.ground_truth(96);
+    let cams: Vec<Camera> = (0..16)
+        .map(|i| {
+            let t = a + shift * (i as f32 / 15.0);
+            let wobble = Vec3::new(0.0, -0.4 * e, 0.0) + Vec3::new((i as f32).sin(), 0.0, (i as f32).cos()) * 0.3 * e;
+            // Close enough that the image centre sees only the sphere in front.
+            look_at(format!("sweep_{i:02}"), t + Vec3::new(0.0, 0.0, -1.8 * e) + wobble, t, 160)
+        })
+        .collect();
+    let priors = anygs2mesh::render::render(&scene, &cams[0], &RenderSettings::default());
+    let mut cfg = SessionConfig::for_first_view(Some(&scene), &cams[0], Some(&priors), &BoundsPolicy::default());
+    assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::FromViews);
+    // A coarser voxel than the region's extent / 512 keeps the test small.
+    cfg.set_voxel_size(e / 160.0);
+    let first = cfg.roi.clone();
+    eprintln!("first: {}", first.describe());
+    assert!(first.hi.x < a.x + shift.x - 0.2 * e, "the first region {first:?} already holds the second copy");
+    let run = |cfg: SessionConfig| {
+        let mut s = Reconstructor::new(cfg).unwrap();
+        s.set_scene(scene.clone());
+        for (i, c) in cams.iter().enumerate() {
+            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+        }
+        s
+    };
+    let grown = run(cfg.clone());
+    let fixed = run(SessionConfig { region_growth: anygs2mesh::stream::RegionGrowth::Fixed, ..cfg.clone() });
+    let roi = &grown.config().roi;
+    eprintln!("{}", roi.describe());
+    assert!(matches!(roi.source, RoiSource::Grown { .. }), "{:?}", roi.source);
+    let (blo, bhi) = padded_bounds(&gt_b, 0.0);
+    assert!(roi.lo.cmple(blo).all() && roi.hi.cmpge(bhi).all(), "the grown region {roi:?} holds the second copy {blo}..{bhi}");
+    assert!(roi.extent() <= anygs2mesh::stream::MAX_GROWTH * first.extent() * 1.0001);
+    assert_eq!(grown.tsdf().config().voxel_size, cfg.tsdf.voxel_size, "resolution inside never drops");
+    // Incremental meshing after the regrid equals a full re-mesh.
+    let full = anygs2mesh::fusion::IncrementalMesher::full(grown.tsdf(), &grown.config().mesh).assemble();
+    assert_eq!(full, grown.mesh(), "incremental == full re-mesh after growing");
+    // Scored over what the cameras saw (they only see the spheres' fronts).
+    let seen_score = |mesh: &Mesh, gt: &Mesh| {
+        let (lo, hi) = padded_bounds(gt, 0.05);
+        anygs2mesh::eval::Distances::measure_seen(&crop_to_box(mesh, lo, hi), gt, 100_000, 5, &cams).report(0.01)
+    };
+    let (mg, mf) = (grown.mesh(), fixed.mesh());
+    let (sb_g, sb_f) = (seen_score(&mg, &gt_b), seen_score(&mf, &gt_b));
+    let (sa_g, sa_f) = (seen_score(&mg, &gt_a), seen_score(&mf, &gt_a));
+    eprintln!("second copy: grown {sb_g:?}\n fixed {sb_f:?}\nfirst copy: grown {sa_g:?}\n fixed {sa_f:?}");
+    assert!(sb_g.chamfer < 0.8 * sb_f.chamfer, "second copy: {} grown vs {} fixed", sb_g.chamfer, sb_f.chamfer);
+    assert!(sa_g.chamfer < 1.1 * sa_f.chamfer, "first copy: {} grown vs {} fixed", sa_g.chamfer, sa_f.chamfer);
+}

@@ -297,10 +297,27 @@ fn rrd_decodes_with_the_rerun_python_sdk_and_carries_the_blueprint() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("t.rrd");
     let s = scene();
+    // The regions of interest the steps carried (a live region grows with the views).
+    struct Regions<'a>(&'a std::sync::Mutex<Vec<(glam::Vec3, glam::Vec3)>>);
+    impl Sink for Regions<'_> {
+        fn mesh_need(&self) -> pipeline::MeshNeed {
+            pipeline::MeshNeed::Nothing
+        }
+        fn on_step(&mut self, st: &pipeline::Step) -> anygs2mesh::Result<()> {
+            let mut v = self.0.lock().unwrap();
+            if v.last() != Some(&(st.region.lo, st.region.hi)) {
+                v.push((st.region.lo, st.region.hi));
+            }
+            Ok(())
+        }
+    }
+    let regions = std::sync::Mutex::new(vec![]);
     let (mesh, _) = {
-        let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap())];
+        let mut sinks: Vec<Box<dyn Sink + '_>> =
+            vec![Box::new(anygs2mesh::viz::RerunSink::new(&anygs2mesh::viz::RerunTarget::File(rrd.clone())).unwrap()), Box::new(Regions(&regions))];
         run_views(&s, cams(&s, 5), &mut sinks)
     };
+    let regions = regions.into_inner().unwrap().len();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/read_rrd.py");
     let o = Command::new(&python).arg(script).arg(&rrd).output().unwrap();
     assert!(
@@ -315,7 +332,8 @@ fn rrd_decodes_with_the_rerun_python_sdk_and_carries_the_blueprint() {
     assert_eq!(v["blueprints"], 1, "the layout travels with the recording");
     assert!(v["blueprint_entities"].as_array().unwrap().iter().any(|e| e == "/viewport"), "{}", v["blueprint_entities"]);
     assert_eq!(v["rows"]["/world/camera/rgb"], 5);
-    assert_eq!(v["rows"]["/world/region_of_interest"], 1, "the region of interest is drawn once: {}", v["rows"]);
+    // Drawn when first known and again only when it grew.
+    assert_eq!(v["rows"]["/world/region_of_interest"].as_u64(), Some(regions as u64), "one row per region of interest ({regions}): {}", v["rows"]);
     // Every triangle lives in exactly one region: the regions' last rows hold the mesh.
     assert_eq!(v["triangles"].as_u64().unwrap() as usize, mesh.triangles.len(), "regions: {}", v["mesh_regions"]);
 }

@@ -5,6 +5,7 @@ mod mc_table;
 mod mesh;
 mod mesher;
 pub mod regions;
+mod regrid;
 mod space;
 mod tsdf;
 

@@ -22,7 +22,7 @@ use rustc_hash::FxHashMap as HashMap;
 
 /// Voxels per block edge.
 pub const BLOCK: i32 = 8;
-const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
+pub(super) const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
 
 /// A block's integer coordinates (voxel index divided by [`BLOCK`], floored).
 pub type BlockKey = IVec3;
@@ -130,7 +130,7 @@ impl VoxelBlock {
     /// Memory per block, bytes.
     pub const BYTES: usize = std::mem::size_of::<VoxelBlock>();
 
-    fn new() -> Box<Self> {
+    pub(super) fn new() -> Box<Self> {
         Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], color: [[0.0; 3]; BLOCK_VOXELS], color_weight: [0.0; BLOCK_VOXELS] })
     }
 
@@ -410,6 +410,32 @@ impl Tsdf {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// Changes the block budget (blocks already held stay, even past it).
+    pub fn set_max_blocks(&mut self, max_blocks: usize) {
+        self.config.max_blocks = max_blocks.max(1);
+    }
+
+    /// Moves the volume into grid space `space`: drops the blocks `remove`, then adds
+    /// `insert` (unique keys, replacing any block of the same key). Fails past the block
+    /// budget without changing anything.
+    pub(super) fn replace_blocks(&mut self, space: GridSpace, remove: &[BlockKey], insert: Vec<(BlockKey, Box<VoxelBlock>)>) -> Result<()> {
+        let gone: rustc_hash::FxHashSet<BlockKey> = remove.iter().chain(insert.iter().map(|(k, _)| k)).copied().collect();
+        let kept = self.keys.iter().filter(|k| !gone.contains(k)).count();
+        if kept + insert.len() > self.config.max_blocks {
+            let budget = self.config.max_blocks;
+            return Err(Error::BlockBudget { needed: kept + insert.len(), budget, budget_mib: (budget * VoxelBlock::BYTES) as f64 / (1 << 20) as f64 });
+        }
+        let (keys, blocks) = (std::mem::take(&mut self.keys), std::mem::take(&mut self.blocks));
+        self.index.clear();
+        for (k, b) in keys.into_iter().zip(blocks).filter(|(k, _)| !gone.contains(k)).chain(insert) {
+            self.index.insert(k, self.blocks.len() as u32);
+            self.keys.push(k);
+            self.blocks.push(b);
+        }
+        self.config.space = space;
         Ok(())
     }
 

@@ -10,7 +10,10 @@ mod session;
 pub mod sources;
 
 pub use roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
-pub use session::{MinWeight, Reconstructor, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame, describe_settings};
+pub use session::{
+    GROWTH_TRIGGER, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame,
+    describe_settings,
+};
 
 use crate::scene::GaussianScene;
 

@@ -67,6 +67,9 @@ pub enum RoiSource {
     /// The first view's depth range (a stream without a scene whose view shows no
     /// surface near its centre).
     DepthRange,
+    /// A live region grown (same centre, larger cube) after `view` views, to hold what
+    /// the views so far see near their image centres; `from` is where it started.
+    Grown { views: u64, from: Box<RoiSource> },
 }
 
 /// An axis-aligned box, scene units, with its origin.
@@ -112,6 +115,7 @@ impl RegionOfInterest {
             RoiSource::FirstView { .. } => "from the first view",
             RoiSource::Gaussians { .. } => "the Gaussians' bounds",
             RoiSource::DepthRange => "the first view's depth range",
+            RoiSource::Grown { .. } => "grown with the views",
         }
     }
 
@@ -126,6 +130,10 @@ impl RegionOfInterest {
             RoiSource::FirstView { camera, points } => format!("from the first view '{camera}': {points} surface points near its image centre"),
             RoiSource::Gaussians { reason } => format!("the Gaussians' 1%-trimmed bounds ({reason})"),
             RoiSource::DepthRange => "the first view's depth range (no surface near its image centre)".into(),
+            RoiSource::Grown { views, from } => format!("grown after {views} views to hold the surfaces they see near their image centres (started {})", {
+                let start = RegionOfInterest { lo: self.lo, hi: self.hi, source: (**from).clone() };
+                start.source_name()
+            }),
         };
         format!("region of interest {} .. {} (extent {:.4}), {why}", f(self.lo), f(self.hi), self.extent())
     }

@@ -6,7 +6,7 @@ use super::roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 use crate::camera::Camera;
 use crate::depth::DepthMode;
 use crate::error::{Error, Result};
-use crate::fusion::{IncrementalMesher, Mesh, MeshSettings, Tsdf, TsdfConfig};
+use crate::fusion::{GridSpace, IncrementalMesher, Mesh, MeshSettings, Tsdf, TsdfConfig};
 use crate::render::{RenderOutput, RenderSettings, render};
 use crate::scene::GaussianScene;
 use glam::Vec3;
@@ -63,7 +63,32 @@ pub struct SessionConfig {
     /// derived from these).
     pub roi: RegionOfInterest,
     pub background: Background,
+    /// Whether the region may grow as views arrive (live sessions whose region came from
+    /// their first view).
+    pub region_growth: RegionGrowth,
 }
+
+/// Whether a session's region of interest follows the views.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub enum RegionGrowth {
+    /// The region is fixed (given, or derived from every camera up front).
+    #[default]
+    Fixed,
+    /// The region grows, about its centre and at the same voxel size, when the surfaces
+    /// the views see near their image centres ([`RegionOfInterest::from_view`]) reach
+    /// more than [`GROWTH_TRIGGER`] times its half side, up to [`MAX_GROWTH`] times the
+    /// first half side and within the block budget. Growing resamples the coarse
+    /// background that becomes full resolution ([`Tsdf::regrid`]); nothing integrated is
+    /// dropped and resolution inside never drops.
+    FromViews,
+}
+
+/// A region grows when the views need more than this times its half side.
+pub const GROWTH_TRIGGER: f32 = 1.1;
+/// Headroom of a grown region over what the views need.
+const GROWTH_HEADROOM: f32 = 1.05;
+/// A region grows to at most this times its first half side (memory grows with its cube).
+pub const MAX_GROWTH: f32 = 8.0;
 
 impl SessionConfig {
     /// Defaults for a batch of known cameras: the region of interest where they look
@@ -104,14 +129,16 @@ impl SessionConfig {
             scene_update: SceneUpdate::default(),
             roi,
             background,
+            region_growth: RegionGrowth::Fixed,
         }
     }
 
     /// Settings for a live stream, made when its first view arrives (the only camera
     /// known then): the region given or from the Gaussians when `policy` says so, else
     /// from that view's priors ([`RegionOfInterest::from_view`]), else the Gaussians,
-    /// else the view's depth range. The region is never re-derived afterwards, so
-    /// nothing integrated is discarded.
+    /// else the view's depth range. A region from the first view or its depth range
+    /// grows with later views ([`RegionGrowth::FromViews`]); nothing integrated is
+    /// discarded.
     pub fn for_first_view(scene: Option<&GaussianScene>, camera: &Camera, priors: Option<&RenderOutput>, policy: &BoundsPolicy) -> Self {
         let from_view = || priors.and_then(|p| RegionOfInterest::from_view(camera, &p.depth_median, &p.mask));
         let roi = match (policy.given, policy.from, scene) {
@@ -125,7 +152,12 @@ impl SessionConfig {
             let c = camera.to_world(Vec3::new(0.0, 0.0, 0.5 * far));
             RegionOfInterest { lo: c - Vec3::splat(0.5 * far), hi: c + Vec3::splat(0.5 * far), source: super::roi::RoiSource::DepthRange }
         });
-        Self::for_region(roi, policy.background, scene, std::slice::from_ref(camera))
+        let grows = matches!(roi.source, super::roi::RoiSource::FirstView { .. } | super::roi::RoiSource::DepthRange);
+        let mut c = Self::for_region(roi, policy.background, scene, std::slice::from_ref(camera));
+        if grows {
+            c.region_growth = RegionGrowth::FromViews;
+        }
+        c
     }
 }
 
@@ -203,6 +235,11 @@ pub struct Reconstructor {
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
     /// Which block meshes the last `push_view` (or reset) may have changed.
     remeshed: Remeshed,
+    /// For [`RegionGrowth::FromViews`]: the box of what the views so far see near their
+    /// image centres, the first half side, and whether growth stopped (cap or budget).
+    seen: Option<(Vec3, Vec3)>,
+    first_half_side: f32,
+    growth_stopped: bool,
 }
 
 /// Which block meshes changed since the previous view (what a mesh delta must look at).
@@ -215,10 +252,21 @@ pub enum Remeshed {
     All,
 }
 
+/// The centre and half side of the cube a grid space keeps at full resolution (the
+/// crop box's longest half side), `None` for a uniform grid.
+fn region_cube(space: &GridSpace) -> Option<(Vec3, f32)> {
+    match *space {
+        GridSpace::Uniform => None,
+        GridSpace::Contracted { centre, radius } => Some((centre, radius)),
+        GridSpace::Cropped { lo, hi } => Some(((lo + hi) * 0.5, 0.5 * (hi - lo).max_element())),
+    }
+}
+
 impl Reconstructor {
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         let tsdf = Tsdf::new(config.tsdf)?;
+        let first_half_side = region_cube(&config.tsdf.space).map_or(0.0, |(_, h)| h);
         config.mesh.min_weight = config.min_weight.after(0);
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
@@ -252,6 +300,9 @@ impl Reconstructor {
             last_depth: vec![],
             consistency,
             remeshed: Remeshed::All,
+            seen: None,
+            first_half_side,
+            growth_stopped: false,
         })
     }
 
@@ -340,6 +391,9 @@ impl Reconstructor {
                 render(scene, &frame.camera, &self.config.render)
             }
         };
+        if self.config.region_growth == RegionGrowth::FromViews && !self.growth_stopped {
+            self.grow_region(&frame.camera, &priors);
+        }
         let t1 = Instant::now();
         let depth = match (&self.config.depth, self.consistency.as_mut()) {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median()) {
@@ -387,6 +441,60 @@ impl Reconstructor {
             mesh_triangles: self.mesher.triangle_count(),
             depth_pixels,
         })
+    }
+
+    /// [`RegionGrowth::FromViews`]: adds what this view sees near its image centre to the
+    /// views' box and grows the region about its centre when the box needs more than
+    /// [`GROWTH_TRIGGER`] times its half side (to [`GROWTH_HEADROOM`] times what is
+    /// needed, at most [`MAX_GROWTH`] times the first half side). A growth that would
+    /// exceed the block budget is not made, and growth stops there (a warning says so).
+    fn grow_region(&mut self, camera: &Camera, priors: &RenderOutput) {
+        let Some(v) = RegionOfInterest::from_view(camera, &priors.depth_median, &priors.mask) else { return };
+        let (lo, hi) = match self.seen {
+            Some((a, b)) => (a.min(v.lo), b.max(v.hi)),
+            None => (v.lo, v.hi),
+        };
+        self.seen = Some((lo, hi));
+        let Some((centre, half)) = region_cube(&self.config.tsdf.space) else { return };
+        let need = (lo - centre).abs().max((hi - centre).abs()).max_element();
+        if need <= GROWTH_TRIGGER * half {
+            return;
+        }
+        let cap = MAX_GROWTH * self.first_half_side;
+        let new_half = (GROWTH_HEADROOM * need).min(cap);
+        if new_half <= half * 1.0001 {
+            self.growth_stopped = true;
+            return;
+        }
+        let space = match self.config.tsdf.space {
+            GridSpace::Contracted { .. } => GridSpace::Contracted { centre, radius: new_half },
+            GridSpace::Cropped { .. } => GridSpace::Cropped { lo: centre - Vec3::splat(new_half), hi: centre + Vec3::splat(new_half) },
+            GridSpace::Uniform => return,
+        };
+        match self.tsdf.regrid(space) {
+            Ok(()) => {
+                self.config.tsdf.space = space;
+                let from = Box::new(match &self.config.roi.source {
+                    super::roi::RoiSource::Grown { from, .. } => (**from).clone(),
+                    s => s.clone(),
+                });
+                self.config.roi = RegionOfInterest {
+                    lo: centre - Vec3::splat(new_half),
+                    hi: centre + Vec3::splat(new_half),
+                    source: super::roi::RoiSource::Grown { views: self.views, from },
+                };
+                self.mesher = IncrementalMesher::full(&self.tsdf, &self.config.mesh);
+                self.remeshed = Remeshed::All;
+                tracing::info!("{}", self.config.roi.describe());
+                if new_half >= cap {
+                    self.growth_stopped = true;
+                }
+            }
+            Err(e) => {
+                tracing::warn!("the region of interest stays at half side {half:.4} (it would grow to {new_half:.4}): {e}");
+                self.growth_stopped = true;
+            }
+        }
     }
 
     /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene

@@ -32,8 +32,8 @@ pub struct RerunSink {
     /// For a file target: the temporary file being written and the final name it is
     /// renamed to by `finish` (a run that fails leaves an existing recording untouched).
     file: Option<(PathBuf, PathBuf)>,
-    /// Whether the region of interest has been logged (once, static).
-    region_logged: bool,
+    /// The region of interest last drawn (re-drawn when a live region grows).
+    logged_region: Option<(glam::Vec3, glam::Vec3)>,
 }
 
 pub(crate) fn rr(e: impl std::fmt::Display) -> Error {
@@ -61,7 +61,7 @@ impl RerunSink {
         };
         rec.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Y_DOWN()).map_err(rr)?;
         layout().send(&rec, rerun::blueprint::BlueprintActivation::default()).map_err(rr)?;
-        Ok(RerunSink { rec, file, region_logged: false })
+        Ok(RerunSink { rec, file, logged_region: None })
     }
 
     fn depth(&self, path: &str, d: &[f32], w: u32, h: u32) -> Result<()> {
@@ -91,13 +91,13 @@ impl Sink for RerunSink {
     fn on_step(&mut self, s: &Step) -> Result<()> {
         let rec = &self.rec;
         rec.set_time_sequence("view", s.report.sequence as i64);
-        if !self.region_logged {
-            // The full-resolution box, once: it is fixed for the session.
+        if self.logged_region != Some((s.region.lo, s.region.hi)) {
+            // The full-resolution box, when it is first known and after it grew.
             let r = &s.region;
             let boxes = rerun::Boxes3D::from_centers_and_half_sizes([r.centre()], [(r.hi - r.lo) * 0.5])
                 .with_labels([format!("region of interest ({})", r.source_name())]);
             rec.log_static("world/region_of_interest", &boxes).map_err(rr)?;
-            self.region_logged = true;
+            self.logged_region = Some((r.lo, r.hi));
         }
         let c = &s.camera;
         let c2w = glam::Quat::from_mat3(&c.rotation.transpose());
