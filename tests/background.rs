@@ -191,6 +191,12 @@ fn a_live_session_takes_its_region_from_the_first_view() {
     assert_eq!((cfg.roi.lo, cfg.roi.hi, cfg.roi.source), (given.0, given.1, RoiSource::Given));
     let cfg = SessionConfig::for_first_view(None, cam, None, &BoundsPolicy::default());
     assert_eq!(cfg.roi.source, RoiSource::DepthRange);
+    // With `drop` the crop box bounds what is integrated; no depth limit comes from the
+    // first camera (later ones may stand farther away).
+    let drop = BoundsPolicy { background: Background::Drop, ..Default::default() };
+    let cfg = SessionConfig::for_first_view(Some(&cap.with_background), cam, Some(&priors), &drop);
+    assert!(matches!(cfg.tsdf.space, GridSpace::Cropped { .. }) && cfg.tsdf.depth_max.is_infinite(), "{:?}", cfg.tsdf);
+    assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::FromViews);
 }
 
 /// A camera at `centre` looking at `target`, y down (OpenCV), `size` pixels square.

@@ -157,6 +157,12 @@ impl SessionConfig {
         if grows {
             c.region_growth = RegionGrowth::FromViews;
         }
+        if policy.background == Background::Drop {
+            // Later cameras may stand farther away than the first (and the region may
+            // grow): the crop box bounds what is integrated, not a depth limit from the
+            // first camera.
+            c.tsdf.depth_max = f32::INFINITY;
+        }
         c
     }
 }
