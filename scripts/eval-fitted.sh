@@ -21,7 +21,7 @@ tag=$(basename "$WEIGHTS" .safetensors)
 runs=(median expected consistent)
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
 # refined D*), the confidence threshold and the multi-view check of the kept pixels
-# (none, or consistent); the product default is prior at 0.5 without a check.
+# (none, or consistent); the product default is prior at 0.5 with the consistent check.
 # (At 0.3 the shipped and the untrained confidence keep every pixel: those rows equal the
 # median's, measured last round, so they are not run.)
 [ "$WEIGHTS" = none ] || runs+=("model:$WEIGHTS:full:prior:0.5:none" "model:$WEIGHTS:full:refined:0.5:none"

@@ -389,8 +389,8 @@ struct FusionArgs {
     min_confidence: f32,
     /// `--depth model`: a multi-view check of the pixels the network keeps (`consistent`:
     /// they must also agree with the previous views' network output, as `--depth
-    /// consistent` checks the median).
-    #[arg(long, value_enum, default_value = "none")]
+    /// consistent` checks the median; chosen on the validation scenes).
+    #[arg(long, value_enum, default_value = "consistent")]
     model_check: anygs2mesh::model::ModelCheck,
     /// Device of the network.
     #[arg(long, value_enum, default_value = "cpu")]

@@ -137,10 +137,10 @@ pub enum FusedDepth {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 pub enum ModelCheck {
     /// The confidence alone decides.
-    #[default]
     None,
     /// The kept pixels must also agree with the previous views' network output, by the
     /// test of `--depth consistent` (the previous 8 views, 2 agreeing).
+    #[default]
     Consistent,
 }
 
@@ -156,12 +156,14 @@ pub struct FuseRule {
 }
 
 impl Default for FuseRule {
-    /// The prior depth where the confidence reaches the trained boundary 0.5. On the
-    /// validation scene (woody) fusing the prior beat fusing `D*` (Chamfer 0.00624 vs
-    /// 0.00746); a threshold of 0.3 kept every pixel there, i.e. was no filter at all
-    /// (README, "The network on fitted 3DGS").
+    /// The prior depth where the confidence reaches the trained boundary 0.5 and the
+    /// previous views' output agrees ([`ModelCheck::Consistent`]). Chosen on the two
+    /// validation scenes (woody, teapot): mean Chamfer 0.01021 against 0.01030 without
+    /// the check and 0.01091 / 0.01105 fusing `D*` without / with it (0.00858 against
+    /// 0.00940 over what the cameras saw); a threshold of 0.3 keeps every pixel, i.e. is
+    /// no filter at all (README, "The network on fitted 3DGS").
     fn default() -> Self {
-        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::None }
+        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::Consistent }
     }
 }
 
