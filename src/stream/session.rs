@@ -287,14 +287,14 @@ impl Reconstructor {
             }),
             DepthMode::Prior(_) | DepthMode::Consistent(_) => None,
         };
+        // The consistency filter checks the median (`--depth consistent`) or the network's
+        // output (`--model-check consistent`, with the default test).
         let consistency = match &config.depth {
-            DepthMode::Consistent(c) => Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize)),
-            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => {
-                let c = crate::depth::ConsistencySpec::default();
-                Some(crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize))
-            }
+            DepthMode::Consistent(c) => Some(*c),
+            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => Some(crate::depth::ConsistencySpec::default()),
             _ => None,
-        };
+        }
+        .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize));
         Ok(Reconstructor {
             config,
             scene: None,
