@@ -69,7 +69,7 @@ impl Tsdf {
     /// Moves this volume into grid space `space` (voxel size, truncation and the rest of
     /// the configuration unchanged); see the module documentation. Blocks where both
     /// spaces are the identity stay as they are, bit for bit; only the others are
-    /// resampled (and held twice while that happens). Fails past the block budget without
+    /// resampled (the resampled blocks are built before the moved ones are dropped). Fails past the block budget without
     /// changing the volume.
     pub fn regrid(&mut self, space: GridSpace) -> Result<()> {
         let old_space = self.config().space;
@@ -92,7 +92,7 @@ impl Tsdf {
                     if b.weight[i] <= 0.0 {
                         continue;
                     }
-                    let l = IVec3::new(i as i32 % BLOCK, (i as i32 / BLOCK) % BLOCK, i as i32 / (BLOCK * BLOCK));
+                    let l = VoxelBlock::local(i);
                     let q = space.to_grid(old_space.to_world((k * BLOCK + l).as_vec3() * vs));
                     lo = lo.min(q);
                     hi = hi.max(q);
@@ -114,7 +114,7 @@ impl Tsdf {
                 let mut b = VoxelBlock::new();
                 let mut any = false;
                 for i in 0..BLOCK_VOXELS {
-                    let l = IVec3::new(i as i32 % BLOCK, (i as i32 / BLOCK) % BLOCK, i as i32 / (BLOCK * BLOCK));
+                    let l = VoxelBlock::local(i);
                     let q_new = (k * BLOCK + l).as_vec3() * vs;
                     let world = space.to_world(q_new);
                     let q_old = old_space.to_grid(world);
@@ -203,7 +203,7 @@ mod tests {
             }
             let b = g.block(k).unwrap();
             for i in 0..BLOCK_VOXELS {
-                let l = IVec3::new(i as i32 % BLOCK, (i as i32 / BLOCK) % BLOCK, i as i32 / (BLOCK * BLOCK));
+                let l = VoxelBlock::local(i);
                 let p = (k * BLOCK + l).as_vec3() * vs;
                 let truth = (p - c).length() - r;
                 if b.weight[i] > 0.0 && truth.abs() < 0.5 * trunc {

@@ -139,6 +139,13 @@ impl VoxelBlock {
     pub fn index(x: i32, y: i32, z: i32) -> usize {
         (x + BLOCK * (y + BLOCK * z)) as usize
     }
+
+    /// Local coordinates of local index `i` (the inverse of [`VoxelBlock::index`]).
+    #[inline]
+    pub fn local(i: usize) -> IVec3 {
+        let i = i as i32;
+        IVec3::new(i % BLOCK, (i / BLOCK) % BLOCK, i / (BLOCK * BLOCK))
+    }
 }
 
 /// What one integration did.
