@@ -50,6 +50,9 @@ pub enum Error {
     /// checkpoint that does not load, a non-finite loss, settings that train nothing).
     #[error("training: {0}")]
     Training(String),
+    /// The GPU path failed (no adapter, a device error, a readback that did not map).
+    #[error("GPU: {0}")]
+    Gpu(String),
     /// A pipeline stage panicked (a bug: the panic message was printed above).
     #[error("the {0} thread panicked")]
     StagePanicked(&'static str),

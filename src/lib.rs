@@ -17,6 +17,7 @@ pub mod error;
 pub mod eval;
 pub mod fit;
 pub mod fusion;
+pub mod gpu;
 pub mod model;
 pub mod ply;
 pub mod render;

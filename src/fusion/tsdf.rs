@@ -169,13 +169,33 @@ pub struct Tsdf {
     index: HashMap<BlockKey, u32>,
     keys: Vec<BlockKey>,
     blocks: Vec<Box<VoxelBlock>>,
+    /// Bumped by every change of voxel data or block layout, so a device-resident mirror
+    /// (`crate::gpu::GpuIntegrator`) knows when it must re-upload.
+    generation: u64,
+}
+
+/// A fresh value for [`Tsdf::generation`].
+fn next_generation() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+}
+
+/// One view's blocks, allocated and ready to be integrated ([`Tsdf::prepare_view`]).
+#[derive(Debug, Clone)]
+pub struct PreparedView {
+    /// Blocks within the truncation band of a valid depth sample, sorted, unique.
+    pub touched: Vec<BlockKey>,
+    /// Their slots ([`Tsdf::slot`]), in the same order.
+    pub slots: Vec<u32>,
+    /// How many of them were newly allocated (the last slots of the volume).
+    pub allocated: usize,
 }
 
 impl Tsdf {
     /// An empty volume.
     pub fn new(config: TsdfConfig) -> Result<Self> {
         config.validate()?;
-        Ok(Tsdf { config, index: HashMap::default(), keys: vec![], blocks: vec![] })
+        Ok(Tsdf { config, index: HashMap::default(), keys: vec![], blocks: vec![], generation: next_generation() })
     }
 
     pub fn config(&self) -> &TsdfConfig {
@@ -218,6 +238,32 @@ impl Tsdf {
     /// Fails without changing the volume if the depth or colour size is wrong or the
     /// block budget would be exceeded.
     pub fn integrate(&mut self, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        let view = self.prepare_view(camera, depth, color)?;
+        let cfg = self.config;
+        // Disjoint mutable access to the touched blocks.
+        let mut mark = vec![false; self.blocks.len()];
+        for &s in &view.slots {
+            mark[s as usize] = true;
+        }
+        let keys = &self.keys;
+        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
+        let ctx = ProjectCtx::new(camera, depth, color, &cfg);
+        let results: Vec<(BlockKey, usize, u8)> = work
+            .into_par_iter()
+            .map(|(key, block)| {
+                let (n, m) = integrate_block(&ctx, key, block);
+                (key, n, m)
+            })
+            .collect();
+        Ok(self.finish_view(&view, results))
+    }
+
+    /// The first half of [`Tsdf::integrate`]: checks the sizes, finds the blocks the view
+    /// touches and allocates the new ones (empty) at the end of the slot list. Fails
+    /// without changing the volume if a size is wrong or the block budget would be
+    /// exceeded. The caller updates the voxels of `touched` (on any device), then calls
+    /// [`Tsdf::finish_view`].
+    pub fn prepare_view(&mut self, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<PreparedView> {
         let (w, h) = (camera.width as usize, camera.height as usize);
         if depth.len() != w * h {
             return Err(Error::Config(format!("depth map has {} pixels, camera '{}' is {w}x{h}", depth.len(), camera.name)));
@@ -242,22 +288,16 @@ impl Tsdf {
             self.keys.push(*k);
             self.blocks.push(VoxelBlock::new());
         }
-        // Disjoint mutable access to the touched blocks.
-        let mut mark = vec![false; self.blocks.len()];
-        for k in &touched {
-            mark[self.index[k] as usize] = true;
-        }
-        let keys = &self.keys;
-        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
-        let ctx = ProjectCtx::new(camera, depth, color, &cfg);
-        let results: Vec<(BlockKey, usize, u8)> = work
-            .into_par_iter()
-            .map(|(key, block)| {
-                let (n, m) = integrate_block(&ctx, key, block);
-                (key, n, m)
-            })
-            .collect();
+        self.generation = next_generation();
+        let slots = touched.iter().map(|k| self.index[k]).collect();
+        Ok(PreparedView { touched, slots, allocated: new.len() })
+    }
 
+    /// The second half of [`Tsdf::integrate`]: the report with the dirty blocks, from each
+    /// touched block's `(key, voxels updated, mask)`, where bit `d` (`d = x | 2y | 4z`,
+    /// `1..8`) of the mask is set when a changed voxel lies at local 0 on the axes of `d`
+    /// (so the backward neighbour `key - d` reads it).
+    pub fn finish_view(&self, view: &PreparedView, results: Vec<(BlockKey, usize, u8)>) -> IntegrationReport {
         let mut dirty = Vec::new();
         let mut updated = 0;
         for (key, n, neg_mask) in results {
@@ -277,7 +317,30 @@ impl Tsdf {
         }
         dirty.sort_by_key(|k| (k.x, k.y, k.z));
         dirty.dedup();
-        Ok(IntegrationReport { blocks_touched: touched.len(), blocks_allocated: new.len(), voxels_updated: updated, dirty })
+        IntegrationReport { blocks_touched: view.touched.len(), blocks_allocated: view.allocated, voxels_updated: updated, dirty }
+    }
+
+    /// The slot (dense index, `0..block_count()`) of the block at `key`. Slots are stable
+    /// while the volume only grows; [`Tsdf::generation`] changes whenever they may not be.
+    pub fn slot(&self, key: BlockKey) -> Option<u32> {
+        self.index.get(&key).copied()
+    }
+
+    /// The block in `slot`, mutable (counts as a change of the volume).
+    pub fn block_in_slot_mut(&mut self, slot: u32) -> &mut VoxelBlock {
+        self.generation = next_generation();
+        &mut self.blocks[slot as usize]
+    }
+
+    /// The block in `slot` and its key.
+    pub fn block_in_slot(&self, slot: u32) -> (BlockKey, &VoxelBlock) {
+        (self.keys[slot as usize], &self.blocks[slot as usize])
+    }
+
+    /// A stamp that changes with every change of voxel data or slots (unique across the
+    /// volumes of the process, so a clone that diverges never matches its original).
+    pub fn generation(&self) -> u64 {
+        self.generation
     }
 
     /// Blocks within the truncation band of any valid depth sample, sorted, unique.
@@ -407,6 +470,7 @@ impl Tsdf {
             let budget = self.config.max_blocks;
             return Err(Error::BlockBudget { needed: self.blocks.len() + new, budget, budget_mib: (budget * VoxelBlock::BYTES) as f64 / (1 << 20) as f64 });
         }
+        self.generation = next_generation();
         for (k, b) in filled {
             match self.index.get(&k) {
                 Some(&i) => self.blocks[i as usize] = b,
@@ -435,6 +499,7 @@ impl Tsdf {
             let budget = self.config.max_blocks;
             return Err(Error::BlockBudget { needed: kept + insert.len(), budget, budget_mib: (budget * VoxelBlock::BYTES) as f64 / (1 << 20) as f64 });
         }
+        self.generation = next_generation();
         let (keys, blocks) = (std::mem::take(&mut self.keys), std::mem::take(&mut self.blocks));
         self.index.clear();
         for (k, b) in keys.into_iter().zip(blocks).filter(|(k, _)| !gone.contains(k)).chain(insert) {
@@ -448,6 +513,7 @@ impl Tsdf {
 
     /// Removes every voxel (keeps the configuration).
     pub fn clear(&mut self) {
+        self.generation = next_generation();
         self.index.clear();
         self.keys.clear();
         self.blocks.clear();

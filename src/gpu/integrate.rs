@@ -1,0 +1,234 @@
+//! TSDF integration on the GPU, with the voxel data resident in device memory.
+//!
+//! The pool mirrors [`Tsdf`]'s blocks slot for slot, in pages of at most 256 MiB (one
+//! storage binding each; pages are added as the volume grows, never reallocated). Per
+//! view: the CPU finds and allocates the touched blocks ([`Tsdf::prepare_view`]: the block
+//! hash stays on the CPU), new slots are zeroed on the GPU, one workgroup per touched block
+//! updates its 512 voxels, and the touched blocks come back in one compact buffer so the
+//! CPU's incremental marching cubes reads exactly the volume the GPU holds. When the CPU
+//! volume changed by other means (a regrid, `fill_sdf`, a CPU integration), detected by
+//! [`Tsdf::generation`], the whole pool is uploaded again.
+
+use super::context::{GpuContext, grid};
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::fusion::{BlockKey, DepthSampling, GridSpace, IntegrationReport, Tsdf, VoxelBlock};
+use std::sync::Arc;
+
+/// Floats per block in the pool: sdf, weight, colour (3), colour weight, 512 each.
+const FLOATS: usize = 3072;
+const BLOCK_BYTES: u64 = (FLOATS * 4) as u64;
+
+/// TSDF integration on a wgpu device; see the module documentation.
+pub struct GpuIntegrator {
+    ctx: Arc<GpuContext>,
+    pipeline: wgpu::ComputePipeline,
+    pages: Vec<wgpu::Buffer>,
+    slots_per_page: usize,
+    /// Slots of the volume the pool holds, and the volume's generation when it matched.
+    mirrored: usize,
+    synced: Option<u64>,
+}
+
+impl GpuIntegrator {
+    /// Compiles the pipeline (an error if the device rejects the shader).
+    pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
+        let pipeline = ctx.scoped("compiling the TSDF shader", || Ok(ctx.pipeline("tsdf integrate", include_str!("integrate.wgsl"), "main")))?;
+        let page_bytes = ctx.max_binding().min(256 << 20);
+        let slots_per_page = (page_bytes / BLOCK_BYTES).max(1) as usize;
+        Ok(GpuIntegrator { ctx, pipeline, pages: vec![], slots_per_page, mirrored: 0, synced: None })
+    }
+
+    /// The device in use.
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Integrates one depth map (`H x W`, camera z, 0 = invalid) and optional colour
+    /// (`H x W x 3`) into `tsdf`, as [`Tsdf::integrate`] does on the CPU (same checks, same
+    /// report, the same voxels up to float rounding).
+    pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        let in_sync = self.synced == Some(tsdf.generation()) && self.mirrored <= tsdf.block_count();
+        let view = tsdf.prepare_view(camera, depth, color)?;
+        // From here on the pool no longer matches until the write-back below completes.
+        self.synced = None;
+        let count = tsdf.block_count();
+        while self.pages.len() * self.slots_per_page < count {
+            let label = format!("tsdf page {}", self.pages.len());
+            let page = self.ctx.storage(&label, self.slots_per_page as u64 * BLOCK_BYTES);
+            self.pages.push(page);
+        }
+        let ctx = self.ctx.clone();
+        ctx.scoped("growing the voxel pool", || {
+            if in_sync {
+                self.zero_slots(self.mirrored, count);
+            } else {
+                self.upload_all(tsdf);
+            }
+            Ok(())
+        })?;
+        self.mirrored = count;
+        let results = if view.touched.is_empty() {
+            vec![]
+        } else {
+            let ctx = self.ctx.clone();
+            ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots))?
+        };
+        let report = tsdf.finish_view(&view, results);
+        self.synced = Some(tsdf.generation());
+        Ok(report)
+    }
+
+    /// Zeroes slots `from..to` (blocks the CPU just allocated, all zero there too).
+    fn zero_slots(&self, from: usize, to: usize) {
+        if from >= to {
+            return;
+        }
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        let mut s = from;
+        while s < to {
+            let page = s / self.slots_per_page;
+            let end = to.min((page + 1) * self.slots_per_page);
+            let off = (s - page * self.slots_per_page) as u64 * BLOCK_BYTES;
+            enc.clear_buffer(&self.pages[page], off, Some((end - s) as u64 * BLOCK_BYTES));
+            s = end;
+        }
+        self.ctx.queue.submit([enc.finish()]);
+    }
+
+    /// Copies every block of `tsdf` into the pool.
+    fn upload_all(&self, tsdf: &Tsdf) {
+        let n = tsdf.block_count();
+        for (page, buffer) in self.pages.iter().enumerate() {
+            let lo = page * self.slots_per_page;
+            if lo >= n {
+                break;
+            }
+            let hi = n.min(lo + self.slots_per_page);
+            let mut data: Vec<f32> = Vec::with_capacity((hi - lo) * FLOATS);
+            for slot in lo..hi {
+                let (_, b) = tsdf.block_in_slot(slot as u32);
+                data.extend_from_slice(&b.sdf);
+                data.extend_from_slice(&b.weight);
+                data.extend_from_slice(bytemuck::cast_slice(&b.color));
+                data.extend_from_slice(&b.color_weight);
+            }
+            self.ctx.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&data));
+        }
+    }
+
+    /// Runs the kernel over the touched blocks, page by page, and writes the updated
+    /// blocks back into `tsdf`. Returns `(key, voxels updated, neighbour mask)` per block.
+    fn run(&self, tsdf: &mut Tsdf, cam: &Camera, depth: &[f32], color: Option<&[f32]>, touched: &[BlockKey], slots: &[u32]) -> Result<Vec<(BlockKey, usize, u8)>> {
+        let ctx = &self.ctx;
+        let cfg = *tsdf.config();
+        let depth_buf = ctx.storage_with("depth", bytemuck::cast_slice(depth));
+        let color_buf = ctx.storage_with("colour", color.map(bytemuck::cast_slice).unwrap_or(&[]));
+        // Work items grouped by page; each dispatch at most what one binding of copies holds.
+        let per_dispatch = ((ctx.max_binding().min(256 << 20) / BLOCK_BYTES) as usize).max(1);
+        let mut by_page: Vec<Vec<usize>> = vec![vec![]; self.pages.len()];
+        for (i, &s) in slots.iter().enumerate() {
+            by_page[s as usize / self.slots_per_page].push(i);
+        }
+        let mut results = Vec::with_capacity(touched.len());
+        for (page, items) in by_page.iter().enumerate() {
+            for chunk in items.chunks(per_dispatch) {
+                let work: Vec<[i32; 4]> = chunk
+                    .iter()
+                    .map(|&i| {
+                        let k = touched[i];
+                        [k.x, k.y, k.z, (slots[i] as usize - page * self.slots_per_page) as i32]
+                    })
+                    .collect();
+                let uniform = view_uniform(cam, &cfg, color.is_some(), work.len() as u32);
+                let view_buf = ctx.uniform_with("view", bytemuck::cast_slice(&uniform));
+                let work_buf = ctx.storage_with("work", bytemuck::cast_slice(&work));
+                let result_buf = ctx.storage("result", 8 * work.len() as u64);
+                let out_buf = ctx.storage("blocks out", BLOCK_BYTES * work.len() as u64);
+                let bind = ctx.bind(&self.pipeline, &[&view_buf, &depth_buf, &color_buf, &work_buf, &self.pages[page], &result_buf, &out_buf]);
+                let mut enc = ctx.device.create_command_encoder(&Default::default());
+                {
+                    let mut pass = enc.begin_compute_pass(&Default::default());
+                    pass.set_pipeline(&self.pipeline);
+                    pass.set_bind_group(0, &bind, &[]);
+                    let (gx, gy) = grid(work.len() as u32);
+                    pass.dispatch_workgroups(gx, gy, 1);
+                }
+                ctx.queue.submit([enc.finish()]);
+                let res: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&result_buf, 8 * work.len() as u64)?);
+                let blocks: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&out_buf, BLOCK_BYTES * work.len() as u64)?);
+                for (j, &i) in chunk.iter().enumerate() {
+                    let data = &blocks[j * FLOATS..(j + 1) * FLOATS];
+                    write_block(tsdf.block_in_slot_mut(slots[i]), data);
+                    results.push((touched[i], res[2 * j] as usize, res[2 * j + 1] as u8));
+                }
+            }
+        }
+        if results.iter().any(|r| r.1 > 512) {
+            return Err(Error::Gpu("the integration kernel reported more than 512 voxels in a block (a driver fault)".into()));
+        }
+        Ok(results)
+    }
+}
+
+/// Copies one pool block (the layout of `integrate.wgsl`) into a CPU block.
+fn write_block(b: &mut VoxelBlock, data: &[f32]) {
+    b.sdf.copy_from_slice(&data[..512]);
+    b.weight.copy_from_slice(&data[512..1024]);
+    bytemuck::cast_slice_mut::<[f32; 3], f32>(&mut b.color).copy_from_slice(&data[1024..2560]);
+    b.color_weight.copy_from_slice(&data[2560..3072]);
+}
+
+/// The `View` uniform of `integrate.wgsl`: 10 vec4s.
+fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, items: u32) -> [u32; 40] {
+    let f = |v: f32| v.to_bits();
+    let r = cam.rotation;
+    let t = cam.translation;
+    let (space, centre, radius) = match cfg.space {
+        GridSpace::Contracted { centre, radius } => (1u32, centre, radius),
+        _ => (0, glam::Vec3::ZERO, 1.0),
+    };
+    let flags = has_color as u32 | (((cfg.sampling == DepthSampling::Bilinear) as u32) << 1);
+    [
+        f(r.x_axis.x),
+        f(r.x_axis.y),
+        f(r.x_axis.z),
+        0,
+        f(r.y_axis.x),
+        f(r.y_axis.y),
+        f(r.y_axis.z),
+        0,
+        f(r.z_axis.x),
+        f(r.z_axis.y),
+        f(r.z_axis.z),
+        0,
+        f(t.x),
+        f(t.y),
+        f(t.z),
+        0,
+        f(cam.fx),
+        f(cam.fy),
+        f(cam.cx),
+        f(cam.cy),
+        cam.width,
+        cam.height,
+        flags,
+        space,
+        f(cfg.voxel_size),
+        f(cfg.truncation),
+        f(cfg.max_weight),
+        f(cfg.depth_min),
+        f(cfg.depth_max),
+        f(radius),
+        0,
+        0,
+        f(centre.x),
+        f(centre.y),
+        f(centre.z),
+        0,
+        items,
+        0,
+        0,
+        0,
+    ]
+}

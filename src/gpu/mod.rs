@@ -1,0 +1,38 @@
+//! The GPU path: the rasterizer's forward pass and TSDF integration as WGSL compute
+//! shaders on wgpu (Vulkan, Metal, DX12; Mesa's lavapipe runs them on CPU-only machines).
+//!
+//! Design: the CPU keeps the data structures that need a hash map or variable-size
+//! output (the TSDF block hash, the incremental mesher); the GPU does the per-pixel and
+//! per-voxel arithmetic, which is where the time goes:
+//!
+//! - [`GpuRasterizer`]: projection of every Gaussian (EWA conic with the 0.3 dilation,
+//!   opacity-aware extent, SH to degree 3, facing normal, plane/peak depth coefficients),
+//!   tile binning with a GPU sort of (tile, depth, index) keys, and per-tile front-to-back
+//!   compositing with the CPU's cut-offs. Every output of [`crate::render::render`].
+//! - [`GpuIntegrator`]: the voxels of the TSDF live on the GPU, slot for slot as in the
+//!   CPU's [`crate::fusion::Tsdf`]; per view the CPU finds and allocates the touched blocks
+//!   ([`crate::fusion::Tsdf::prepare_view`]), the GPU updates their voxels, and the touched
+//!   blocks are copied back so marching cubes (CPU, incremental) reads the same volume.
+//!
+//! Both give the CPU's results up to float rounding; `tests/gpu.rs` checks it on every
+//! machine (the test command installs lavapipe).
+
+mod context;
+mod integrate;
+mod rasterize;
+
+pub use context::{GpuContext, adapters};
+pub use integrate::GpuIntegrator;
+pub use rasterize::GpuRasterizer;
+
+/// Where the rasterizer and the TSDF run (the network's device is chosen alongside, see
+/// [`crate::model::ModelDevice`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+pub enum ComputeDevice {
+    /// Rayon over the CPU cores (default).
+    #[default]
+    Cpu,
+    /// WGSL compute shaders on the wgpu adapter (`WGPU_ADAPTER_NAME`, `WGPU_BACKEND`
+    /// choose among several).
+    Wgpu,
+}

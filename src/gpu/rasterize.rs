@@ -1,0 +1,293 @@
+//! The 3DGS forward pass on the GPU: [`crate::render::render`]'s outputs from WGSL
+//! compute shaders.
+//!
+//! Stages (one command submission each, a 4-byte readback of the pair count between
+//! binning and sorting): `project.wgsl` (one thread per Gaussian: splat data, tile
+//! rectangle, tile count), an exclusive scan of the counts (`bin.wgsl`, 256-wide blocks,
+//! recursive), `emit` of `(tile, depth bits)` keys with the scene index as value, a bitonic
+//! sort of the padded keys (ties broken by the index: the CPU's depth key), each tile's
+//! range, then `composite.wgsl` (one workgroup per 16x16 tile).
+
+use super::context::{GpuContext, grid};
+use crate::camera::Camera;
+use crate::error::{Error, Result};
+use crate::render::{GaussianDepth, RenderOutput, RenderSettings, TILE};
+use crate::scene::GaussianScene;
+use std::sync::Arc;
+
+/// A scene uploaded to the GPU (means + opacities, scales, rotations, SH).
+pub struct GpuScene {
+    means: wgpu::Buffer,
+    scales: wgpu::Buffer,
+    rotations: wgpu::Buffer,
+    sh: wgpu::Buffer,
+    len: u32,
+    sh_coeffs: u32,
+}
+
+impl GpuScene {
+    /// Gaussians in the scene.
+    pub fn len(&self) -> usize {
+        self.len as usize
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// The rasterizer's pipelines on one device.
+pub struct GpuRasterizer {
+    ctx: Arc<GpuContext>,
+    project: wgpu::ComputePipeline,
+    scan_blocks: wgpu::ComputePipeline,
+    add_sums: wgpu::ComputePipeline,
+    emit: wgpu::ComputePipeline,
+    pad: wgpu::ComputePipeline,
+    sort_step: wgpu::ComputePipeline,
+    ranges: wgpu::ComputePipeline,
+    composite: wgpu::ComputePipeline,
+}
+
+fn depth_code(d: GaussianDepth) -> u32 {
+    match d {
+        GaussianDepth::Plane => 0,
+        GaussianDepth::Center => 1,
+        GaussianDepth::Peak => 2,
+    }
+}
+
+impl GpuRasterizer {
+    /// Compiles the pipelines (an error names the stage whose shader the device rejects).
+    pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
+        let bin = include_str!("bin.wgsl");
+        let c = ctx.clone();
+        c.scoped("compiling the rasterizer's shaders", || Ok(GpuRasterizer {
+            project: ctx.pipeline("project", include_str!("project.wgsl"), "main"),
+            scan_blocks: ctx.pipeline_all_bindings("scan", bin, "scan_blocks", 5),
+            add_sums: ctx.pipeline_all_bindings("scan add", bin, "add_sums", 5),
+            emit: ctx.pipeline_all_bindings("emit", bin, "emit", 5),
+            pad: ctx.pipeline_all_bindings("pad", bin, "pad", 5),
+            sort_step: ctx.pipeline_all_bindings("sort", bin, "sort_step", 5),
+            ranges: ctx.pipeline_all_bindings("ranges", bin, "ranges", 5),
+            composite: ctx.pipeline("composite", include_str!("composite.wgsl"), "main"),
+            ctx,
+        }))
+    }
+
+    /// The device in use.
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
+    }
+
+    /// Uploads `scene` (kept on the device until dropped). Fails when it does not fit one
+    /// storage binding.
+    pub fn upload(&self, scene: &GaussianScene) -> Result<GpuScene> {
+        self.ctx.scoped("uploading the scene", || self.upload_unscoped(scene))
+    }
+
+    fn upload_unscoped(&self, scene: &GaussianScene) -> Result<GpuScene> {
+        let n = scene.len();
+        let need = n as u64 * 9 * 16;
+        if need > self.ctx.max_binding() || n > u32::MAX as usize / 16 {
+            return Err(Error::Gpu(format!(
+                "{n} Gaussians need {} MiB of projected splats, the device binds at most {} MiB",
+                need >> 20,
+                self.ctx.max_binding() >> 20
+            )));
+        }
+        let means: Vec<[f32; 4]> = scene.means.iter().zip(&scene.opacities).map(|(m, &o)| [m.x, m.y, m.z, o]).collect();
+        let scales: Vec<[f32; 4]> = scene.scales.iter().map(|s| [s.x, s.y, s.z, 0.0]).collect();
+        let rotations: Vec<[f32; 4]> = scene.rotations.iter().map(|q| [q.x, q.y, q.z, q.w]).collect();
+        let ctx = &self.ctx;
+        Ok(GpuScene {
+            means: ctx.storage_with("means", bytemuck::cast_slice(&means)),
+            scales: ctx.storage_with("scales", bytemuck::cast_slice(&scales)),
+            rotations: ctx.storage_with("rotations", bytemuck::cast_slice(&rotations)),
+            sh: ctx.storage_with("sh", bytemuck::cast_slice(&scene.sh)),
+            len: n as u32,
+            sh_coeffs: scene.sh_coeffs() as u32,
+        })
+    }
+
+    /// Renders `scene` from `cam`: the outputs of [`crate::render::render`], equal up to
+    /// float rounding.
+    pub fn render(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings) -> Result<RenderOutput> {
+        self.ctx.scoped(&format!("rendering '{}'", cam.name), || self.render_unscoped(scene, cam, s))
+    }
+
+    fn render_unscoped(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings) -> Result<RenderOutput> {
+        let ctx = &self.ctx;
+        let (w, h) = (cam.width, cam.height);
+        let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
+        let n_tiles = tiles_x * tiles_y;
+        let n = scene.len.max(1);
+        let f = |v: f32| v.to_bits();
+        let r = cam.rotation;
+        let t = cam.translation;
+        let c = cam.centre();
+        let cam_u: [u32; 36] = [
+            f(r.x_axis.x),
+            f(r.x_axis.y),
+            f(r.x_axis.z),
+            0,
+            f(r.y_axis.x),
+            f(r.y_axis.y),
+            f(r.y_axis.z),
+            0,
+            f(r.z_axis.x),
+            f(r.z_axis.y),
+            f(r.z_axis.z),
+            0,
+            f(t.x),
+            f(t.y),
+            f(t.z),
+            f(scene.sh_coeffs as f32),
+            f(cam.fx),
+            f(cam.fy),
+            f(cam.cx),
+            f(cam.cy),
+            w,
+            h,
+            tiles_x,
+            tiles_y,
+            f(c.x),
+            f(c.y),
+            f(c.z),
+            0,
+            f(s.alpha_threshold),
+            f(s.eps2d),
+            f(s.near),
+            f(depth_code(s.depth) as f32),
+            scene.len,
+            0,
+            0,
+            0,
+        ];
+        let cam_buf = ctx.uniform_with("camera", bytemuck::cast_slice(&cam_u));
+        let splats = ctx.storage("splats", n as u64 * 9 * 16);
+        let rects = ctx.storage("rects", n as u64 * 16);
+        // Counts, then (scanned in place) offsets; element n receives the pair total,
+        // element n + 1 the surviving Gaussians.
+        let offsets = ctx.storage("offsets", (n as u64 + 2) * 4);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(&offsets, 0, None);
+        if scene.len > 0 {
+            let bind = ctx.bind(&self.project, &[&cam_buf, &scene.means, &scene.scales, &scene.rotations, &scene.sh, &splats, &rects, &offsets]);
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.project);
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = grid(scene.len.div_ceil(128));
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        ctx.queue.submit([enc.finish()]);
+        self.scan(&offsets, n + 1);
+        let tail: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read_range(&offsets, n as u64 * 4, 8)?);
+        let (total, visible) = (tail[0], tail[1] as usize);
+
+        let npx = (w * h) as usize;
+        let pairs = total.max(1);
+        let padded = pairs.next_power_of_two();
+        if padded as u64 * 8 > ctx.max_binding() {
+            return Err(Error::Gpu(format!("{total} Gaussian-tile pairs exceed what the device binds ({} MiB)", ctx.max_binding() >> 20)));
+        }
+        let keys = ctx.storage("keys", padded as u64 * 8);
+        let vals = ctx.storage("vals", padded as u64 * 4);
+        let tile_ranges = ctx.storage("tile ranges", n_tiles as u64 * 8);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(&tile_ranges, 0, None);
+        ctx.queue.submit([enc.finish()]);
+        let dummy = ctx.storage("dummy", 4);
+        let params = |a: u32, b: u32, c: u32, d: u32| ctx.uniform_with("params", bytemuck::cast_slice(&[a, b, c, d]));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        if total > 0 {
+            let p = params(scene.len, tiles_x, 0, 0);
+            self.dispatch(&mut enc, &self.emit, &[&p, &offsets, &rects, &keys, &vals, &splats], scene.len.div_ceil(256));
+        }
+        let p = params(total, padded, 0, 0);
+        self.dispatch(&mut enc, &self.pad, &[&p, &dummy, &dummy, &keys, &vals, &dummy], (padded - total).div_ceil(256).max(1));
+        // Bitonic network: k = 2, 4, ..., padded; j = k/2, ..., 1.
+        let mut k = 2u32;
+        while k <= padded {
+            let mut j = k / 2;
+            while j > 0 {
+                let p = params(padded, j, k, 0);
+                self.dispatch(&mut enc, &self.sort_step, &[&p, &dummy, &dummy, &keys, &vals, &dummy], padded.div_ceil(256));
+                j /= 2;
+            }
+            k *= 2;
+        }
+        if total > 0 {
+            let p = params(total, 0, 0, 0);
+            self.dispatch(&mut enc, &self.ranges, &[&p, &dummy, &dummy, &keys, &vals, &tile_ranges], total.div_ceil(256));
+        }
+        let alt = s.alt_depth.map(|d| depth_code(d) as f32).unwrap_or(-1.0);
+        let set_u: [u32; 12] = [
+            w,
+            h,
+            tiles_x,
+            depth_code(s.depth),
+            f(s.max_alpha),
+            f(s.alpha_threshold),
+            f(s.transmittance_stop),
+            f(s.mask_alpha),
+            f(s.background[0]),
+            f(s.background[1]),
+            f(s.background[2]),
+            f(alt),
+        ];
+        let set_buf = ctx.uniform_with("settings", bytemuck::cast_slice(&set_u));
+        let out = ctx.storage("render out", npx as u64 * 11 * 4);
+        {
+            let bind = ctx.bind(&self.composite, &[&set_buf, &splats, &vals, &tile_ranges, &out]);
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            pass.set_pipeline(&self.composite);
+            pass.set_bind_group(0, &bind, &[]);
+            let (gx, gy) = grid(n_tiles);
+            pass.dispatch_workgroups(gx, gy, 1);
+        }
+        ctx.queue.submit([enc.finish()]);
+        let planes: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&out, npx as u64 * 11 * 4)?);
+        let plane = |from: usize, len: usize| planes[from * npx..from * npx + len].to_vec();
+        Ok(RenderOutput {
+            width: w,
+            height: h,
+            rgb: plane(0, 3 * npx),
+            alpha: plane(3, npx),
+            depth_expected: plane(4, npx),
+            depth_median: plane(5, npx),
+            depth_median_alt: if s.alt_depth.is_some() { plane(6, npx) } else { Vec::new() },
+            normal: plane(7, 3 * npx),
+            mask: planes[10 * npx..11 * npx].iter().map(|&m| m > 0.5).collect(),
+            visible,
+            intersections: total as usize,
+        })
+    }
+
+    fn dispatch(&self, enc: &mut wgpu::CommandEncoder, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], groups: u32) {
+        let bind = self.ctx.bind(pipeline, buffers);
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, &bind, &[]);
+        let (gx, gy) = grid(groups.max(1));
+        pass.dispatch_workgroups(gx, gy, 1);
+    }
+
+    /// Exclusive prefix sum of `data[..n]` in place (recursive over 256-wide blocks).
+    fn scan(&self, data: &wgpu::Buffer, n: u32) {
+        let ctx = &self.ctx;
+        let blocks = n.div_ceil(256);
+        let sums = ctx.storage("scan sums", blocks as u64 * 4);
+        let dummy = ctx.storage("dummy", 4);
+        let p = ctx.uniform_with("params", bytemuck::cast_slice(&[n, 0u32, 0, 0]));
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        self.dispatch(&mut enc, &self.scan_blocks, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
+        ctx.queue.submit([enc.finish()]);
+        if blocks > 1 {
+            self.scan(&sums, blocks);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            self.dispatch(&mut enc, &self.add_sums, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
+            ctx.queue.submit([enc.finish()]);
+        }
+    }
+}

@@ -1,0 +1,262 @@
+//! The GPU path equals the CPU: the WGSL rasterizer against `render::render` (and gsplat's
+//! golden image), the WGSL TSDF integration against `Tsdf::integrate`, voxel for voxel,
+//! and the meshes marching cubes makes of both.
+//!
+//! Runs on every machine: the test command installs Mesa's lavapipe (a Vulkan driver on
+//! the CPU) where no GPU is present; these tests fail, naming the adapters found, when no
+//! wgpu adapter exists at all.
+
+mod common;
+
+use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
+use anygs2mesh::fusion::{GridSpace, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
+use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuRasterizer};
+use anygs2mesh::render::{GaussianDepth, RenderOutput, RenderSettings, render};
+use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
+use anygs2mesh::synth::{SplatParams, sample_scene};
+use glam::{Mat3, Vec3};
+use std::sync::Arc;
+
+fn gpu() -> Arc<GpuContext> {
+    let ctx = GpuContext::shared().unwrap_or_else(|e| panic!("{e} (the test command installs mesa-vulkan-drivers for a CPU adapter)"));
+    eprintln!("adapter: {}", ctx.describe());
+    ctx
+}
+
+fn bounds(s: &GaussianScene) -> (Vec3, Vec3) {
+    s.means.iter().fold((Vec3::splat(f32::MAX), Vec3::splat(f32::MIN)), |(lo, hi), &m| (lo.min(m), hi.max(m)))
+}
+
+/// Per-plane agreement of two renders of the same view.
+struct Agreement {
+    rgb_max: f32,
+    alpha_max: f32,
+    /// Share of pixels whose median depth differs by more than 1e-4 relative (the
+    /// Gaussian at the 0.5 crossing may differ where the transmittance lands on 0.5).
+    median_off: f64,
+    expected_max_rel: f32,
+    normal_max: f32,
+    mask_off: f64,
+    alt_off: f64,
+}
+
+fn agreement(a: &RenderOutput, b: &RenderOutput) -> Agreement {
+    let n = a.pixels();
+    let max_diff = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+    let off = |x: &[f32], y: &[f32]| x.iter().zip(y).filter(|(p, q)| (*p - *q).abs() > 1e-4 * p.abs().max(1e-3)).count() as f64 / n as f64;
+    let expected_max_rel = a.depth_expected.iter().zip(&b.depth_expected).zip(&a.alpha).filter(|(_, a)| **a > 0.05).map(|((p, q), _)| (p - q).abs() / p.abs().max(1e-3)).fold(0f32, f32::max);
+    Agreement {
+        rgb_max: max_diff(&a.rgb, &b.rgb),
+        alpha_max: max_diff(&a.alpha, &b.alpha),
+        median_off: off(&a.depth_median, &b.depth_median),
+        expected_max_rel,
+        normal_max: a.normal.iter().zip(&b.normal).zip(a.alpha.iter().flat_map(|&v| [v; 3])).filter(|(_, a)| *a > 0.05).map(|((p, q), _)| (p - q).abs()).fold(0f32, f32::max),
+        mask_off: a.mask.iter().zip(&b.mask).filter(|(p, q)| p != q).count() as f64 / n as f64,
+        alt_off: off(&a.depth_median_alt, &b.depth_median_alt),
+    }
+}
+
+fn assert_same_render(name: &str, cpu: &RenderOutput, gpu: &RenderOutput) {
+    assert_eq!((cpu.width, cpu.height), (gpu.width, gpu.height));
+    assert_eq!(cpu.visible, gpu.visible, "{name}: Gaussians surviving culling");
+    assert_eq!(cpu.intersections, gpu.intersections, "{name}: Gaussian-tile pairs");
+    assert_eq!(cpu.depth_median_alt.len(), gpu.depth_median_alt.len(), "{name}: second median plane");
+    let covered = cpu.alpha.iter().filter(|&&a| a > 0.5).count();
+    assert!(covered > cpu.pixels() / 20, "{name}: the view is nearly empty ({covered} pixels)");
+    let g = agreement(cpu, gpu);
+    eprintln!(
+        "{name}: rgb {:.2e}, alpha {:.2e}, median off {:.4}%, expected {:.2e} rel, normal {:.2e}, mask off {:.4}%, alt off {:.4}%",
+        g.rgb_max,
+        g.alpha_max,
+        100.0 * g.median_off,
+        g.expected_max_rel,
+        g.normal_max,
+        100.0 * g.mask_off,
+        100.0 * g.alt_off
+    );
+    // Measured on lavapipe: colour 5e-7, expected depth 2e-6 relative, no median or mask
+    // pixel off; the bounds leave room for other drivers' exp and division.
+    assert!(g.rgb_max < 1e-4 && g.alpha_max < 1e-4, "{name}: colour/alpha differ by {} / {}", g.rgb_max, g.alpha_max);
+    assert!(g.median_off < 1e-3 && g.alt_off < 1e-3, "{name}: median depth differs on {:.3}% / {:.3}% of pixels", 100.0 * g.median_off, 100.0 * g.alt_off);
+    assert!(g.expected_max_rel < 1e-4, "{name}: expected depth differs by {} relative", g.expected_max_rel);
+    assert!(g.normal_max < 1e-3, "{name}: normals differ by {}", g.normal_max);
+    assert!(g.mask_off < 1e-3, "{name}: masks differ on {:.3}% of pixels", 100.0 * g.mask_off);
+}
+
+#[test]
+fn rasterizer_matches_the_cpu_on_the_sample_scene_for_every_depth_model() {
+    let ctx = gpu();
+    let raster = GpuRasterizer::new(ctx).unwrap();
+    let scene = sample_scene().splats(&SplatParams { count: 30_000, ..Default::default() });
+    let uploaded = raster.upload(&scene).unwrap();
+    let (lo, hi) = bounds(&scene);
+    // Odd sizes: partial tiles on the right and bottom.
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 5, width: 203, height: 157, ..Default::default() });
+    for (depth, alt) in [(GaussianDepth::Plane, Some(GaussianDepth::Center)), (GaussianDepth::Center, None), (GaussianDepth::Peak, Some(GaussianDepth::Plane))] {
+        let s = RenderSettings { depth, alt_depth: alt, background: [0.1, 0.2, 0.3], ..Default::default() };
+        for cam in &cams[..3] {
+            let (c, g) = (render(&scene, cam, &s), raster.render(&uploaded, cam, &s).unwrap());
+            assert_same_render(&format!("{depth:?} {}", cam.name), &c, &g);
+        }
+    }
+}
+
+#[test]
+fn rasterizer_matches_the_cpu_on_a_real_capture_and_gsplat_with_sh_degree_3() {
+    let ctx = gpu();
+    let raster = GpuRasterizer::new(ctx).unwrap();
+    let (scene, _) = load_scene(&common::data_dir().join("splats/plant.ply"), LoadOptions::default()).unwrap();
+    let uploaded = raster.upload(&scene).unwrap();
+    let (lo, hi) = bounds(&scene);
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 4, width: 320, height: 240, ..Default::default() });
+    let s = RenderSettings::default();
+    for cam in &cams[..2] {
+        let (c, g) = (render(&scene, cam, &s), raster.render(&uploaded, cam, &s).unwrap());
+        assert_same_render(&format!("plant {}", cam.name), &c, &g);
+    }
+    // gsplat's golden image (brush's reference case, SH degree 3): the same 1e-5 bound the
+    // CPU meets.
+    let t = common::read_safetensors(&common::data_dir().join("golden/basic_case.safetensors"));
+    let n = t["means"].shape[0];
+    let v3 = |k: &str, i: usize| Vec3::from_slice(&t[k].data[3 * i..3 * i + 3]);
+    let q = &t["quats"].data;
+    let golden = GaussianScene {
+        means: (0..n).map(|i| v3("means", i)).collect(),
+        scales: (0..n).map(|i| v3("scales", i).exp()).collect(),
+        rotations: (0..n).map(|i| anygs2mesh::scene::quat_from_wxyz_normalized(q[4 * i], q[4 * i + 1], q[4 * i + 2], q[4 * i + 3])).collect(),
+        opacities: t["opacities"].data.iter().map(|&o| 1.0 / (1.0 + (-o).exp())).collect(),
+        sh_degree: 3,
+        sh: t["coeffs"].data.chunks_exact(3).map(|v| [v[0], v[1], v[2]]).collect(),
+    };
+    let cam = Camera::from_cam_to_world("golden".into(), 123, 82, [61.5, 61.5, 61.5, 41.0], Mat3::IDENTITY, Vec3::new(0.123, 0.456, -8.0));
+    let out = raster.render(&raster.upload(&golden).unwrap(), &cam, &RenderSettings::default()).unwrap();
+    assert_same_render("golden basic_case", &render(&golden, &cam, &RenderSettings::default()), &out);
+    let img = &t["out_img"];
+    let mut worst = 0f32;
+    for p in 0..82 * 123 {
+        for ch in 0..3 {
+            worst = worst.max((out.rgb[3 * p + ch] - img.data[4 * p + ch]).abs());
+        }
+        worst = worst.max((out.alpha[p] - img.data[4 * p + 3]).abs());
+    }
+    eprintln!("golden basic_case on the GPU: worst {worst}");
+    assert!(worst <= 1e-5, "GPU vs gsplat: max abs difference {worst}");
+}
+
+/// Integrates `views` into a CPU and a GPU volume, view by view; compares reports and
+/// voxels after each, and the meshes at the end.
+fn integrate_both(cfg: TsdfConfig, cams: &[Camera], depths: &[Vec<f32>], colors: &[Vec<f32>], mid: impl Fn(&mut Tsdf, &mut Tsdf, usize)) -> (Tsdf, Tsdf) {
+    let mut integrator = GpuIntegrator::new(gpu()).unwrap();
+    let (mut cpu, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+    for (i, cam) in cams.iter().enumerate() {
+        mid(&mut cpu, &mut gpu_t, i);
+        let a = cpu.integrate(cam, &depths[i], Some(&colors[i])).unwrap();
+        let b = integrator.integrate(&mut gpu_t, cam, &depths[i], Some(&colors[i])).unwrap();
+        assert_eq!((a.blocks_touched, a.blocks_allocated), (b.blocks_touched, b.blocks_allocated), "view {i}");
+        let rel = (a.voxels_updated as f64 - b.voxels_updated as f64).abs() / a.voxels_updated.max(1) as f64;
+        assert!(a.voxels_updated > 1000 && rel < 1e-4, "view {i}: voxel updates {} vs {}", a.voxels_updated, b.voxels_updated);
+        let same_dirty = a.dirty.iter().filter(|k| b.dirty.binary_search_by_key(&(k.x, k.y, k.z), |k| (k.x, k.y, k.z)).is_ok()).count();
+        assert!(same_dirty as f64 >= 0.999 * a.dirty.len() as f64 && b.dirty.len() <= a.dirty.len() + a.dirty.len() / 1000 + 1, "view {i}: dirty blocks");
+        compare_voxels(&cpu, &gpu_t, i);
+    }
+    (cpu, gpu_t)
+}
+
+fn compare_voxels(a: &Tsdf, b: &Tsdf, view: usize) {
+    assert_eq!(a.block_keys(), b.block_keys(), "view {view}: allocated blocks");
+    let (mut voxels, mut weight_off, mut sdf_max, mut color_max) = (0usize, 0usize, 0f32, 0f32);
+    let trunc = a.config().truncation;
+    for k in a.block_keys() {
+        let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
+        for i in 0..512 {
+            if x.weight[i] == 0.0 && y.weight[i] == 0.0 {
+                continue;
+            }
+            voxels += 1;
+            if x.weight[i] != y.weight[i] {
+                weight_off += 1;
+                continue;
+            }
+            sdf_max = sdf_max.max((x.sdf[i] - y.sdf[i]).abs() / trunc);
+            for c in 0..3 {
+                color_max = color_max.max((x.color[i][c] - y.color[i][c]).abs());
+            }
+        }
+    }
+    assert!(voxels > 1000, "view {view}: {voxels} observed voxels");
+    assert!((weight_off as f64) < 1e-4 * voxels as f64 + 1.0, "view {view}: {weight_off} of {voxels} voxels got a different weight");
+    assert!(sdf_max < 1e-4 && color_max < 1e-4, "view {view}: sdf differs by {sdf_max} truncations, colour by {color_max}");
+}
+
+fn views(scene: &GaussianScene, n: usize) -> (Vec<Camera>, Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    let (lo, hi) = bounds(scene);
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: n, width: 160, height: 120, ..Default::default() });
+    let renders: Vec<RenderOutput> = cams.iter().map(|c| render(scene, c, &RenderSettings::default())).collect();
+    let depths = renders.iter().map(|r| r.masked_depth(anygs2mesh::render::DepthChoice::Median)).collect();
+    let colors = renders.into_iter().map(|r| r.rgb).collect();
+    (cams, depths, colors)
+}
+
+#[test]
+fn tsdf_integration_matches_the_cpu_voxel_for_voxel_and_meshes_alike() {
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 6);
+    let cfg = TsdfConfig::for_extent(4.0, 10.0);
+    let (cpu, gpu_t) = integrate_both(cfg, &cams, &depths, &colors, |_, _, _| {});
+    let ms = MeshSettings::for_truncation(cfg.truncation);
+    let (a, b) = (IncrementalMesher::full(&cpu, &ms).snapshot().assemble(), IncrementalMesher::full(&gpu_t, &ms).snapshot().assemble());
+    eprintln!("meshes: {} vs {} triangles", a.triangles.len(), b.triangles.len());
+    assert!(a.triangles.len() > 10_000);
+    let rel = (a.triangles.len() as f64 - b.triangles.len() as f64).abs() / a.triangles.len() as f64;
+    assert!(rel < 1e-3, "triangle counts {} vs {}", a.triangles.len(), b.triangles.len());
+    // Same voxels up to rounding: the vertices (sorted) move by rounding only.
+    let sorted = |m: &anygs2mesh::fusion::Mesh| {
+        let mut v: Vec<[f32; 3]> = m.positions.iter().map(|p| p.to_array()).collect();
+        v.sort_by(|p, q| p.partial_cmp(q).unwrap());
+        v
+    };
+    let (va, vb) = (sorted(&a), sorted(&b));
+    assert_eq!(va.len(), vb.len());
+    let far = va.iter().zip(&vb).filter(|(p, q)| (Vec3::from(**p) - Vec3::from(**q)).length() > 0.01 * cfg.voxel_size).count();
+    eprintln!("{far} of {} vertices differ by more than 1 % of a voxel", va.len());
+    assert!((far as f64) < 1e-3 * va.len() as f64, "{far} of {} GPU vertices are off the CPU's", va.len());
+}
+
+#[test]
+fn tsdf_integration_matches_in_a_contracted_grid_and_after_a_regrid() {
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 4);
+    // The region cuts through the scene: blocks on both sides, warped and affine.
+    let mut cfg = TsdfConfig::for_extent(1.5, 10.0);
+    cfg.space = GridSpace::Contracted { centre: Vec3::new(-0.2, 0.0, 0.1), radius: 0.35 };
+    integrate_both(cfg, &cams, &depths, &colors, |cpu, gpu_t, i| {
+        // Before the third view the region grows (the volume is resampled on the CPU:
+        // the GPU pool must notice and upload it again).
+        if i == 2 {
+            let space = GridSpace::Contracted { centre: Vec3::new(-0.1, 0.0, 0.1), radius: 0.6 };
+            cpu.regrid(space).unwrap();
+            gpu_t.regrid(space).unwrap();
+        }
+    });
+}
+
+#[test]
+fn gpu_integration_keeps_the_volume_when_the_budget_is_exceeded() {
+    let scene = sample_scene().splats(&SplatParams { count: 5_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 2);
+    let mut cfg = TsdfConfig::for_extent(1.5, 10.0);
+    let mut integrator = GpuIntegrator::new(gpu()).unwrap();
+    let mut t = Tsdf::new(cfg).unwrap();
+    let first = integrator.integrate(&mut t, &cams[0], &depths[0], Some(&colors[0])).unwrap();
+    cfg.max_blocks = t.block_count() + 1;
+    t.set_max_blocks(cfg.max_blocks);
+    let before: Vec<f32> = t.block_keys().iter().flat_map(|k| t.block(*k).unwrap().sdf).collect();
+    let e = integrator.integrate(&mut t, &cams[1], &depths[1], Some(&colors[1])).unwrap_err();
+    assert!(e.to_string().contains("block budget"), "{e}");
+    let after: Vec<f32> = t.block_keys().iter().flat_map(|k| t.block(*k).unwrap().sdf).collect();
+    assert_eq!(before, after);
+    assert!(first.voxels_updated > 0);
+    // Wrong sizes are errors naming the camera, as on the CPU.
+    let e = integrator.integrate(&mut t, &cams[0], &depths[0][..10], None).unwrap_err();
+    assert!(e.to_string().contains(&cams[0].name), "{e}");
+}
