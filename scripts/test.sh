@@ -18,6 +18,11 @@ if ! "$VENV/bin/python" -c "import iceoryx2, numpy, mcap_protobuf, rerun" 2>/dev
   "$VENV/bin/pip" install -q "iceoryx2==0.10.0" numpy "mcap==1.6.0" "mcap-protobuf-support==0.6.0" "protobuf==7.37.0" "rerun-sdk==0.36.3"
 fi
 export ANYGS2MESH_PYTHON="$PWD/$VENV/bin/python"
+# The GPU tests (tests/gpu.rs) run on every machine: without a GPU driver, Mesa's lavapipe
+# (Vulkan on the CPU, Debian mesa-vulkan-drivers) is the adapter.
+if ! ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1; then
+  (apt-get install -y -q --no-install-recommends mesa-vulkan-drivers || (apt-get update -q && apt-get install -y -q --no-install-recommends mesa-vulkan-drivers)) >/dev/null
+fi
 # Formatting (rustfmt.toml): a diff fails the run before anything is built.
 cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
 cargo fmt --check

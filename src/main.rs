@@ -6,6 +6,7 @@ mod cli;
 use anygs2mesh::camera::{Camera, OrbitSpec, load_cameras, orbit_cameras, write_cameras_json};
 use anygs2mesh::eval::{EvalSettings, evaluate};
 use anygs2mesh::fusion::{DepthSampling, write_mesh};
+use anygs2mesh::gpu::ComputeDevice;
 use anygs2mesh::render::{DepthChoice, GaussianDepth, render, write_render_outputs};
 use anygs2mesh::scene::{GaussianScene, InvalidPolicy, LoadOptions, load_scene, write_inria_ply};
 use anygs2mesh::stream::pipeline::{self, MeshNeed, PipelineConfig, Sink, Step, install_ctrlc};
@@ -54,6 +55,9 @@ enum Command {
         /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
         #[arg(long)]
         weights: Option<PathBuf>,
+        /// Where rendering, fusion and the network run (as `mesh --device`).
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: ComputeDevice,
     },
     /// Reconstruct from a live iceoryx2 stream (a trainer publishing a scene and views).
     Serve(ServeArgs),
@@ -392,9 +396,12 @@ struct FusionArgs {
     /// consistent` checks the median; chosen on the validation scenes).
     #[arg(long, value_enum, default_value = "consistent")]
     model_check: anygs2mesh::model::ModelCheck,
-    /// Device of the network.
+    /// Where the rasterizer, the TSDF integration and the network run. `wgpu`: WGSL
+    /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
+    /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
+    /// up to float rounding; the network on wgpu needs a `--features gpu` build.
     #[arg(long, value_enum, default_value = "cpu")]
-    device: anygs2mesh::model::ModelDevice,
+    device: ComputeDevice,
     /// Per-Gaussian depth model of the rasterizer.
     #[arg(long, value_enum, default_value = "plane")]
     gaussian_depth: GaussianDepthArg,
@@ -458,6 +465,9 @@ struct RenderArgs {
     /// Which camera to render (0-based).
     #[arg(long, default_value_t = 0)]
     view: usize,
+    /// Where to render (`wgpu`: the GPU rasterizer, see `mesh --device`).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: ComputeDevice,
     /// Output folder.
     #[arg(short, long, default_value = "render")]
     out: PathBuf,
@@ -588,7 +598,8 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
     let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence, check: f.model_check };
-    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), f.device, f.ablation, fuse);
+    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
+    cfg.device = f.device;
     let r = render_settings(f.gaussian_depth);
     (cfg.render.depth, cfg.render.alt_depth) = (r.depth, r.alt_depth);
 }
@@ -783,6 +794,24 @@ fn nothing_integrated(report: &pipeline::PipelineReport, out: &Path) -> String {
     format!("{why}; {} was not written", out.display())
 }
 
+/// Opens the GPU for `--device wgpu` and says which adapter runs the work (the error
+/// names the adapters found).
+fn announce_device(d: ComputeDevice) -> Result<()> {
+    if d == ComputeDevice::Wgpu {
+        let ctx = anygs2mesh::gpu::GpuContext::shared()?;
+        eprintln!("device: wgpu on {}", ctx.describe());
+    }
+    Ok(())
+}
+
+/// The network's device for `--device`.
+fn model_device(d: ComputeDevice) -> anygs2mesh::model::ModelDevice {
+    match d {
+        ComputeDevice::Cpu => anygs2mesh::model::ModelDevice::Cpu,
+        ComputeDevice::Wgpu => anygs2mesh::model::ModelDevice::Wgpu,
+    }
+}
+
 /// The session's depth source for a `--depth` choice (`weights` defaults to the shipped ones).
 fn depth_mode(
     depth: DepthArg,
@@ -816,7 +845,9 @@ fn streaming_config(f: &FusionArgs) -> Result<PipelineConfig> {
     let f = f.clone();
     let render = render_settings(f.gaussian_depth);
     let bounds = bounds_policy(&f);
-    Ok(PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, ..Default::default() })
+    let device = f.device;
+    announce_device(device)?;
+    Ok(PipelineConfig { adjust: Box::new(move |c| apply_overrides(&f, c)), bounds, render, device, ..Default::default() })
 }
 
 fn print_eval(r: &anygs2mesh::eval::EvalReport, json_only: bool) -> Result<()> {
@@ -858,7 +889,7 @@ fn main() -> Result<()> {
         Command::Render(a) => run_render(a)?,
         Command::Eval(a) => cli::eval::run_eval(&a)?,
         Command::Sample { out } => write_sample(&out)?,
-        Command::Demo { out, recording, depth, weights } => run_demo(out, recording, depth, weights)?,
+        Command::Demo { out, recording, depth, weights, device } => run_demo(out, recording, depth, weights, device)?,
         Command::Serve(a) => run_serve(a)?,
         Command::Replay(a) => run_replay(a)?,
         Command::Publish(a) => run_publish(a)?,
@@ -878,8 +909,9 @@ fn run_mesh(a: MeshArgs) -> Result<()> {
     let cams = cameras(&a.cameras, &scene)?;
     let cfg = session_config(&a.fusion, &scene, &cams)?;
     eprintln!("{}", describe_settings(&cfg));
-    let render = cfg.render;
-    let pc = PipelineConfig { session: Some(cfg), render, ..Default::default() };
+    let (render, device) = (cfg.render, cfg.device);
+    announce_device(device)?;
+    let pc = PipelineConfig { session: Some(cfg), render, device, ..Default::default() };
     let total = Some(cams.len() as u64);
     run_pipeline(anygs2mesh::stream::sources::render_views(scene, cams), pc, &a.sinks, total)?;
     Ok(())
@@ -891,8 +923,11 @@ fn run_render(a: RenderArgs) -> Result<()> {
     let cams = cameras(&a.cameras, &scene)?;
     let cam = cams.get(a.view).with_context(|| format!("--view {} but there are {} cameras", a.view, cams.len()))?;
     let settings = render_settings(a.gaussian_depth);
+    announce_device(a.device)?;
+    let mut renderer = anygs2mesh::gpu::SceneRenderer::new(a.device)?;
+    renderer.set_scene(std::sync::Arc::new(scene));
     let t = Instant::now();
-    let out = render(&scene, cam, &settings);
+    let out = renderer.render(cam, &settings)?.context("no scene to render")?;
     eprintln!(
         "rendered view {} '{}' {}x{} in {:.1} ms ({} visible Gaussians, {} tile intersections)",
         a.view,
@@ -909,11 +944,12 @@ fn run_render(a: RenderArgs) -> Result<()> {
 }
 
 /// The `demo` subcommand.
-fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<PathBuf>) -> Result<()> {
+fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<PathBuf>, device: ComputeDevice) -> Result<()> {
     if !recording.is_file() {
         bail!("{} not found: run the demo from the repository root (or pass --recording)", recording.display());
     }
     std::fs::create_dir_all(&out)?;
+    announce_device(device)?;
     let sinks = SinkArgs {
         out: out.join("mesh.ply"),
         rrd: Some(out.join("demo.rrd")),
@@ -929,9 +965,11 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
     // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
     let pc = PipelineConfig {
         adjust: Box::new(move |c| {
-            c.depth = depth_mode(depth, weights.as_deref(), Default::default(), Default::default(), Default::default());
+            c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default());
+            c.device = device;
             c.scale_voxel(2.0);
         }),
+        device,
         ..Default::default()
     };
     let mesh = run_pipeline(anygs2mesh::stream::sources::replay_file(recording.clone()), pc, &sinks, None)?;

@@ -44,13 +44,27 @@ fn agreement(a: &RenderOutput, b: &RenderOutput) -> Agreement {
     let n = a.pixels();
     let max_diff = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
     let off = |x: &[f32], y: &[f32]| x.iter().zip(y).filter(|(p, q)| (*p - *q).abs() > 1e-4 * p.abs().max(1e-3)).count() as f64 / n as f64;
-    let expected_max_rel = a.depth_expected.iter().zip(&b.depth_expected).zip(&a.alpha).filter(|(_, a)| **a > 0.05).map(|((p, q), _)| (p - q).abs() / p.abs().max(1e-3)).fold(0f32, f32::max);
+    let expected_max_rel = a
+        .depth_expected
+        .iter()
+        .zip(&b.depth_expected)
+        .zip(&a.alpha)
+        .filter(|(_, a)| **a > 0.05)
+        .map(|((p, q), _)| (p - q).abs() / p.abs().max(1e-3))
+        .fold(0f32, f32::max);
     Agreement {
         rgb_max: max_diff(&a.rgb, &b.rgb),
         alpha_max: max_diff(&a.alpha, &b.alpha),
         median_off: off(&a.depth_median, &b.depth_median),
         expected_max_rel,
-        normal_max: a.normal.iter().zip(&b.normal).zip(a.alpha.iter().flat_map(|&v| [v; 3])).filter(|(_, a)| *a > 0.05).map(|((p, q), _)| (p - q).abs()).fold(0f32, f32::max),
+        normal_max: a
+            .normal
+            .iter()
+            .zip(&b.normal)
+            .zip(a.alpha.iter().flat_map(|&v| [v; 3]))
+            .filter(|(_, a)| *a > 0.05)
+            .map(|((p, q), _)| (p - q).abs())
+            .fold(0f32, f32::max),
         mask_off: a.mask.iter().zip(&b.mask).filter(|(p, q)| p != q).count() as f64 / n as f64,
         alt_off: off(&a.depth_median_alt, &b.depth_median_alt),
     }
@@ -92,7 +106,8 @@ fn rasterizer_matches_the_cpu_on_the_sample_scene_for_every_depth_model() {
     let (lo, hi) = bounds(&scene);
     // Odd sizes: partial tiles on the right and bottom.
     let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 5, width: 203, height: 157, ..Default::default() });
-    for (depth, alt) in [(GaussianDepth::Plane, Some(GaussianDepth::Center)), (GaussianDepth::Center, None), (GaussianDepth::Peak, Some(GaussianDepth::Plane))] {
+    for (depth, alt) in [(GaussianDepth::Plane, Some(GaussianDepth::Center)), (GaussianDepth::Center, None), (GaussianDepth::Peak, Some(GaussianDepth::Plane))]
+    {
         let s = RenderSettings { depth, alt_depth: alt, background: [0.1, 0.2, 0.3], ..Default::default() };
         for cam in &cams[..3] {
             let (c, g) = (render(&scene, cam, &s), raster.render(&uploaded, cam, &s).unwrap());
@@ -259,4 +274,68 @@ fn gpu_integration_keeps_the_volume_when_the_budget_is_exceeded() {
     // Wrong sizes are errors naming the camera, as on the CPU.
     let e = integrator.integrate(&mut t, &cams[0], &depths[0][..10], None).unwrap_err();
     assert!(e.to_string().contains(&cams[0].name), "{e}");
+}
+
+#[test]
+fn a_session_on_wgpu_meshes_like_one_on_the_cpu() {
+    use anygs2mesh::eval::{EvalSettings, evaluate};
+    use anygs2mesh::stream::{Reconstructor, SessionConfig, ViewFrame};
+    let _ = gpu();
+    let synth = sample_scene();
+    let scene = synth.splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (lo, hi) = bounds(&scene);
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 8, width: 160, height: 120, ..Default::default() });
+    let mesh_on = |device| {
+        let mut cfg = SessionConfig::for_scene(&scene, &cams);
+        cfg.device = device;
+        let mut s = Reconstructor::new(cfg).unwrap();
+        s.set_scene(scene.clone());
+        for (i, c) in cams.iter().enumerate() {
+            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+        }
+        s.mesh()
+    };
+    let (cpu, wgpu) = (mesh_on(anygs2mesh::gpu::ComputeDevice::Cpu), mesh_on(anygs2mesh::gpu::ComputeDevice::Wgpu));
+    let gt = synth.ground_truth(128);
+    let settings = EvalSettings { threshold: 0.01, ..Default::default() };
+    let (a, b) = (evaluate(&cpu, &gt, &settings), evaluate(&wgpu, &gt, &settings));
+    eprintln!("cpu: {} triangles, Chamfer {:.5}; wgpu: {} triangles, Chamfer {:.5}", cpu.triangles.len(), a.chamfer, wgpu.triangles.len(), b.chamfer);
+    assert!(a.chamfer < 0.01 && (a.chamfer - b.chamfer).abs() < 0.01 * a.chamfer, "Chamfer {} (cpu) vs {} (wgpu)", a.chamfer, b.chamfer);
+    let rel = (cpu.triangles.len() as f64 - wgpu.triangles.len() as f64).abs() / cpu.triangles.len() as f64;
+    assert!(rel < 1e-3, "triangles {} vs {}", cpu.triangles.len(), wgpu.triangles.len());
+}
+
+#[test]
+fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
+    let _ = gpu();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let run = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_anygs2mesh")).args(args).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stderr).to_string()
+    };
+    let sample = d.join("sample");
+    run(&["sample", "-o", sample.to_str().unwrap()]);
+    let scene = sample.join("scene.ply");
+    let err = run(&["render", scene.to_str().unwrap(), "--orbit", "4", "--resolution", "96x64", "--device", "wgpu", "-o", d.join("r").to_str().unwrap()]);
+    assert!(err.contains("device: wgpu on "), "the adapter is named: {err}");
+    let png = image::open(d.join("r/rgb.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (96, 64));
+    let (cpu, wgpu) = (d.join("cpu.ply"), d.join("wgpu.ply"));
+    for (device, out) in [("cpu", &cpu), ("wgpu", &wgpu)] {
+        run(&["mesh", scene.to_str().unwrap(), "--orbit", "8", "--resolution", "128x128", "--device", device, "-o", out.to_str().unwrap()]);
+    }
+    let (a, b) = (anygs2mesh::fusion::read_mesh(&cpu).unwrap(), anygs2mesh::fusion::read_mesh(&wgpu).unwrap());
+    // An adapter that is not there: a clear error naming the ones that are, no output.
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_anygs2mesh"))
+        .args(["mesh", scene.to_str().unwrap(), "--orbit", "4", "--device", "wgpu", "-o", d.join("none.ply").to_str().unwrap()])
+        .env("WGPU_ADAPTER_NAME", "no-such-gpu")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("no-such-gpu") && err.contains("adapters found:"), "{err}");
+    assert!(!d.join("none.ply").exists());
+    let rel = (a.triangles.len() as f64 - b.triangles.len() as f64).abs() / a.triangles.len() as f64;
+    assert!(a.triangles.len() > 1000 && rel < 1e-3, "triangles {} (cpu) vs {} (wgpu)", a.triangles.len(), b.triangles.len());
 }

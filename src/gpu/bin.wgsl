@@ -142,3 +142,57 @@ fn ranges(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         extra[2u * t + 1u] = k + 1u;
     }
 }
+
+var<workgroup> lk: array<vec2<u32>, 512>;
+var<workgroup> lv: array<u32, 512>;
+
+// The steps j < 512 of the bitonic network inside one 512-element chunk, in workgroup
+// memory: for stage k (`params.b`) the steps j = `params.a`, ..., 1; with `params.c` = 1
+// every stage k = 2, ..., min(512, n) (the network's start).
+@compute @workgroup_size(256)
+fn sort_local(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let base = flat(wid, nwg) * 512u;
+    // n is a power of two >= 2; a chunk past it does nothing (uniform per workgroup).
+    if (base >= params.n) {
+        return;
+    }
+    let size = min(512u, params.n);
+    for (var q = lid; q < size; q += 256u) {
+        lk[q] = keys[base + q];
+        lv[q] = vals[base + q];
+    }
+    workgroupBarrier();
+    var k_lo = params.b;
+    var k_hi = params.b;
+    if (params.c == 1u) {
+        k_lo = 2u;
+        k_hi = size;
+    }
+    for (var k = k_lo; k <= k_hi; k = k * 2u) {
+        var j = params.a;
+        if (params.c == 1u) {
+            j = k / 2u;
+        }
+        for (; j > 0u; j = j / 2u) {
+            if (lid < size / 2u) {
+                // The pair (i, i + j) with bit j of i clear.
+                let i = (lid / j) * 2u * j + (lid % j);
+                let l = i + j;
+                let up = ((base + i) & k) == 0u;
+                if (greater(lk[i], lv[i], lk[l], lv[l]) == up) {
+                    let tk = lk[i];
+                    let tv = lv[i];
+                    lk[i] = lk[l];
+                    lv[i] = lv[l];
+                    lk[l] = tk;
+                    lv[l] = tv;
+                }
+            }
+            workgroupBarrier();
+        }
+    }
+    for (var q = lid; q < size; q += 256u) {
+        keys[base + q] = lk[q];
+        vals[base + q] = lv[q];
+    }
+}

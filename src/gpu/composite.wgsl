@@ -17,6 +17,8 @@ struct Settings {
 const BATCH: u32 = 64u;
 var<workgroup> stage: array<vec4<f32>, 576>;   // BATCH x 9
 var<workgroup> wg_range: vec2<u32>;
+var<workgroup> wg_done: atomic<u32>;
+var<workgroup> wg_done_count: u32;
 
 fn depth_at(s: u32, px: f32, py: f32, model: u32) -> f32 {
     let z = stage[s + 2u].y;
@@ -81,7 +83,21 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     var dalt = 0.0;
     var nsum = vec3<f32>(0.0);
     for (var start = range.x; start < range.y; start += BATCH) {
+        // Stop the tile once every pixel is done (gsplat does the same).
+        if (lid == 0u) {
+            atomicStore(&wg_done, 0u);
+        }
         workgroupBarrier();
+        if (done) {
+            atomicAdd(&wg_done, 1u);
+        }
+        workgroupBarrier();
+        if (lid == 0u) {
+            wg_done_count = atomicLoad(&wg_done);
+        }
+        if (workgroupUniformLoad(&wg_done_count) == 256u) {
+            break;
+        }
         if (lid < BATCH && start + lid < range.y) {
             let g = vals[start + lid];
             for (var k = 0u; k < 9u; k++) {

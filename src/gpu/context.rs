@@ -28,10 +28,20 @@ fn gpu_error(what: &str, message: impl std::fmt::Display) -> Error {
     Error::Gpu(format!("{what}: {message}"))
 }
 
+/// The instance: Vulkan, Metal, DX12 unless `WGPU_BACKEND` names others (OpenGL only
+/// on request: probing Mesa's EGL without a display prints errors and adds nothing).
+fn instance() -> wgpu::Instance {
+    let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    if std::env::var_os("WGPU_BACKEND").is_none() {
+        desc.backends = wgpu::Backends::PRIMARY;
+    }
+    wgpu::Instance::new(desc)
+}
+
 /// The adapters wgpu sees, one line each (`name (type, backend)`); honours
 /// `WGPU_BACKEND` and `WGPU_ADAPTER_NAME`.
 pub fn adapters() -> Vec<String> {
-    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let instance = instance();
     block_on(instance.enumerate_adapters(wgpu::Backends::all()))
         .iter()
         .map(|a| {
@@ -60,23 +70,27 @@ impl GpuContext {
     /// Opens the adapter wgpu prefers (high performance; `WGPU_ADAPTER_NAME` /
     /// `WGPU_BACKEND` override). The error names every adapter found and how to get one.
     pub fn new() -> Result<Self> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let instance = instance();
         let options = wgpu::RequestAdapterOptions {
             power_preference: wgpu::PowerPreference::from_env().unwrap_or(wgpu::PowerPreference::HighPerformance),
             force_fallback_adapter: false,
             compatible_surface: None,
             apply_limit_buckets: false,
         };
-        let adapter = block_on(instance.request_adapter(&options)).map_err(|e| {
+        let found = || {
             let found = adapters();
-            let found = if found.is_empty() { "none".to_string() } else { found.join(", ") };
-            gpu_error(
-                "no usable wgpu adapter",
-                format!(
-                    "{e} (adapters found: {found}; install a Vulkan/Metal/DX12 driver, or on Linux without a GPU Debian's mesa-vulkan-drivers for the llvmpipe CPU adapter)"
-                ),
-            )
-        })?;
+            if found.is_empty() { "none".to_string() } else { found.join(", ") }
+        };
+        let hint = "install a Vulkan/Metal/DX12 driver, or on Linux without a GPU Debian's mesa-vulkan-drivers for the llvmpipe CPU adapter";
+        let adapter = match std::env::var("WGPU_ADAPTER_NAME") {
+            Ok(want) => {
+                let all = block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+                all.into_iter()
+                    .find(|a| a.get_info().name.to_lowercase().contains(&want.to_lowercase()))
+                    .ok_or_else(|| gpu_error("no usable wgpu adapter", format!("none is named like WGPU_ADAPTER_NAME='{want}' (adapters found: {})", found())))?
+            }
+            Err(_) => block_on(instance.request_adapter(&options)).map_err(|e| gpu_error("no usable wgpu adapter", format!("{e} (adapters found: {}; {hint})", found())))?,
+        };
         let info = adapter.get_info();
         let limits = adapter.limits();
         let (device, queue) = block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -93,7 +107,15 @@ impl GpuContext {
     /// device per session costs a driver start-up each).
     pub fn shared() -> Result<Arc<Self>> {
         static SHARED: OnceLock<std::result::Result<Arc<GpuContext>, String>> = OnceLock::new();
-        SHARED.get_or_init(|| GpuContext::new().map(Arc::new).map_err(|e| e.to_string())).clone().map_err(Error::Gpu)
+        SHARED
+            .get_or_init(|| {
+                GpuContext::new().map(Arc::new).map_err(|e| match e {
+                    Error::Gpu(m) => m,
+                    other => other.to_string(),
+                })
+            })
+            .clone()
+            .map_err(Error::Gpu)
     }
 
     /// Runs `f` with the device's validation and out-of-memory errors captured: an
@@ -142,7 +164,8 @@ impl GpuContext {
         let mut entries = vec![entry_of(0, wgpu::BufferBindingType::Uniform)];
         entries.extend((1..=storage).map(|b| entry_of(b, wgpu::BufferBindingType::Storage { read_only: false })));
         let bgl = self.device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(label), entries: &entries });
-        let layout = self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(label), bind_group_layouts: &[Some(&bgl)], immediate_size: 0 });
+        let layout =
+            self.device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor { label: Some(label), bind_group_layouts: &[Some(&bgl)], immediate_size: 0 });
         let module = self.device.create_shader_module(wgpu::ShaderModuleDescriptor { label: Some(label), source: wgpu::ShaderSource::Wgsl(source.into()) });
         self.device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(label),
@@ -191,7 +214,8 @@ impl GpuContext {
 
     /// A bind group for group 0 of `pipeline` with `buffers` at bindings 0, 1, ...
     pub(super) fn bind(&self, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer]) -> wgpu::BindGroup {
-        let entries: Vec<wgpu::BindGroupEntry> = buffers.iter().enumerate().map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() }).collect();
+        let entries: Vec<wgpu::BindGroupEntry> =
+            buffers.iter().enumerate().map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.as_entire_binding() }).collect();
         self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &pipeline.get_bind_group_layout(0), entries: &entries })
     }
 
@@ -215,6 +239,35 @@ impl GpuContext {
         let mut enc = self.device.create_command_encoder(&Default::default());
         enc.copy_buffer_to_buffer(buffer, offset, &staging, 0, size.next_multiple_of(4));
         self.queue.submit([enc.finish()]);
+        self.map_staging(&staging, size)
+    }
+
+    /// Copies the byte ranges `(offset, size)` (multiples of 4) of `buffer` back to the
+    /// CPU, concatenated in the order given (one staging buffer, one wait).
+    pub(super) fn gather(&self, buffer: &wgpu::Buffer, ranges: impl Iterator<Item = (u64, u64)>) -> Result<Vec<u8>> {
+        let ranges: Vec<(u64, u64)> = ranges.collect();
+        let total: u64 = ranges.iter().map(|r| r.1).sum();
+        if total == 0 {
+            return Ok(vec![]);
+        }
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("gather"),
+            size: total,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        let mut at = 0;
+        for (offset, size) in ranges {
+            enc.copy_buffer_to_buffer(buffer, offset, &staging, at, size);
+            at += size;
+        }
+        self.queue.submit([enc.finish()]);
+        self.map_staging(&staging, total)
+    }
+
+    /// Maps a filled MAP_READ buffer and copies its first `size` bytes out.
+    fn map_staging(&self, staging: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
@@ -231,7 +284,7 @@ impl GpuContext {
 
     /// The largest storage buffer binding the device allows, bytes.
     pub(super) fn max_binding(&self) -> u64 {
-        (self.limits.max_storage_buffer_binding_size as u64).min(self.limits.max_buffer_size)
+        self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size)
     }
 }
 

@@ -4,8 +4,8 @@
 //! storage binding each; pages are added as the volume grows, never reallocated). Per
 //! view: the CPU finds and allocates the touched blocks ([`Tsdf::prepare_view`]: the block
 //! hash stays on the CPU), new slots are zeroed on the GPU, one workgroup per touched block
-//! updates its 512 voxels, and the touched blocks come back in one compact buffer so the
-//! CPU's incremental marching cubes reads exactly the volume the GPU holds. When the CPU
+//! updates its 512 voxels, and the blocks that changed are copied back so the CPU's
+//! incremental marching cubes reads exactly the volume the GPU holds. When the CPU
 //! volume changed by other means (a regrid, `fill_sdf`, a CPU integration), detected by
 //! [`Tsdf::generation`], the whole pool is uploaded again.
 
@@ -119,7 +119,15 @@ impl GpuIntegrator {
 
     /// Runs the kernel over the touched blocks, page by page, and writes the updated
     /// blocks back into `tsdf`. Returns `(key, voxels updated, neighbour mask)` per block.
-    fn run(&self, tsdf: &mut Tsdf, cam: &Camera, depth: &[f32], color: Option<&[f32]>, touched: &[BlockKey], slots: &[u32]) -> Result<Vec<(BlockKey, usize, u8)>> {
+    fn run(
+        &self,
+        tsdf: &mut Tsdf,
+        cam: &Camera,
+        depth: &[f32],
+        color: Option<&[f32]>,
+        touched: &[BlockKey],
+        slots: &[u32],
+    ) -> Result<Vec<(BlockKey, usize, u8)>> {
         let ctx = &self.ctx;
         let cfg = *tsdf.config();
         let depth_buf = ctx.storage_with("depth", bytemuck::cast_slice(depth));
@@ -144,8 +152,7 @@ impl GpuIntegrator {
                 let view_buf = ctx.uniform_with("view", bytemuck::cast_slice(&uniform));
                 let work_buf = ctx.storage_with("work", bytemuck::cast_slice(&work));
                 let result_buf = ctx.storage("result", 8 * work.len() as u64);
-                let out_buf = ctx.storage("blocks out", BLOCK_BYTES * work.len() as u64);
-                let bind = ctx.bind(&self.pipeline, &[&view_buf, &depth_buf, &color_buf, &work_buf, &self.pages[page], &result_buf, &out_buf]);
+                let bind = ctx.bind(&self.pipeline, &[&view_buf, &depth_buf, &color_buf, &work_buf, &self.pages[page], &result_buf]);
                 let mut enc = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = enc.begin_compute_pass(&Default::default());
@@ -156,10 +163,26 @@ impl GpuIntegrator {
                 }
                 ctx.queue.submit([enc.finish()]);
                 let res: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&result_buf, 8 * work.len() as u64)?);
-                let blocks: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&out_buf, BLOCK_BYTES * work.len() as u64)?);
+                // Only the blocks that changed come back, straight from the pool (runs of
+                // consecutive slots in one copy each).
+                let changed: Vec<usize> = (0..chunk.len()).filter(|&j| res[2 * j] > 0).collect();
+                let mut order: Vec<(u32, usize)> = changed.iter().map(|&j| (slots[chunk[j]], j)).collect();
+                order.sort_unstable();
+                let page_base = (page * self.slots_per_page) as u32;
+                let mut runs: Vec<(u32, u32)> = vec![];
+                for &(slot, _) in &order {
+                    match runs.last_mut() {
+                        Some((start, len)) if *start + *len == slot => *len += 1,
+                        _ => runs.push((slot, 1)),
+                    }
+                }
+                let bytes =
+                    ctx.gather(&self.pages[page], runs.iter().map(|&(start, len)| ((start - page_base) as u64 * BLOCK_BYTES, len as u64 * BLOCK_BYTES)))?;
+                let floats: &[f32] = bytemuck::cast_slice(&bytes);
+                for (n, &(slot, _)) in order.iter().enumerate() {
+                    write_block(tsdf.block_in_slot_mut(slot), &floats[n * FLOATS..(n + 1) * FLOATS]);
+                }
                 for (j, &i) in chunk.iter().enumerate() {
-                    let data = &blocks[j * FLOATS..(j + 1) * FLOATS];
-                    write_block(tsdf.block_in_slot_mut(slots[i]), data);
                     results.push((touched[i], res[2 * j] as usize, res[2 * j + 1] as u8));
                 }
             }

@@ -25,7 +25,6 @@ const N_MAX: f32 = 1.9999;
 @group(0) @binding(3) var<storage, read> work: array<vec4<i32>>;   // block key xyz, slot in this page
 @group(0) @binding(4) var<storage, read_write> pool: array<f32>;
 @group(0) @binding(5) var<storage, read_write> result: array<u32>;  // per item: voxels updated, neighbour mask
-@group(0) @binding(6) var<storage, read_write> blocks_out: array<f32>;    // per item: the block after the update
 
 var<workgroup> wg_count: atomic<u32>;
 var<workgroup> wg_mask: atomic<u32>;
@@ -131,7 +130,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let az = view.col2.xyz * vs;
     let row = origin + ay * f32(ly) + az * f32(lz);
     let block_at = slot * FLOATS;
-    let out_at = item * FLOATS;
     var count = 0u;
     var mask = 0u;
     for (var lx = 0; lx < 8; lx++) {
@@ -206,12 +204,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                 }
             }
         }
-        blocks_out[out_at + i] = sdf;
-        blocks_out[out_at + VOXELS + i] = wt;
-        blocks_out[out_at + 2u * VOXELS + 3u * i] = col.x;
-        blocks_out[out_at + 2u * VOXELS + 3u * i + 1u] = col.y;
-        blocks_out[out_at + 2u * VOXELS + 3u * i + 2u] = col.z;
-        blocks_out[out_at + 5u * VOXELS + i] = cw;
     }
     atomicAdd(&wg_count, count);
     atomicOr(&wg_mask, mask);

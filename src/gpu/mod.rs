@@ -20,10 +20,12 @@
 mod context;
 mod integrate;
 mod rasterize;
+mod stages;
 
 pub use context::{GpuContext, adapters};
 pub use integrate::GpuIntegrator;
-pub use rasterize::GpuRasterizer;
+pub use rasterize::{GpuRasterizer, GpuRenderTimings, GpuScene};
+pub use stages::{SceneRenderer, VolumeIntegrator};
 
 /// Where the rasterizer and the TSDF run (the network's device is chosen alongside, see
 /// [`crate::model::ModelDevice`]).

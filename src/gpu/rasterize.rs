@@ -36,6 +36,18 @@ impl GpuScene {
     }
 }
 
+/// Milliseconds per stage of one GPU render ([`GpuRasterizer::render_profiled`]).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct GpuRenderTimings {
+    /// Projection, the scan of tile counts and the pair-count readback.
+    pub project_ms: f64,
+    /// Key emission, the bitonic sort and the tile ranges.
+    pub sort_ms: f64,
+    pub composite_ms: f64,
+    /// Copying the output planes back.
+    pub readback_ms: f64,
+}
+
 /// The rasterizer's pipelines on one device.
 pub struct GpuRasterizer {
     ctx: Arc<GpuContext>,
@@ -45,6 +57,7 @@ pub struct GpuRasterizer {
     emit: wgpu::ComputePipeline,
     pad: wgpu::ComputePipeline,
     sort_step: wgpu::ComputePipeline,
+    sort_local: wgpu::ComputePipeline,
     ranges: wgpu::ComputePipeline,
     composite: wgpu::ComputePipeline,
 }
@@ -62,17 +75,20 @@ impl GpuRasterizer {
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         let bin = include_str!("bin.wgsl");
         let c = ctx.clone();
-        c.scoped("compiling the rasterizer's shaders", || Ok(GpuRasterizer {
-            project: ctx.pipeline("project", include_str!("project.wgsl"), "main"),
-            scan_blocks: ctx.pipeline_all_bindings("scan", bin, "scan_blocks", 5),
-            add_sums: ctx.pipeline_all_bindings("scan add", bin, "add_sums", 5),
-            emit: ctx.pipeline_all_bindings("emit", bin, "emit", 5),
-            pad: ctx.pipeline_all_bindings("pad", bin, "pad", 5),
-            sort_step: ctx.pipeline_all_bindings("sort", bin, "sort_step", 5),
-            ranges: ctx.pipeline_all_bindings("ranges", bin, "ranges", 5),
-            composite: ctx.pipeline("composite", include_str!("composite.wgsl"), "main"),
-            ctx,
-        }))
+        c.scoped("compiling the rasterizer's shaders", || {
+            Ok(GpuRasterizer {
+                project: ctx.pipeline("project", include_str!("project.wgsl"), "main"),
+                scan_blocks: ctx.pipeline_all_bindings("scan", bin, "scan_blocks", 5),
+                add_sums: ctx.pipeline_all_bindings("scan add", bin, "add_sums", 5),
+                emit: ctx.pipeline_all_bindings("emit", bin, "emit", 5),
+                pad: ctx.pipeline_all_bindings("pad", bin, "pad", 5),
+                sort_step: ctx.pipeline_all_bindings("sort", bin, "sort_step", 5),
+                sort_local: ctx.pipeline_all_bindings("sort local", bin, "sort_local", 5),
+                ranges: ctx.pipeline_all_bindings("ranges", bin, "ranges", 5),
+                composite: ctx.pipeline("composite", include_str!("composite.wgsl"), "main"),
+                ctx,
+            })
+        })
     }
 
     /// The device in use.
@@ -113,10 +129,26 @@ impl GpuRasterizer {
     /// Renders `scene` from `cam`: the outputs of [`crate::render::render`], equal up to
     /// float rounding.
     pub fn render(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings) -> Result<RenderOutput> {
-        self.ctx.scoped(&format!("rendering '{}'", cam.name), || self.render_unscoped(scene, cam, s))
+        self.ctx.scoped(&format!("rendering '{}'", cam.name), || self.render_unscoped(scene, cam, s, None))
     }
 
-    fn render_unscoped(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings) -> Result<RenderOutput> {
+    /// [`GpuRasterizer::render`], waiting for the device after each stage to time it
+    /// (for benchmarks: the waits cost a little overlap).
+    pub fn render_profiled(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings) -> Result<(RenderOutput, GpuRenderTimings)> {
+        let mut t = GpuRenderTimings::default();
+        let out = self.ctx.scoped(&format!("rendering '{}'", cam.name), || self.render_unscoped(scene, cam, s, Some(&mut t)))?;
+        Ok((out, t))
+    }
+
+    fn render_unscoped(&self, scene: &GpuScene, cam: &Camera, s: &RenderSettings, mut profile: Option<&mut GpuRenderTimings>) -> Result<RenderOutput> {
+        let mut clock = std::time::Instant::now();
+        let mut lap = |ctx: &GpuContext, slot: fn(&mut GpuRenderTimings) -> &mut f64| {
+            if let Some(p) = profile.as_deref_mut() {
+                let _ = ctx.device.poll(wgpu::PollType::wait_indefinitely());
+                *slot(p) += clock.elapsed().as_secs_f64() * 1e3;
+                clock = std::time::Instant::now();
+            }
+        };
         let ctx = &self.ctx;
         let (w, h) = (cam.width, cam.height);
         let (tiles_x, tiles_y) = (w.div_ceil(TILE), h.div_ceil(TILE));
@@ -184,6 +216,7 @@ impl GpuRasterizer {
         self.scan(&offsets, n + 1);
         let tail: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read_range(&offsets, n as u64 * 4, 8)?);
         let (total, visible) = (tail[0], tail[1] as usize);
+        lap(ctx, |t| &mut t.project_ms);
 
         let npx = (w * h) as usize;
         let pairs = total.max(1);
@@ -206,21 +239,31 @@ impl GpuRasterizer {
         }
         let p = params(total, padded, 0, 0);
         self.dispatch(&mut enc, &self.pad, &[&p, &dummy, &dummy, &keys, &vals, &dummy], (padded - total).div_ceil(256).max(1));
-        // Bitonic network: k = 2, 4, ..., padded; j = k/2, ..., 1.
-        let mut k = 2u32;
+        // Bitonic network: k = 2, 4, ..., padded; j = k/2, ..., 1. Steps with j < 512 stay
+        // inside 512-element chunks and run in workgroup memory (all stages k <= 512 in one
+        // dispatch, then the tail j = 256..1 of every larger stage in one dispatch each).
+        let chunks = padded.div_ceil(512);
+        let p = params(padded, 0, 0, 1);
+        self.dispatch(&mut enc, &self.sort_local, &[&p, &dummy, &dummy, &keys, &vals, &dummy], chunks);
+        let mut k = 1024u32;
         while k <= padded {
             let mut j = k / 2;
-            while j > 0 {
+            while j >= 512 {
                 let p = params(padded, j, k, 0);
                 self.dispatch(&mut enc, &self.sort_step, &[&p, &dummy, &dummy, &keys, &vals, &dummy], padded.div_ceil(256));
                 j /= 2;
             }
+            let p = params(padded, 256, k, 0);
+            self.dispatch(&mut enc, &self.sort_local, &[&p, &dummy, &dummy, &keys, &vals, &dummy], chunks);
             k *= 2;
         }
         if total > 0 {
             let p = params(total, 0, 0, 0);
             self.dispatch(&mut enc, &self.ranges, &[&p, &dummy, &dummy, &keys, &vals, &tile_ranges], total.div_ceil(256));
         }
+        ctx.queue.submit([enc.finish()]);
+        lap(ctx, |t| &mut t.sort_ms);
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
         let alt = s.alt_depth.map(|d| depth_code(d) as f32).unwrap_or(-1.0);
         let set_u: [u32; 12] = [
             w,
@@ -247,7 +290,9 @@ impl GpuRasterizer {
             pass.dispatch_workgroups(gx, gy, 1);
         }
         ctx.queue.submit([enc.finish()]);
+        lap(ctx, |t| &mut t.composite_ms);
         let planes: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&out, npx as u64 * 11 * 4)?);
+        lap(ctx, |t| &mut t.readback_ms);
         let plane = |from: usize, len: usize| planes[from * npx..from * npx + len].to_vec();
         Ok(RenderOutput {
             width: w,

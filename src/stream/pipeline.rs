@@ -9,7 +9,7 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::fusion::regions::RegionKey;
 use crate::fusion::{DeltaKind, DeltaTolerance, DeltaTracker, Mesh, MeshDelta};
-use crate::render::{RenderOutput, RenderSettings, render};
+use crate::render::{RenderOutput, RenderSettings};
 use crate::scene::GaussianScene;
 use crate::transport::mcap_io::Recorder;
 use crossbeam::channel::{Receiver, Sender, bounded};
@@ -119,6 +119,9 @@ pub struct PipelineConfig {
     /// the first view: see [`SessionConfig::for_first_view`]).
     pub bounds: super::BoundsPolicy,
     pub render: RenderSettings,
+    /// Where the priors stage renders (`--device`; the session's own device is in its
+    /// configuration).
+    pub device: crate::gpu::ComputeDevice,
     /// Views held while no scene has arrived (beyond that they are rejected).
     pub hold_views: usize,
     /// Write-ahead log of every received scene and view.
@@ -140,6 +143,7 @@ impl Default for PipelineConfig {
             adjust: Box::new(|_| {}),
             bounds: Default::default(),
             render: RenderSettings::default(),
+            device: Default::default(),
             hold_views: 64,
             record: None,
             delta_tolerance: None,
@@ -173,7 +177,9 @@ pub fn run(
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
     let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
-    let PipelineConfig { session, adjust, bounds, render: rs, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
+    let PipelineConfig { session, adjust, bounds, render: rs, device, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
+    // The renderer is opened here, so a missing GPU fails the run before any thread starts.
+    let renderer = crate::gpu::SceneRenderer::new(device)?;
     let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
         if let Some(c) = n {
             c.fetch_add(1, Ordering::SeqCst);
@@ -182,7 +188,7 @@ pub fn run(
     let wants = Wants { mesh: want_mesh, delta: want_delta.then_some((delta_tolerance, delta_resend_after)) };
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
-        let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, rs, hold_views, record));
+        let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, renderer, rs, hold_views, record));
         let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, bounds, wants));
         // Sinks on this thread.
         let mut report = PipelineReport::default();
@@ -248,7 +254,14 @@ pub fn run(
 /// The priors stage: records every input (when asked), holds views until a scene, renders
 /// priors. Returns the scenes seen and the recording's failure, if it failed: a failed
 /// recording (a full disk) stops recording, never the session.
-fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold: usize, mut record: Option<Recorder>) -> Result<(u64, Option<String>)> {
+fn priors_stage(
+    rx: Receiver<Input>,
+    tx: Sender<Fused>,
+    mut renderer: crate::gpu::SceneRenderer,
+    rs: RenderSettings,
+    hold: usize,
+    mut record: Option<Recorder>,
+) -> Result<(u64, Option<String>)> {
     let mut record_error: Option<String> = None;
     let mut log = |record: &mut Option<Recorder>, f: &mut dyn FnMut(&mut Recorder) -> Result<()>| {
         if let Some(r) = record.as_mut()
@@ -264,12 +277,15 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
     let mut scenes = 0;
     let t0 = std::time::Instant::now();
     let now = || t0.elapsed().as_nanos() as u64;
-    let process = |v: ViewFrame, scene: &Option<Arc<GaussianScene>>, tx: &Sender<Fused>| -> bool {
+    let process = |v: ViewFrame, renderer: &mut crate::gpu::SceneRenderer, tx: &Sender<Fused>| -> bool {
         let mut v = v;
         let t = std::time::Instant::now();
         if v.priors.is_none() {
-            let s = scene.as_ref().expect("views wait for a scene");
-            v.priors = Some(render(s, &v.camera, &rs));
+            match renderer.render(&v.camera, &rs) {
+                Ok(Some(p)) => v.priors = Some(p),
+                Ok(None) => return tx.send(Fused::Rejected(v.sequence, "no scene to render its priors from".into())).is_ok(),
+                Err(e) => return tx.send(Fused::Rejected(v.sequence, format!("rendering its priors: {e}"))).is_ok(),
+            }
         }
         tx.send(Fused::View(v, t.elapsed().as_secs_f64() * 1e3)).is_ok()
     };
@@ -280,11 +296,12 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
                 scenes += 1;
                 let s = Arc::new(s);
                 scene = Some(s.clone());
+                renderer.set_scene(s.clone());
                 if tx.send(Fused::Scene(s)).is_err() {
                     break;
                 }
                 for v in held.drain(..) {
-                    if !process(v, &scene, &tx) {
+                    if !process(v, &mut renderer, &tx) {
                         break;
                     }
                 }
@@ -300,7 +317,7 @@ fn priors_stage(rx: Receiver<Input>, tx: Sender<Fused>, rs: RenderSettings, hold
                     }
                     continue;
                 }
-                if !process(v, &scene, &tx) {
+                if !process(v, &mut renderer, &tx) {
                     break;
                 }
             }

@@ -7,7 +7,7 @@ use crate::camera::Camera;
 use crate::depth::DepthMode;
 use crate::error::{Error, Result};
 use crate::fusion::{GridSpace, IncrementalMesher, Mesh, MeshSettings, Tsdf, TsdfConfig};
-use crate::render::{RenderOutput, RenderSettings, render};
+use crate::render::{RenderOutput, RenderSettings};
 use crate::scene::GaussianScene;
 use glam::Vec3;
 use serde::Serialize;
@@ -66,6 +66,9 @@ pub struct SessionConfig {
     /// Whether the region may grow as views arrive (live sessions whose region came from
     /// their first view).
     pub region_growth: RegionGrowth,
+    /// Where priors are rendered and views integrated (`--device`); the network's device
+    /// is part of [`DepthMode::Model`].
+    pub device: crate::gpu::ComputeDevice,
 }
 
 /// Whether a session's region of interest follows the views.
@@ -127,6 +130,7 @@ impl SessionConfig {
             render: RenderSettings::default(),
             depth: DepthMode::default(),
             scene_update: SceneUpdate::default(),
+            device: Default::default(),
             roi,
             background,
             region_growth: RegionGrowth::Fixed,
@@ -229,8 +233,10 @@ pub struct StepReport {
 /// The persistent reconstruction session.
 pub struct Reconstructor {
     config: SessionConfig,
-    scene: Option<GaussianScene>,
+    /// Renders priors of the scene (set by `set_scene`) on the session's device.
+    renderer: crate::gpu::SceneRenderer,
     tsdf: Tsdf,
+    integrator: crate::gpu::VolumeIntegrator,
     mesher: IncrementalMesher,
     views: u64,
     /// The network, for `DepthMode::Model`; its 3-D tokens follow `scene`.
@@ -295,10 +301,13 @@ impl Reconstructor {
             _ => None,
         }
         .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize));
+        let renderer = crate::gpu::SceneRenderer::new(config.device)?;
+        let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
             config,
-            scene: None,
+            renderer,
             tsdf,
+            integrator,
             mesher: IncrementalMesher::new(),
             views: 0,
             model,
@@ -319,7 +328,7 @@ impl Reconstructor {
     /// Sets (or replaces) the Gaussian scene used to render priors. The TSDF is kept: a
     /// trainer may publish refined Gaussians mid-stream.
     pub fn set_scene(&mut self, scene: GaussianScene) {
-        self.scene = Some(scene);
+        self.renderer.set_scene(std::sync::Arc::new(scene));
         self.model_scene_stale = true;
     }
 
@@ -352,7 +361,7 @@ impl Reconstructor {
     }
 
     pub fn scene(&self) -> Option<&GaussianScene> {
-        self.scene.as_ref()
+        self.renderer.scene().map(|s| &**s)
     }
 
     /// Views integrated so far.
@@ -389,13 +398,11 @@ impl Reconstructor {
                 }
                 p
             }
-            None => {
-                let scene = self
-                    .scene
-                    .as_ref()
-                    .ok_or_else(|| Error::View { sequence: frame.sequence, message: "carries no priors and no scene has been set to render them".into() })?;
-                render(scene, &frame.camera, &self.config.render)
-            }
+            None => self
+                .renderer
+                .render(&frame.camera, &self.config.render)
+                .map_err(|e| Error::View { sequence: frame.sequence, message: format!("rendering its priors: {e}") })?
+                .ok_or_else(|| Error::View { sequence: frame.sequence, message: "carries no priors and no scene has been set to render them".into() })?,
         };
         if self.config.region_growth == RegionGrowth::FromViews && !self.growth_stopped {
             self.grow_region(&frame.camera, &priors);
@@ -419,7 +426,7 @@ impl Reconstructor {
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();
-        let ir = self.tsdf.integrate(&frame.camera, &depth, Some(&priors.rgb))?;
+        let ir = self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, Some(&priors.rgb))?;
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
@@ -509,8 +516,8 @@ impl Reconstructor {
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
             let scene = self
-                .scene
-                .as_ref()
+                .renderer
+                .scene()
                 .ok_or_else(|| Error::View { sequence, message: "--depth model needs the Gaussian scene (its 3-D tokens), none has been set".into() })?;
             model.set_scene(scene).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
             self.model_scene_stale = false;

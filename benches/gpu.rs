@@ -1,0 +1,100 @@
+//! The GPU path side by side with the CPU in one run: rendering (priors) and TSDF
+//! integration, milliseconds per view, on the same scene, views and depth maps.
+//!
+//! Scene: the Stanford bunny splat of `../shared/data` (100k Gaussians) if present, else
+//! the generated sample (40k disks); 16 orbit views at 640x480; integration at extent/512
+//! of the median depth. On a machine without a GPU the `wgpu` column is Mesa's lavapipe
+//! (Vulkan on the CPU cores): a correctness path, not a fast one. The GPU render is also
+//! broken down per stage (projection + scan, sort, compositing, readback).
+//!
+//! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120).
+
+use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
+use anygs2mesh::fusion::{Tsdf, TsdfConfig};
+use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuRasterizer, GpuRenderTimings};
+use anygs2mesh::render::{DepthChoice, RenderSettings, render};
+use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
+use std::time::Instant;
+
+fn scene() -> (GaussianScene, &'static str) {
+    let bunny = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/splats/stanford_bunny_100k.ply");
+    match load_scene(&bunny, LoadOptions::default()) {
+        Ok((s, _)) => (s, "stanford_bunny_100k"),
+        Err(_) => (anygs2mesh::synth::sample_scene().splats(&Default::default()), "sample (40k)"),
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+fn main() {
+    let smoke = !std::env::args().any(|a| a == "--bench");
+    let (views, (w, h)) = if smoke { (2, (160, 120)) } else { (16, (640, 480)) };
+    let (scene, name) = scene();
+    let (lo, hi) = scene.robust_bounds(0.005);
+    let cams: Vec<Camera> = orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, ..Default::default() });
+    let ctx = GpuContext::shared().expect("a wgpu adapter (install mesa-vulkan-drivers for lavapipe)");
+    let raster = GpuRasterizer::new(ctx.clone()).unwrap();
+    let uploaded = raster.upload(&scene).unwrap();
+    let s = RenderSettings::default();
+    // Warm-up: shader compilation happens on the first dispatch of each pipeline.
+    let _ = raster.render(&uploaded, &cams[0], &s).unwrap();
+
+    let (mut cpu_render, mut gpu_render, mut stages, mut pairs) = (0.0, 0.0, GpuRenderTimings::default(), 0usize);
+    let mut depths = vec![];
+    for c in &cams {
+        let t = Instant::now();
+        let out = render(&scene, c, &s);
+        cpu_render += ms(t);
+        let t = Instant::now();
+        let (g, st) = raster.render_profiled(&uploaded, c, &s).unwrap();
+        gpu_render += ms(t);
+        pairs += g.intersections;
+        stages.project_ms += st.project_ms;
+        stages.sort_ms += st.sort_ms;
+        stages.composite_ms += st.composite_ms;
+        stages.readback_ms += st.readback_ms;
+        depths.push((out.masked_depth(DepthChoice::Median), out.rgb));
+    }
+    let extent = (hi - lo).max_element();
+    let cfg = TsdfConfig::for_extent(extent, 100.0 * extent);
+    let (mut cpu_t, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+    let mut integrator = GpuIntegrator::new(ctx.clone()).unwrap();
+    let (mut cpu_fuse, mut gpu_fuse, mut voxels) = (0.0, 0.0, 0usize);
+    for (c, (d, rgb)) in cams.iter().zip(&depths) {
+        let t = Instant::now();
+        let r = cpu_t.integrate(c, d, Some(rgb)).unwrap();
+        cpu_fuse += ms(t);
+        voxels += r.voxels_updated;
+        let t = Instant::now();
+        integrator.integrate(&mut gpu_t, c, d, Some(rgb)).unwrap();
+        gpu_fuse += ms(t);
+    }
+    let n = views as f64;
+    println!("scene {name} ({} Gaussians), {views} views at {w}x{h}, voxel extent/512; wgpu adapter: {}", scene.len(), ctx.describe());
+    println!("| stage | cpu ms/view | wgpu ms/view | wgpu / cpu |");
+    println!("| --- | --- | --- | --- |");
+    println!(
+        "| render (priors; {:.0}k Gaussian-tile pairs/view) | {:.1} | {:.1} | {:.2}x |",
+        pairs as f64 / n / 1e3,
+        cpu_render / n,
+        gpu_render / n,
+        gpu_render / cpu_render
+    );
+    println!(
+        "| TSDF integration ({:.0}k voxel updates/view, {} blocks) | {:.1} | {:.1} | {:.2}x |",
+        voxels as f64 / n / 1e3,
+        cpu_t.block_count(),
+        cpu_fuse / n,
+        gpu_fuse / n,
+        gpu_fuse / cpu_fuse
+    );
+    println!(
+        "wgpu render stages, ms/view: projection + scan {:.1}, sort {:.1}, compositing {:.1}, readback {:.1}",
+        stages.project_ms / n,
+        stages.sort_ms / n,
+        stages.composite_ms / n,
+        stages.readback_ms / n
+    );
+}

@@ -1,0 +1,91 @@
+//! The rasterizer and the TSDF integration on the device a session chose: the CPU
+//! functions, or the GPU kernels with their device-resident state.
+
+use super::{ComputeDevice, GpuContext, GpuIntegrator, GpuRasterizer, rasterize::GpuScene};
+use crate::camera::Camera;
+use crate::error::Result;
+use crate::fusion::{IntegrationReport, Tsdf};
+use crate::render::{RenderOutput, RenderSettings, render};
+use crate::scene::GaussianScene;
+use std::sync::Arc;
+
+/// Opens the shared GPU context and says which adapter runs the work.
+fn open(stage: &str) -> Result<Arc<GpuContext>> {
+    let ctx = GpuContext::shared()?;
+    tracing::info!("{stage} on the GPU: {}", ctx.describe());
+    Ok(ctx)
+}
+
+/// Renders priors of one scene on a device. On the GPU the scene is uploaded on the
+/// first render after [`SceneRenderer::set_scene`] and stays there.
+pub struct SceneRenderer {
+    scene: Option<Arc<GaussianScene>>,
+    gpu: Option<(GpuRasterizer, Option<GpuScene>)>,
+}
+
+impl SceneRenderer {
+    /// A renderer with no scene; `Wgpu` fails when no adapter opens or the shaders do not
+    /// compile (the error names the adapters found).
+    pub fn new(device: ComputeDevice) -> Result<Self> {
+        let gpu = match device {
+            ComputeDevice::Cpu => None,
+            ComputeDevice::Wgpu => Some((GpuRasterizer::new(open("rendering")?)?, None)),
+        };
+        Ok(SceneRenderer { scene: None, gpu })
+    }
+
+    pub fn device(&self) -> ComputeDevice {
+        if self.gpu.is_some() { ComputeDevice::Wgpu } else { ComputeDevice::Cpu }
+    }
+
+    /// Sets (or replaces) the scene rendered.
+    pub fn set_scene(&mut self, scene: Arc<GaussianScene>) {
+        self.scene = Some(scene);
+        if let Some((_, uploaded)) = self.gpu.as_mut() {
+            *uploaded = None;
+        }
+    }
+
+    pub fn scene(&self) -> Option<&Arc<GaussianScene>> {
+        self.scene.as_ref()
+    }
+
+    /// Renders the scene from `camera`; `None` when no scene was set.
+    pub fn render(&mut self, camera: &Camera, settings: &RenderSettings) -> Result<Option<RenderOutput>> {
+        let Some(scene) = self.scene.as_ref() else { return Ok(None) };
+        match self.gpu.as_mut() {
+            None => Ok(Some(render(scene, camera, settings))),
+            Some((raster, uploaded)) => {
+                if uploaded.is_none() {
+                    *uploaded = Some(raster.upload(scene)?);
+                }
+                raster.render(uploaded.as_ref().expect("uploaded above"), camera, settings).map(Some)
+            }
+        }
+    }
+}
+
+/// TSDF integration on a device.
+pub enum VolumeIntegrator {
+    /// [`Tsdf::integrate`].
+    Cpu,
+    /// [`GpuIntegrator`] (voxels resident on the GPU, touched blocks copied back).
+    Wgpu(Box<GpuIntegrator>),
+}
+
+impl VolumeIntegrator {
+    pub fn new(device: ComputeDevice) -> Result<Self> {
+        Ok(match device {
+            ComputeDevice::Cpu => VolumeIntegrator::Cpu,
+            ComputeDevice::Wgpu => VolumeIntegrator::Wgpu(Box::new(GpuIntegrator::new(open("TSDF integration")?)?)),
+        })
+    }
+
+    /// Integrates one view (see [`Tsdf::integrate`]: same checks, same report).
+    pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        match self {
+            VolumeIntegrator::Cpu => tsdf.integrate(camera, depth, color),
+            VolumeIntegrator::Wgpu(g) => g.integrate(tsdf, camera, depth, color),
+        }
+    }
+}
