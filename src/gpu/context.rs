@@ -85,11 +85,12 @@ impl GpuContext {
         let adapter = match std::env::var("WGPU_ADAPTER_NAME") {
             Ok(want) => {
                 let all = block_on(instance.enumerate_adapters(wgpu::Backends::all()));
-                all.into_iter()
-                    .find(|a| a.get_info().name.to_lowercase().contains(&want.to_lowercase()))
-                    .ok_or_else(|| gpu_error("no usable wgpu adapter", format!("none is named like WGPU_ADAPTER_NAME='{want}' (adapters found: {})", found())))?
+                all.into_iter().find(|a| a.get_info().name.to_lowercase().contains(&want.to_lowercase())).ok_or_else(|| {
+                    gpu_error("no usable wgpu adapter", format!("none is named like WGPU_ADAPTER_NAME='{want}' (adapters found: {})", found()))
+                })?
             }
-            Err(_) => block_on(instance.request_adapter(&options)).map_err(|e| gpu_error("no usable wgpu adapter", format!("{e} (adapters found: {}; {hint})", found())))?,
+            Err(_) => block_on(instance.request_adapter(&options))
+                .map_err(|e| gpu_error("no usable wgpu adapter", format!("{e} (adapters found: {}; {hint})", found())))?,
         };
         let info = adapter.get_info();
         let limits = adapter.limits();

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The network on burn's wgpu backend against the CPU (tests/gpu_model.rs): a `--features gpu`
+# build, which compiles burn's cubecl stack and re-compiles most of the tree with other
+# features (about 30 min more on 2 cores), so it is not part of scripts/test.sh.
+# On a machine without a GPU, Mesa's lavapipe is the adapter (installed here if missing).
+# `ANYGS2MESH_PAPER_FULL=1` runs the full-width `paper` preset (a real GPU).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1; then
+  (apt-get install -y -q --no-install-recommends mesa-vulkan-drivers || (apt-get update -q && apt-get install -y -q --no-install-recommends mesa-vulkan-drivers)) >/dev/null
+fi
+cargo clippy --release --locked --features gpu --tests -- -D warnings
+cargo test --release --locked --features gpu --test gpu_model --test gpu "$@"
