@@ -132,7 +132,8 @@ impl GpuIntegrator {
         let cfg = *tsdf.config();
         let depth_buf = ctx.storage_with("depth", bytemuck::cast_slice(depth));
         let color_buf = ctx.storage_with("colour", color.map(bytemuck::cast_slice).unwrap_or(&[]));
-        // Work items grouped by page; each dispatch at most what one binding of copies holds.
+        // Work items grouped by page; each dispatch at most as many blocks as one 256 MiB
+        // staging buffer of changed blocks holds.
         let per_dispatch = ((ctx.max_binding().min(256 << 20) / BLOCK_BYTES) as usize).max(1);
         let mut by_page: Vec<Vec<usize>> = vec![vec![]; self.pages.len()];
         for (i, &s) in slots.iter().enumerate() {
