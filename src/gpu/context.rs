@@ -293,3 +293,32 @@ impl GpuContext {
 pub(super) fn grid(n: u32) -> (u32, u32) {
     if n <= 65535 { (n.max(1), 1) } else { (65535, n.div_ceil(65535)) }
 }
+
+/// A camera as the first five `vec4`s of the shaders' uniforms: the world-to-camera
+/// rotation's columns, the translation (its `w` word is `extra`), then `fx, fy, cx, cy`.
+pub(super) fn camera_words(cam: &crate::camera::Camera, extra: u32) -> [u32; 20] {
+    let f = |v: f32| v.to_bits();
+    let (r, t) = (cam.rotation, cam.translation);
+    [
+        f(r.x_axis.x),
+        f(r.x_axis.y),
+        f(r.x_axis.z),
+        0,
+        f(r.y_axis.x),
+        f(r.y_axis.y),
+        f(r.y_axis.z),
+        0,
+        f(r.z_axis.x),
+        f(r.z_axis.y),
+        f(r.z_axis.z),
+        0,
+        f(t.x),
+        f(t.y),
+        f(t.z),
+        extra,
+        f(cam.fx),
+        f(cam.fy),
+        f(cam.cx),
+        f(cam.cy),
+    ]
+}

@@ -204,36 +204,15 @@ fn write_block(b: &mut VoxelBlock, data: &[f32]) {
 }
 
 /// The `View` uniform of `integrate.wgsl`: 10 vec4s.
-fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, items: u32) -> [u32; 40] {
+fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, items: u32) -> Vec<u32> {
     let f = |v: f32| v.to_bits();
-    let r = cam.rotation;
-    let t = cam.translation;
     let (space, centre, radius) = match cfg.space {
         GridSpace::Contracted { centre, radius } => (1u32, centre, radius),
         _ => (0, glam::Vec3::ZERO, 1.0),
     };
     let flags = has_color as u32 | (((cfg.sampling == DepthSampling::Bilinear) as u32) << 1);
-    [
-        f(r.x_axis.x),
-        f(r.x_axis.y),
-        f(r.x_axis.z),
-        0,
-        f(r.y_axis.x),
-        f(r.y_axis.y),
-        f(r.y_axis.z),
-        0,
-        f(r.z_axis.x),
-        f(r.z_axis.y),
-        f(r.z_axis.z),
-        0,
-        f(t.x),
-        f(t.y),
-        f(t.z),
-        0,
-        f(cam.fx),
-        f(cam.fy),
-        f(cam.cx),
-        f(cam.cy),
+    let mut u = super::context::camera_words(cam, 0).to_vec();
+    u.extend([
         cam.width,
         cam.height,
         flags,
@@ -254,5 +233,6 @@ fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, 
         0,
         0,
         0,
-    ]
+    ]);
+    u
 }

@@ -155,30 +155,9 @@ impl GpuRasterizer {
         let n_tiles = tiles_x * tiles_y;
         let n = scene.len.max(1);
         let f = |v: f32| v.to_bits();
-        let r = cam.rotation;
-        let t = cam.translation;
         let c = cam.centre();
-        let cam_u: [u32; 36] = [
-            f(r.x_axis.x),
-            f(r.x_axis.y),
-            f(r.x_axis.z),
-            0,
-            f(r.y_axis.x),
-            f(r.y_axis.y),
-            f(r.y_axis.z),
-            0,
-            f(r.z_axis.x),
-            f(r.z_axis.y),
-            f(r.z_axis.z),
-            0,
-            f(t.x),
-            f(t.y),
-            f(t.z),
-            f(scene.sh_coeffs as f32),
-            f(cam.fx),
-            f(cam.fy),
-            f(cam.cx),
-            f(cam.cy),
+        let mut cam_u = super::context::camera_words(cam, f(scene.sh_coeffs as f32)).to_vec();
+        cam_u.extend([
             w,
             h,
             tiles_x,
@@ -195,7 +174,7 @@ impl GpuRasterizer {
             0,
             0,
             0,
-        ];
+        ]);
         let cam_buf = ctx.uniform_with("camera", bytemuck::cast_slice(&cam_u));
         let splats = ctx.storage("splats", n as u64 * 9 * 16);
         let rects = ctx.storage("rects", n as u64 * 16);

@@ -75,39 +75,17 @@ impl ModelDevice {
 mod gpu {
     //! A clear error instead of a panic deep inside the backend when no adapter exists.
     use super::ModelError;
-    use std::sync::Arc;
-    use std::task::{Context, Poll, Wake, Waker};
 
-    fn block_on<F: std::future::Future>(fut: F) -> F::Output {
-        struct T(std::thread::Thread);
-        impl Wake for T {
-            fn wake(self: Arc<Self>) {
-                self.0.unpark()
-            }
-        }
-        let waker = Waker::from(Arc::new(T(std::thread::current())));
-        let mut cx = Context::from_waker(&waker);
-        let mut fut = std::pin::pin!(fut);
-        loop {
-            if let Poll::Ready(v) = fut.as_mut().poll(&mut cx) {
-                return v;
-            }
-            std::thread::park();
-        }
-    }
-
-    /// Lists the adapters wgpu sees (honours `WGPU_BACKEND`, `WGPU_ADAPTER_NAME`).
+    /// Fails, saying how to get one, when wgpu sees no adapter (honours `WGPU_BACKEND`).
     pub fn require_adapter() -> Result<(), ModelError> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-        let adapters = block_on(instance.enumerate_adapters(wgpu::Backends::all()));
-        if adapters.is_empty() {
+        let found = crate::gpu::adapters();
+        if found.is_empty() {
             return Err(ModelError::Device(
                 "wgpu found no adapter (install a Vulkan/Metal/DX12 driver; on Linux without a GPU, mesa-vulkan-drivers gives the llvmpipe CPU adapter)".into(),
             ));
         }
-        for a in &adapters {
-            let i = a.get_info();
-            tracing::info!("wgpu adapter: {} ({:?}, {:?})", i.name, i.device_type, i.backend);
+        for a in &found {
+            tracing::info!("wgpu adapter: {a}");
         }
         Ok(())
     }
