@@ -53,20 +53,27 @@ impl GpuIntegrator {
         // From here on the pool no longer matches until the write-back below completes.
         self.synced = None;
         let count = tsdf.block_count();
-        while self.pages.len() * self.slots_per_page < count {
-            let label = format!("tsdf page {}", self.pages.len());
-            let page = self.ctx.storage(&label, self.slots_per_page as u64 * BLOCK_BYTES);
-            self.pages.push(page);
-        }
         let ctx = self.ctx.clone();
-        ctx.scoped("growing the voxel pool", || {
+        let pages_before = self.pages.len();
+        let grown = ctx.scoped("growing the voxel pool", || {
+            while self.pages.len() * self.slots_per_page < count {
+                let label = format!("tsdf page {}", self.pages.len());
+                let page = self.ctx.storage(&label, self.slots_per_page as u64 * BLOCK_BYTES);
+                self.pages.push(page);
+            }
             if in_sync {
                 self.zero_slots(self.mirrored, count);
             } else {
                 self.upload_all(tsdf);
             }
             Ok(())
-        })?;
+        });
+        if let Err(e) = grown {
+            // A page the device could not make (out of memory) is not kept; the next view
+            // uploads the whole volume again.
+            self.pages.truncate(pages_before);
+            return Err(e);
+        }
         self.mirrored = count;
         let results = if view.touched.is_empty() {
             vec![]
