@@ -12,6 +12,9 @@ use anygs2mesh::scene::{LoadOptions, load_scene};
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// Runs of every timed step; the best is kept (noisy shared machines).
+const REPEATS: usize = 3;
+
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
     anyhow::ensure!(a.len() >= 7, "usage: peer_bench SCENE OUT_DIR VIEWS WIDTH HEIGHT VOXEL_DIVISOR [DENSE]");
@@ -45,23 +48,35 @@ fn main() -> anyhow::Result<()> {
         views.push((c.clone(), d, r.rgb));
     }
 
-    // Ours: integrate + incremental meshing per view.
+    // Ours: integrate + incremental meshing per view; the whole sequence three times into a
+    // fresh volume, each view's best time kept (the peers are timed the same way).
+    let mut integ_ms = vec![f64::INFINITY; views.len()];
+    let mut mesh_ms = vec![f64::INFINITY; views.len()];
+    let mut dirty = vec![];
     let mut tsdf = Tsdf::new(cfg)?;
-    let mut mesher = IncrementalMesher::new();
-    let (mut integ_ms, mut mesh_ms, mut dirty) = (vec![], vec![], vec![]);
-    for (c, d, rgb) in &views {
-        let t = Instant::now();
-        let rep = tsdf.integrate(c, d, Some(rgb))?;
-        integ_ms.push(t.elapsed().as_secs_f64() * 1e3);
-        let t = Instant::now();
-        mesher.update(&tsdf, &rep.dirty, &ms);
-        mesh_ms.push(t.elapsed().as_secs_f64() * 1e3);
-        dirty.push(rep.dirty.len());
+    for _ in 0..REPEATS {
+        tsdf = Tsdf::new(cfg)?;
+        let mut mesher = IncrementalMesher::new();
+        dirty.clear();
+        for (i, (c, d, rgb)) in views.iter().enumerate() {
+            let t = Instant::now();
+            let rep = tsdf.integrate(c, d, Some(rgb))?;
+            integ_ms[i] = integ_ms[i].min(t.elapsed().as_secs_f64() * 1e3);
+            let t = Instant::now();
+            mesher.update(&tsdf, &rep.dirty, &ms);
+            mesh_ms[i] = mesh_ms[i].min(t.elapsed().as_secs_f64() * 1e3);
+            dirty.push(rep.dirty.len());
+        }
     }
     // Full extraction of the final volume (what Open3D and scikit-image do).
-    let t = Instant::now();
-    let full = IncrementalMesher::full(&tsdf, &ms);
-    let full_ms = t.elapsed().as_secs_f64() * 1e3;
+    // Best of three, as for scikit-image (benches/peers.py).
+    let mut full_ms = f64::INFINITY;
+    let mut full = IncrementalMesher::new();
+    for _ in 0..REPEATS {
+        let t = Instant::now();
+        full = IncrementalMesher::full(&tsdf, &ms);
+        full_ms = full_ms.min(t.elapsed().as_secs_f64() * 1e3);
+    }
     let full_tris = full.triangle_count();
     let mesh = full.assemble();
     write_mesh(&mesh, &out.join("ours.ply"))?;

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Side-by-side benchmark against Open3D's VoxelBlockGrid (CPU) and scikit-image marching
 # cubes on the same depth maps, in one run, printing ratios and mesh quality.
+# ROUNDS (default 2) alternating rounds; the summary is each system's best of them.
 # Needs ../shared/data (the bunny and its ground truth). Installs the pinned peers into
 # .venv-bench (pip) and Debian's libusb-1.0-0 (Open3D needs it).
 set -euo pipefail
@@ -19,14 +20,23 @@ BIN="$CARGO_TARGET_DIR/release"
 DATA=../shared/data
 SCENE=$DATA/splats/stanford_bunny_100k.ply
 OUT=${OUT:-out/bench}
+# Rounds alternate the systems (ours, then the peers), so a noisy period of a shared
+# machine hits both; the summary takes each system's best over the rounds.
+ROUNDS=${ROUNDS:-2}
 for cfg in "24 640 480 256 1" "12 1600 1200 512 0"; do
   set -- $cfg
-  dir="$OUT/${2}x${3}_v$4"
-  echo "== $1 views at ${2}x${3}, voxel extent/$4"
-  "$BIN/examples/peer_bench" "$SCENE" "$dir" "$1" "$2" "$3" "$4" "$5"
-  "$VENV/bin/python" benches/peers.py "$dir"
+  base="$OUT/${2}x${3}_v$4"
+  dirs=()
+  for round in $(seq 1 "$ROUNDS"); do
+    dir="$base/round$round"
+    dirs+=("$dir")
+    echo "== $1 views at ${2}x${3}, voxel extent/$4, round $round of $ROUNDS"
+    "$BIN/examples/peer_bench" "$SCENE" "$dir" "$1" "$2" "$3" "$4" "$5"
+    "$VENV/bin/python" benches/peers.py "$dir"
+  done
+  "$VENV/bin/python" benches/peers.py summary "${dirs[@]}"
   for m in ours open3d; do
     printf '%-8s mesh quality vs ground truth: ' "$m"
-    "$BIN/anygs2mesh" eval "$dir/$m.ply" --gt $DATA/gt/stanford-bunny.obj --gt-transform unit-bbox --gt-transform diag:-1,-1,1 --samples 100000 --json
+    "$BIN/anygs2mesh" eval "${dirs[0]}/$m.ply" --gt $DATA/gt/stanford-bunny.obj --gt-transform unit-bbox --gt-transform diag:-1,-1,1 --samples 100000 --json
   done
 done

@@ -173,7 +173,6 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     // The block and its seven positive neighbours, by offset bits x | 2y | 4z.
     let nb: [Option<&VoxelBlock>; 8] = std::array::from_fn(|d| tsdf.block(key + IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1)));
     // Gather the padded 9^3 field (sdf, and weight with unobserved = 0).
-    let n = (P * P * P) as usize;
     let mut sdf = [0f32; (P * P * P) as usize];
     let mut wgt = [0f32; (P * P * P) as usize];
     let pidx = |x: i32, y: i32, z: i32| (x + P * (y + P * z)) as usize;
@@ -211,7 +210,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     let space = tsdf.config().space;
     let base = key * BLOCK;
     // Vertex slots per local edge: index (padded voxel) * 3 + axis.
-    let mut slot = vec![u32::MAX; n * 3];
+    let mut slot = [u32::MAX; (P * P * P * 3) as usize];
     // Per padded row (y, z): bit x set when voxel x is observed / negative.
     let mut obs_row = [0u16; (P * P) as usize];
     let mut neg_row = [0u16; (P * P) as usize];

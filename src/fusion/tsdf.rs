@@ -22,6 +22,8 @@ use rustc_hash::FxHashMap as HashMap;
 
 /// Voxels per block edge.
 pub const BLOCK: i32 = 8;
+/// Voxels per block row (`BLOCK` as an index).
+const ROW: usize = BLOCK as usize;
 pub(super) const BLOCK_VOXELS: usize = (BLOCK * BLOCK * BLOCK) as usize;
 
 /// A block's integer coordinates (voxel index divided by [`BLOCK`], floored).
@@ -33,7 +35,8 @@ pub enum DepthSampling {
     /// The pixel containing the projection.
     Nearest,
     /// Bilinear between the four surrounding pixel centres when all four are valid and
-    /// within 5 % of each other (no blending across depth edges), else nearest.
+    /// within one truncation distance of each other (no blending across depth edges), else
+    /// nearest.
     #[default]
     Bilinear,
 }
@@ -298,24 +301,18 @@ impl Tsdf {
     /// `1..8`) of the mask is set when a changed voxel lies at local 0 on the axes of `d`
     /// (so the backward neighbour `key - d` reads it).
     pub fn finish_view(&self, view: &PreparedView, results: Vec<(BlockKey, usize, u8)>) -> IntegrationReport {
-        let mut dirty = Vec::new();
-        let mut updated = 0;
-        for (key, n, neg_mask) in results {
-            if n == 0 {
-                continue;
-            }
-            updated += n;
-            dirty.push(key);
-            for d in 1..8u8 {
-                if neg_mask & (1 << d) != 0 {
-                    let nb = key - IVec3::new((d & 1) as i32, ((d >> 1) & 1) as i32, ((d >> 2) & 1) as i32);
-                    if self.index.contains_key(&nb) {
-                        dirty.push(nb);
-                    }
-                }
-            }
-        }
-        dirty.sort_by_key(|k| (k.x, k.y, k.z));
+        let updated = results.iter().map(|r| r.1).sum();
+        let mut dirty: Vec<BlockKey> = results
+            .par_iter()
+            .filter(|r| r.1 > 0)
+            .flat_map_iter(|&(key, _, neg_mask)| {
+                let backward = (1..8u8)
+                    .filter(move |d| neg_mask & (1 << d) != 0)
+                    .map(move |d| key - IVec3::new((d & 1) as i32, ((d >> 1) & 1) as i32, ((d >> 2) & 1) as i32));
+                std::iter::once(key).chain(backward.filter(|nb| self.index.contains_key(nb)))
+            })
+            .collect();
+        dirty.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
         dirty.dedup();
         IntegrationReport { blocks_touched: view.touched.len(), blocks_allocated: view.allocated, voxels_updated: updated, dirty }
     }
@@ -349,7 +346,10 @@ impl Tsdf {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let block_m = cfg.voxel_size * BLOCK as f32;
         // Pixel stride: neighbouring samples stay well inside one block at the farthest depth.
-        let far = depth.iter().copied().filter(|&d| d > cfg.depth_min && d <= cfg.depth_max).fold(0f32, f32::max);
+        let far = depth
+            .par_chunks(w.max(1) * 16)
+            .map(|c| c.iter().fold(0f32, |m, &d| if d > cfg.depth_min && d <= cfg.depth_max && d > m { d } else { m }))
+            .reduce(|| 0.0, f32::max);
         if far <= 0.0 {
             return vec![];
         }
@@ -368,7 +368,7 @@ impl Tsdf {
             .into_par_iter()
             .step_by(stride)
             .flat_map_iter(|y| {
-                let mut out = Vec::new();
+                let mut out = RecentKeys::default();
                 for x in (0..w).step_by(stride) {
                     let d = depth[y * w + x];
                     if !(d > cfg.depth_min && d <= cfg.depth_max) {
@@ -415,7 +415,7 @@ impl Tsdf {
                         }
                     }
                 }
-                out
+                out.keys
             })
             .collect();
         keys.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
@@ -520,6 +520,33 @@ impl Tsdf {
     }
 }
 
+/// The block keys one image row's samples touch, without the repeats of its recent
+/// samples (neighbouring pixels march through mostly the same blocks, so this removes
+/// most duplicates before the global sort).
+#[derive(Default)]
+struct RecentKeys {
+    keys: Vec<BlockKey>,
+    recent: [BlockKey; RECENT_KEYS],
+    filled: usize,
+    next: usize,
+}
+
+/// How many of the latest keys [`RecentKeys`] compares against.
+const RECENT_KEYS: usize = 16;
+
+impl RecentKeys {
+    #[inline]
+    fn push(&mut self, key: BlockKey) {
+        if self.recent[..self.filled].contains(&key) {
+            return;
+        }
+        self.keys.push(key);
+        self.recent[self.next] = key;
+        self.next = (self.next + 1) % RECENT_KEYS;
+        self.filled = (self.filled + 1).min(RECENT_KEYS);
+    }
+}
+
 /// Per-view constants for voxel projection.
 struct ProjectCtx<'a> {
     cam: &'a Camera,
@@ -533,34 +560,35 @@ impl<'a> ProjectCtx<'a> {
         ProjectCtx { cam, depth, color, cfg }
     }
 
+    /// Bilinear depth for a row of voxels, branch free (all four loads are made for every
+    /// lane, from clamped indices): lane `k` is the bilinear depth between the four pixel
+    /// centres around `(u[k], v[k])` when all four are valid and within one truncation
+    /// distance of each other (no blending across depth edges), else `nearest[k]`. The
+    /// result differs from `nearest[k]` by at most `truncation`.
     #[inline]
-    fn valid(&self, d: f32) -> bool {
-        d > self.cfg.depth_min && d <= self.cfg.depth_max
-    }
-
-    /// Bilinear depth between the four pixel centres around `(u, v)` when all four are
-    /// valid and within one truncation distance of each other (no blending across depth
-    /// edges), else `nearest`. The result differs from `nearest` by at most `truncation`.
-    #[inline]
-    fn bilinear(&self, u: f32, v: f32, nearest: f32) -> f32 {
+    fn bilinear_row(&self, u: &[f32; ROW], v: &[f32; ROW], nearest: &[f32; ROW]) -> [f32; ROW] {
         let (w, h) = (self.cam.width as i32, self.cam.height as i32);
-        let (fu, fv) = (u - 0.5, v - 0.5);
-        let (x0, y0) = (fu.floor() as i32, fv.floor() as i32);
-        if x0 < 0 || y0 < 0 || x0 + 1 >= w || y0 + 1 >= h {
-            return nearest;
-        }
-        let (tx, ty) = (fu - x0 as f32, fv - y0 as f32);
-        let i = (y0 * w + x0) as usize;
         let wu = w as usize;
-        let q = [self.depth[i], self.depth[i + 1], self.depth[i + wu], self.depth[i + wu + 1]];
-        let lo = q[0].min(q[1]).min(q[2]).min(q[3]);
-        let hi = q[0].max(q[1]).max(q[2]).max(q[3]);
-        if !(self.valid(lo) && self.valid(hi)) || hi - lo > self.cfg.truncation {
-            return nearest;
+        let last = self.depth.len() - 1;
+        let (near, far, trunc) = (self.cfg.depth_min, self.cfg.depth_max, self.cfg.truncation);
+        let mut out = [0f32; ROW];
+        for k in 0..ROW {
+            let (fu, fv) = (u[k] - 0.5, v[k] - 0.5);
+            let (x0f, y0f) = (fu.floor(), fv.floor());
+            let (x0, y0) = (x0f as i32, y0f as i32);
+            let inb = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h);
+            let i = (y0.clamp(0, (h - 2).max(0)) * w + x0.clamp(0, (w - 2).max(0))) as usize;
+            let q = [self.depth[i.min(last)], self.depth[(i + 1).min(last)], self.depth[(i + wu).min(last)], self.depth[(i + wu + 1).min(last)]];
+            let lo = q[0].min(q[1]).min(q[2]).min(q[3]);
+            let hi = q[0].max(q[1]).max(q[2]).max(q[3]);
+            let good = inb & (lo > near) & (hi <= far) & (hi - lo <= trunc);
+            let (tx, ty) = (fu - x0f, fv - y0f);
+            let top = q[0] + (q[1] - q[0]) * tx;
+            let bot = q[2] + (q[3] - q[2]) * tx;
+            let b = top + (bot - top) * ty;
+            out[k] = if good { b } else { nearest[k] };
         }
-        let top = q[0] + (q[1] - q[0]) * tx;
-        let bot = q[2] + (q[3] - q[2]) * tx;
-        top + (bot - top) * ty
+        out
     }
 }
 
@@ -586,99 +614,132 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
     // divided by the local scale (grid units, see `GridSpace`).
     let space = cfg.space;
     let warped = !space.is_identity_on(base.as_vec3() * vs, (base + IVec3::splat(BLOCK - 1)).as_vec3() * vs);
-    let mut inv_scale = [1f32; 8];
+    let mut inv_scale = [1f32; ROW];
+    let (wf, hf) = (w as f32, h as f32);
+    let (near, far) = (cfg.depth_min, cfg.depth_max);
     for lz in 0..BLOCK {
         for ly in 0..BLOCK {
-            let row = origin + ay * ly as f32 + az * lz as f32;
-            let mut cam_pos = [Vec3::ZERO; 8];
-            for lx in 0..8 {
-                cam_pos[lx] = if warped {
+            // Camera-frame positions of the row's voxels, structure of arrays.
+            let (mut px, mut py, mut pz) = ([0f32; ROW], [0f32; ROW], [0f32; ROW]);
+            if warped {
+                for lx in 0..ROW {
                     let q = (base + IVec3::new(lx as i32, ly, lz)).as_vec3() * vs;
                     inv_scale[lx] = 1.0 / space.scale_at(q);
-                    cam.to_camera(space.to_world(q))
-                } else {
-                    row + ax * lx as f32
-                };
+                    let p = cam.to_camera(space.to_world(q));
+                    (px[lx], py[lx], pz[lx]) = (p.x, p.y, p.z);
+                }
+            } else {
+                let row = origin + ay * ly as f32 + az * lz as f32;
+                for lx in 0..ROW {
+                    let t = lx as f32;
+                    (px[lx], py[lx], pz[lx]) = (row.x + ax.x * t, row.y + ax.y * t, row.z + ax.z * t);
+                }
             }
-            // Pass 1, branch free over the 8 voxels of the row (vectorised): project,
-            // fetch the nearest pixel's depth, classify.
-            let mut pz = [0f32; 8];
-            let mut uu = [0f32; 8];
-            let mut vv = [0f32; 8];
-            let mut pix = [0usize; 8];
-            let mut ok = [false; 8];
-            let mut dn = [0f32; 8];
-            let mut rl = [0f32; 8];
-            for lx in 0..8 {
-                let p = cam_pos[lx];
-                let front = p.z > 1e-6;
-                let inv_z = 1.0 / p.z.max(1e-6);
-                let (xn, yn) = (p.x * inv_z, p.y * inv_z);
+            // Pass 1a, branch free over the row (8 lanes: AVX2): project, the nearest
+            // pixel's index (clamped into the image; `inside` says whether it was).
+            let mut uu = [0f32; ROW];
+            let mut vv = [0f32; ROW];
+            let mut pix = [0u32; ROW];
+            let mut inside = [false; ROW];
+            let mut rl = [0f32; ROW];
+            for lx in 0..ROW {
+                let z = pz[lx];
+                let inv_z = 1.0 / z.max(1e-6);
+                let (xn, yn) = (px[lx] * inv_z, py[lx] * inv_z);
                 let u = cam.fx * xn + cam.cx;
                 let v = cam.fy * yn + cam.cy;
                 let (fu, fv) = (u.floor(), v.floor());
-                let inside = front && fu >= 0.0 && fv >= 0.0 && fu < w as f32 && fv < h as f32;
-                let idx = ((fv.clamp(0.0, (h - 1) as f32) as i32) * w + fu.clamp(0.0, (w - 1) as f32) as i32) as usize;
-                let idx = idx.min(last);
-                let d = ctx.depth[idx];
-                pz[lx] = p.z;
+                inside[lx] = (z > 1e-6) & (fu >= 0.0) & (fv >= 0.0) & (fu < wf) & (fv < hf);
+                let (cu, cv) = (fu.max(0.0).min(wf - 1.0) as i32, fv.max(0.0).min(hf - 1.0) as i32);
+                pix[lx] = (cv * w + cu) as u32;
                 uu[lx] = u;
                 vv[lx] = v;
-                pix[lx] = idx;
-                dn[lx] = d;
                 rl[lx] = (1.0 + xn * xn + yn * yn).sqrt() * inv_scale[lx];
-                ok[lx] = inside && ctx.valid(d);
             }
-            // Pass 2: update the voxels that saw a valid depth.
-            for lx in 0..8 {
-                if !ok[lx] {
-                    continue;
-                }
+            // Pass 1b: fetch the depths (a gather, scalar).
+            let mut dn = [0f32; ROW];
+            for lx in 0..ROW {
+                dn[lx] = ctx.depth[(pix[lx] as usize).min(last)];
+            }
+            // Pass 1c, branch free: which voxels get an update. A voxel farther behind the
+            // nearest pixel's surface than `trunc` plus what bilinear can move it
+            // (`trunc * ray_len`) is skipped without interpolating.
+            let (mut todo, mut band) = (0u32, 0u32);
+            for lx in 0..ROW {
+                let d = dn[lx];
+                let sdf_near = (d - pz[lx]) * rl[lx];
+                let ok = inside[lx] & (d > near) & (d <= far) & (sdf_near >= -trunc - trunc * rl[lx]);
+                todo |= (ok as u32) << lx;
+                band |= ((ok & (sdf_near - trunc * rl[lx] < trunc)) as u32) << lx;
+            }
+            if todo == 0 {
+                continue;
+            }
+            // Pass 2a, branch free: the truncated distance each voxel integrates.
+            // Bilinear moves the depth by at most `trunc` (so the grid distance by at most
+            // `trunc * ray_len`): a voxel that far in front of the nearest pixel's surface
+            // takes `+trunc` as it is; the others interpolate (where the row samples).
+            let mut sv = [0f32; ROW];
+            let mut upd = [false; ROW];
+            let mut in_band = [false; ROW];
+            // (Only rows with a voxel near the surface interpolate.)
+            let depth_at = match cfg.sampling {
+                DepthSampling::Bilinear if band != 0 => ctx.bilinear_row(&uu, &vv, &dn),
+                _ => dn,
+            };
+            for lx in 0..ROW {
                 // `ray_len` converts a z difference into a grid-unit distance along the ray.
-                let (ray_len, d_near) = (rl[lx], dn[lx]);
-                // Bilinear moves the depth by at most `trunc` (so the grid distance by at
-                // most `trunc * ray_len`): decide what we can from the nearest pixel and
-                // interpolate only inside the band.
-                let sdf_near = (d_near - pz[lx]) * ray_len;
-                if sdf_near < -trunc - trunc * ray_len {
-                    continue;
-                }
-                let s = if sdf_near - trunc * ray_len >= trunc {
-                    trunc
-                } else {
-                    let d = match cfg.sampling {
-                        DepthSampling::Nearest => d_near,
-                        DepthSampling::Bilinear => ctx.bilinear(uu[lx], vv[lx], d_near),
-                    };
-                    let sdf = (d - pz[lx]) * ray_len;
-                    if sdf < -trunc {
+                let ray_len = rl[lx];
+                let sdf_near = (dn[lx] - pz[lx]) * ray_len;
+                let free = sdf_near - trunc * ray_len >= trunc;
+                let sdf = (depth_at[lx] - pz[lx]) * ray_len;
+                let s = if free || sdf > trunc { trunc } else { sdf };
+                sv[lx] = s;
+                upd[lx] = ((todo >> lx) & 1 != 0) & (free | (sdf >= -trunc));
+                in_band[lx] = s < trunc;
+            }
+            // Pass 2b, branch free over the row's contiguous voxels: the running average
+            // with the new sample's share 1 / (w0 + 1) (saturating).
+            let i0 = VoxelBlock::index(0, ly, lz);
+            let (sdf_row, weight_row) = (&mut block.sdf[i0..i0 + ROW], &mut block.weight[i0..i0 + ROW]);
+            let mut row_mask = 0u32;
+            for lx in 0..ROW {
+                let w0 = weight_row[lx];
+                let w1 = (w0 + 1.0).min(cfg.max_weight);
+                let a = 1.0 / w1;
+                let s0 = sdf_row[lx];
+                let s1 = s0 + (sv[lx] - s0) * a;
+                sdf_row[lx] = if upd[lx] { s1 } else { s0 };
+                weight_row[lx] = if upd[lx] { w1 } else { w0 };
+                row_mask |= (upd[lx] as u32) << lx;
+            }
+            if row_mask == 0 {
+                continue;
+            }
+            // Colour only matters near the surface (voxblox does the same).
+            if let Some(col) = ctx.color {
+                let mut near_mask = row_mask;
+                while near_mask != 0 {
+                    let lx = near_mask.trailing_zeros() as usize;
+                    near_mask &= near_mask - 1;
+                    if !in_band[lx] {
                         continue;
                     }
-                    sdf.min(trunc)
-                };
-                let lx = lx as i32;
-                let i = VoxelBlock::index(lx, ly, lz);
-                let w0 = block.weight[i];
-                let w1 = (w0 + 1.0).min(cfg.max_weight);
-                // Running average with the new sample's share 1 / (w0 + 1) (saturating).
-                let a = 1.0 / w1;
-                block.sdf[i] += (s - block.sdf[i]) * a;
-                // Colour only matters near the surface (voxblox does the same).
-                if s < trunc
-                    && let Some(col) = ctx.color
-                {
+                    let i = i0 + lx;
                     let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
                     let ca = 1.0 / cw;
-                    let px = pix[lx as usize];
+                    let px = pix[lx] as usize * 3;
                     for ch in 0..3 {
-                        block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * ca;
+                        block.color[i][ch] += (col[px + ch] - block.color[i][ch]) * ca;
                     }
                     block.color_weight[i] = cw;
                 }
-                block.weight[i] = w1;
-                updated += 1;
-                let m = (lx == 0) as u8 | (((ly == 0) as u8) << 1) | (((lz == 0) as u8) << 2);
-                // Every non-empty subset of the axes at local 0.
+            }
+            updated += row_mask.count_ones() as usize;
+            // Every non-empty subset of the axes at local 0, for the row's changed voxels
+            // (local x 0 adds the x axis).
+            let m_row = (((ly == 0) as u8) << 1) | (((lz == 0) as u8) << 2);
+            for m in [m_row, if row_mask & 1 != 0 { m_row | 1 } else { 0 }] {
                 let mut d = m;
                 while d != 0 {
                     neg_mask |= 1 << d;
@@ -701,6 +762,144 @@ mod tests {
     /// Voxel 0.05, truncation 0.2, nearest-pixel depth, depths up to 5.
     fn small(max_blocks: usize, space: GridSpace) -> TsdfConfig {
         TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks, sampling: DepthSampling::Nearest, space }
+    }
+
+    /// The per-voxel update written plainly (one voxel at a time, the definitions of
+    /// `integrate_block`'s doc): the row-vectorised version must give exactly this.
+    fn reference_update(cam: &Camera, depth: &[f32], color: Option<&[f32]>, cfg: &TsdfConfig, key: BlockKey, block: &mut VoxelBlock) {
+        let (w, h) = (cam.width as i32, cam.height as i32);
+        let valid = |d: f32| d > cfg.depth_min && d <= cfg.depth_max;
+        let trunc = cfg.truncation;
+        for i in 0..BLOCK_VOXELS {
+            let l = IVec3::new(i as i32 % BLOCK, (i as i32 / BLOCK) % BLOCK, i as i32 / (BLOCK * BLOCK));
+            // Camera-frame position, affine in the local index (the same sums as the rows).
+            let origin = cam.to_camera((key * BLOCK).as_vec3() * cfg.voxel_size);
+            let axis = |a: Vec3| cam.rotation * (a * cfg.voxel_size);
+            let p = origin + axis(Vec3::Y) * l.y as f32 + axis(Vec3::Z) * l.z as f32 + axis(Vec3::X) * l.x as f32;
+            if p.z <= 1e-6 {
+                continue;
+            }
+            let inv_z = 1.0 / p.z;
+            let (xn, yn) = (p.x * inv_z, p.y * inv_z);
+            let (u, v) = (cam.fx * xn + cam.cx, cam.fy * yn + cam.cy);
+            let (fu, fv) = (u.floor(), v.floor());
+            if !(fu >= 0.0 && fv >= 0.0 && fu < w as f32 && fv < h as f32) {
+                continue;
+            }
+            let px = (fv as i32 * w + fu as i32) as usize;
+            let d_near = depth[px];
+            if !valid(d_near) {
+                continue;
+            }
+            let ray_len = (1.0 + xn * xn + yn * yn).sqrt();
+            let sdf_near = (d_near - p.z) * ray_len;
+            if sdf_near < -trunc - trunc * ray_len {
+                continue;
+            }
+            let s = if sdf_near - trunc * ray_len >= trunc {
+                trunc
+            } else {
+                let (gu, gv) = (u - 0.5, v - 0.5);
+                let (x0, y0) = (gu.floor() as i32, gv.floor() as i32);
+                let mut d = d_near;
+                if cfg.sampling == DepthSampling::Bilinear && x0 >= 0 && y0 >= 0 && x0 + 1 < w && y0 + 1 < h {
+                    let at = |x: i32, y: i32| depth[(y * w + x) as usize];
+                    let q = [at(x0, y0), at(x0 + 1, y0), at(x0, y0 + 1), at(x0 + 1, y0 + 1)];
+                    let lo = q.iter().copied().fold(f32::MAX, f32::min);
+                    let hi = q.iter().copied().fold(f32::MIN, f32::max);
+                    if valid(lo) && valid(hi) && hi - lo <= trunc {
+                        let (tx, ty) = (gu - x0 as f32, gv - y0 as f32);
+                        let top = q[0] + (q[1] - q[0]) * tx;
+                        let bot = q[2] + (q[3] - q[2]) * tx;
+                        d = top + (bot - top) * ty;
+                    }
+                }
+                let sdf = (d - p.z) * ray_len;
+                if sdf < -trunc {
+                    continue;
+                }
+                sdf.min(trunc)
+            };
+            let w1 = (block.weight[i] + 1.0).min(cfg.max_weight);
+            block.sdf[i] += (s - block.sdf[i]) * (1.0 / w1);
+            block.weight[i] = w1;
+            if s < trunc
+                && let Some(col) = color
+            {
+                let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
+                for ch in 0..3 {
+                    block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * (1.0 / cw);
+                }
+                block.color_weight[i] = cw;
+            }
+        }
+    }
+
+    #[test]
+    fn row_vectorised_integration_equals_the_plain_per_voxel_update_bit_for_bit() {
+        // A tilted, rotated camera over a wavy surface with a depth edge, invalid pixels
+        // (holes, too far), image-border cuts and colour; three views so running averages
+        // and saturation (max weight 2) are exercised.
+        let (w, h) = (61u32, 47u32);
+        let views: Vec<(Camera, Vec<f32>, Vec<f32>)> = (0..3)
+            .map(|k| {
+                let rot = glam::Mat3::from_rotation_y(0.3 * k as f32 - 0.2) * glam::Mat3::from_rotation_x(0.15);
+                let cam = Camera::from_cam_to_world(format!("v{k}"), w, h, [50.0, 52.0, 30.3, 22.8], rot, Vec3::new(0.1 * k as f32, -0.05, 0.0));
+                let mut depth = vec![0f32; (w * h) as usize];
+                let mut rgb = vec![0f32; (w * h * 3) as usize];
+                for y in 0..h as usize {
+                    for x in 0..w as usize {
+                        let i = y * w as usize + x;
+                        depth[i] = match (x + 3 * y + k) % 17 {
+                            0 => 0.0,
+                            1 => 9.0,
+                            _ if x > 40 => 1.1 + 0.002 * y as f32,
+                            _ => 1.5 + 0.05 * ((x as f32) * 0.3).sin() + 0.01 * y as f32,
+                        };
+                        rgb[i * 3..i * 3 + 3].copy_from_slice(&[x as f32 / w as f32, y as f32 / h as f32, 0.25 * k as f32]);
+                    }
+                }
+                (cam, depth, rgb)
+            })
+            .collect();
+        for sampling in [DepthSampling::Bilinear, DepthSampling::Nearest] {
+            let cfg = TsdfConfig {
+                voxel_size: 0.013,
+                truncation: 0.04,
+                max_weight: 2.0,
+                depth_min: 0.1,
+                depth_max: 5.0,
+                max_blocks: 1 << 20,
+                sampling,
+                space: GridSpace::Uniform,
+            };
+            let mut fast = Tsdf::new(cfg).unwrap();
+            let mut plain = Tsdf::new(cfg).unwrap();
+            for (k, (cam, depth, rgb)) in views.iter().enumerate() {
+                let colour = (k != 1).then_some(rgb.as_slice());
+                let rep = fast.integrate(cam, depth, colour).unwrap();
+                let view = plain.prepare_view(cam, depth, colour).unwrap();
+                for &slot in &view.slots {
+                    let key = plain.keys[slot as usize];
+                    reference_update(cam, depth, colour, &cfg, key, &mut plain.blocks[slot as usize]);
+                }
+                assert!(rep.voxels_updated > 1000, "{sampling:?} view {k}: {} voxels", rep.voxels_updated);
+                assert_eq!(fast.keys, plain.keys);
+                for (slot, (a, b)) in fast.blocks.iter().zip(&plain.blocks).enumerate() {
+                    for i in 0..BLOCK_VOXELS {
+                        let same = a.sdf[i].to_bits() == b.sdf[i].to_bits()
+                            && a.weight[i].to_bits() == b.weight[i].to_bits()
+                            && a.color_weight[i].to_bits() == b.color_weight[i].to_bits()
+                            && (0..3).all(|ch| a.color[i][ch].to_bits() == b.color[i][ch].to_bits());
+                        assert!(
+                            same,
+                            "{sampling:?} view {k}: block {} voxel {i} differs: {} / {} vs {} / {}",
+                            fast.keys[slot], a.sdf[i], a.weight[i], b.sdf[i], b.weight[i]
+                        );
+                    }
+                }
+            }
+        }
     }
 
     #[test]
