@@ -139,13 +139,15 @@ impl DeltaTolerance {
     pub const EXACT: DeltaTolerance = DeltaTolerance { position: 0.0, color: 0.0, topology: 0.0, resend_after: 1 };
 
     /// Defaults for voxels of `voxel` scene units, for a live preview: a tenth of a voxel,
-    /// 2 % colour, 5 % of a region's triangles, a region at most every 4 views. A client's
+    /// 2 % colour, 5 % of a region's triangles, a region at most every 6 views. A client's
     /// mesh lags the session's by at most that, and is exact after the final update.
-    /// (Measured on the shipped sample's 24-view replay: every view 202 MB of `.rrd`,
-    /// at most every 4 views 108 MB, every 6 views 83 MB; the position and topology
-    /// tolerances alone change little, because a surface under a sweeping camera grows.)
+    /// (Measured on a 48-view session, bunny 100k at 256x256, extent/512, 2.02M triangles:
+    /// `.rrd` 330 MB at most every 4 views, 241 MB every 6, 195 MB every 8; the topology
+    /// tolerance at 0.1 / 0.2 / 0.3 instead, every 4 views: 308 / 271 / 250 MB; the
+    /// position tolerance at 0.3 voxel: 320 MB. A surface under a sweeping camera grows, so
+    /// how often a region may go out is what sets the size.)
     pub fn for_voxel(voxel: f32) -> Self {
-        DeltaTolerance { position: 0.1 * voxel, color: 0.02, topology: 0.05, resend_after: 4 }
+        DeltaTolerance { position: 0.1 * voxel, color: 0.02, topology: 0.05, resend_after: 6 }
     }
 }
 
@@ -445,6 +447,26 @@ mod tests {
         let d = tr.update(&mb, &[], 3);
         assert!(d.regions.len() >= all * 9 / 10, "{} of {all}", d.regions.len());
         assert!(tr.flush(&mb, 3).regions.is_empty(), "nothing left after they went out");
+    }
+
+    #[test]
+    fn growth_below_the_topology_tolerance_is_held_back_until_the_final_flush() {
+        // A sphere grown by a third of a voxel: some cubes change their triangles, the
+        // counts per region change by a few per cent at most.
+        let settings = MeshSettings::for_truncation(0.03);
+        let a = sphere_tsdf(0.5, glam::Vec3::ZERO);
+        let b = sphere_tsdf(0.5033, glam::Vec3::ZERO);
+        let (ma, mb) = (IncrementalMesher::full(&a, &settings), IncrementalMesher::full(&b, &settings));
+        let sent_with = |topology: f32| {
+            let mut tr = DeltaTracker::new(DeltaTolerance { topology, position: f32::INFINITY, color: 1.0, resend_after: 1 });
+            tr.update(&ma, &a.block_keys(), 0);
+            let sent = tr.update(&mb, &b.block_keys(), 1).regions.len();
+            (sent, tr.flush(&mb, 1).regions.len())
+        };
+        let (held, flushed) = sent_with(0.5);
+        let (sent, after) = sent_with(0.0);
+        assert!(flushed > 8 && held * 10 <= flushed, "half the triangles tolerated: {held} sent, {flushed} left for the final update");
+        assert!(sent > 8 && after * 10 <= sent, "no change tolerated: {sent} sent, {after} left");
     }
 
     #[test]

@@ -131,6 +131,8 @@ pub struct PipelineConfig {
     pub delta_tolerance: Option<DeltaTolerance>,
     /// Overrides the tolerance's `resend_after` (views between two sends of a region).
     pub delta_resend_after: Option<u64>,
+    /// Overrides the tolerance's `topology` (fraction of a region's triangles).
+    pub delta_topology: Option<f32>,
     /// Counts views done (integrated or rejected, after every sink handled them): a live
     /// source reports it to its publisher for flow control.
     pub processed: Option<Arc<std::sync::atomic::AtomicU64>>,
@@ -148,6 +150,7 @@ impl Default for PipelineConfig {
             record: None,
             delta_tolerance: None,
             delta_resend_after: None,
+            delta_topology: None,
             processed: None,
         }
     }
@@ -177,7 +180,8 @@ pub fn run(
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
     let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
-    let PipelineConfig { session, adjust, bounds, render: rs, device, hold_views, record, delta_tolerance, delta_resend_after, processed } = config;
+    let PipelineConfig { session, adjust, bounds, render: rs, device, hold_views, record, delta_tolerance, delta_resend_after, delta_topology, processed } =
+        config;
     // The renderer is opened here, so a missing GPU fails the run before any thread starts.
     let renderer = crate::gpu::SceneRenderer::new(device)?;
     let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
@@ -185,7 +189,7 @@ pub fn run(
             c.fetch_add(1, Ordering::SeqCst);
         }
     };
-    let wants = Wants { mesh: want_mesh, delta: want_delta.then_some((delta_tolerance, delta_resend_after)) };
+    let wants = Wants { mesh: want_mesh, delta: want_delta.then_some((delta_tolerance, delta_resend_after, delta_topology)) };
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
         let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, renderer, rs, hold_views, record));
@@ -346,7 +350,7 @@ type FusionOutcome = (Option<Reconstructor>, Option<DeltaTracker>, Option<Error>
 #[derive(Clone, Copy)]
 struct Wants {
     mesh: bool,
-    delta: Option<(Option<DeltaTolerance>, Option<u64>)>,
+    delta: Option<(Option<DeltaTolerance>, Option<u64>, Option<f32>)>,
 }
 
 fn fusion_stage(
@@ -361,10 +365,13 @@ fn fusion_stage(
     let mut tracker: Option<DeltaTracker> = None;
     let mut pending_scene: Option<Arc<GaussianScene>> = None;
     let new_tracker = |c: &SessionConfig| {
-        wants.delta.map(|(t, k)| {
+        wants.delta.map(|(t, k, topology)| {
             let mut t = t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
             if let Some(k) = k {
                 t.resend_after = k.max(1);
+            }
+            if let Some(f) = topology {
+                t.topology = f;
             }
             DeltaTracker::new(t)
         })
