@@ -222,13 +222,13 @@ struct SinkArgs {
     mesh_log: Option<PathBuf>,
     /// A mesh region goes out (Rerun, iceoryx2, --mesh-log) at most every N views while it
     /// keeps changing (1: after every view that changes it); the final update is exact.
-    #[arg(long, value_name = "N", default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    #[arg(long, value_name = "N", default_value_t = anygs2mesh::fusion::regions::DEFAULT_RESEND_AFTER, value_parser = clap::value_parser!(u64).range(1..=1000))]
     region_every: u64,
     /// A changed region is held back (until it changes more, or the final update) while
     /// the triangles and vertices it gained or lost stay below this fraction of its
     /// triangles; 0 sends every topology change (0..=1). Trades the live preview's lag
     /// for recording size (README, Benchmarks: `.rrd` size).
-    #[arg(long, value_name = "FRACTION", default_value_t = 0.05, value_parser = parse_unit)]
+    #[arg(long, value_name = "FRACTION", default_value_t = anygs2mesh::fusion::regions::DEFAULT_TOPOLOGY, value_parser = parse_unit)]
     region_topology: f32,
     /// Print one JSON step report per view to stdout.
     #[arg(long)]
@@ -964,8 +964,8 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
         spawn: false,
         publish_mesh: None,
         mesh_log: None,
-        region_every: 6,
-        region_topology: 0.05,
+        region_every: anygs2mesh::fusion::regions::DEFAULT_RESEND_AFTER,
+        region_topology: anygs2mesh::fusion::regions::DEFAULT_TOPOLOGY,
         record: None,
         report_json: false,
     };

@@ -147,9 +147,16 @@ impl DeltaTolerance {
     /// position tolerance at 0.3 voxel: 320 MB. A surface under a sweeping camera grows, so
     /// how often a region may go out is what sets the size.)
     pub fn for_voxel(voxel: f32) -> Self {
-        DeltaTolerance { position: 0.1 * voxel, color: 0.02, topology: 0.05, resend_after: 6 }
+        DeltaTolerance { position: 0.1 * voxel, color: 0.02, topology: DEFAULT_TOPOLOGY, resend_after: DEFAULT_RESEND_AFTER }
     }
 }
+
+/// Views between two sends of a changing region by default ([`DeltaTolerance::for_voxel`],
+/// `--region-every`).
+pub const DEFAULT_RESEND_AFTER: u64 = 6;
+/// Topology change held back by default, as a fraction of a region's triangles
+/// ([`DeltaTolerance::for_voxel`], `--region-topology`).
+pub const DEFAULT_TOPOLOGY: f32 = 0.05;
 
 /// Remembers what was published per region and computes the next delta.
 #[derive(Debug, Clone)]
