@@ -1,5 +1,5 @@
-//! The GPU path side by side with the CPU in one run: rendering (priors) and TSDF
-//! integration, milliseconds per view, on the same scene, views and depth maps.
+//! The GPU path side by side with the CPU in one run: rendering (priors), TSDF
+//! integration and marching cubes of the dirty blocks, milliseconds per view, on the same scene, views and depth maps.
 //!
 //! Scene: the Stanford bunny splat of `../shared/data` (100k Gaussians) if present, else
 //! the generated sample (40k disks); 16 orbit views at 640x480; integration at extent/512
@@ -10,8 +10,8 @@
 //! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120).
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
-use anygs2mesh::fusion::{Tsdf, TsdfConfig};
-use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuRasterizer, GpuRenderTimings};
+use anygs2mesh::fusion::{IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
+use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, GpuRenderTimings};
 use anygs2mesh::render::{DepthChoice, RenderSettings, render};
 use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
 use std::time::Instant;
@@ -61,15 +61,26 @@ fn main() {
     let cfg = TsdfConfig::for_extent(extent, 100.0 * extent);
     let (mut cpu_t, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
     let mut integrator = GpuIntegrator::new(ctx.clone()).unwrap();
+    let mc = GpuMesher::new(ctx.clone()).unwrap();
+    let ms_settings = MeshSettings::for_truncation(cfg.truncation);
+    let (mut cpu_mesher, mut gpu_mesher) = (IncrementalMesher::new(), IncrementalMesher::new());
     let (mut cpu_fuse, mut gpu_fuse, mut voxels) = (0.0, 0.0, 0usize);
+    let (mut cpu_mc, mut gpu_mc, mut dirty) = (0.0, 0.0, 0usize);
     for (c, (d, rgb)) in cams.iter().zip(&depths) {
         let t = Instant::now();
         let r = cpu_t.integrate(c, d, Some(rgb)).unwrap();
         cpu_fuse += ms(t);
         voxels += r.voxels_updated;
+        dirty += r.dirty.len();
         let t = Instant::now();
-        integrator.integrate(&mut gpu_t, c, d, Some(rgb)).unwrap();
+        cpu_mesher.update(&cpu_t, &r.dirty, &ms_settings);
+        cpu_mc += ms(t);
+        let t = Instant::now();
+        let g = integrator.integrate(&mut gpu_t, c, d, Some(rgb)).unwrap();
         gpu_fuse += ms(t);
+        let t = Instant::now();
+        gpu_mesher.apply(mc.mesh(&mut integrator, &gpu_t, &g.dirty, &ms_settings).unwrap());
+        gpu_mc += ms(t);
     }
     let n = views as f64;
     println!("scene {name} ({} Gaussians), {views} views at {w}x{h}, voxel extent/512; wgpu adapter: {}", scene.len(), ctx.describe());
@@ -89,6 +100,14 @@ fn main() {
         cpu_fuse / n,
         gpu_fuse / n,
         gpu_fuse / cpu_fuse
+    );
+    println!(
+        "| marching cubes of the dirty blocks ({:.0} blocks/view; {:.0}k triangles at the end) | {:.1} | {:.1} | {:.2}x |",
+        dirty as f64 / n,
+        cpu_mesher.triangle_count() as f64 / 1e3,
+        cpu_mc / n,
+        gpu_mc / n,
+        gpu_mc / cpu_mc
     );
     println!(
         "wgpu render stages, ms/view: projection + scan {:.1}, sort {:.1}, compositing {:.1}, readback {:.1}",

@@ -402,7 +402,7 @@ struct FusionArgs {
     /// consistent` checks the median; chosen on the validation scenes).
     #[arg(long, value_enum, default_value = "consistent")]
     model_check: anygs2mesh::model::ModelCheck,
-    /// Where the rasterizer, the TSDF integration and the network run. `wgpu`: WGSL
+    /// Where the rasterizer, the TSDF integration, marching cubes and the network run. `wgpu`: WGSL
     /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
     /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
     /// up to float rounding; the network on wgpu needs a `--features gpu` build.

@@ -339,3 +339,74 @@ fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
     let rel = (a.triangles.len() as f64 - b.triangles.len() as f64).abs() / a.triangles.len() as f64;
     assert!(a.triangles.len() > 1000 && rel < 1e-3, "triangles {} (cpu) vs {} (wgpu)", a.triangles.len(), b.triangles.len());
 }
+
+/// Every block mesh of `gpu` equals the CPU mesher's of the same volume: the same blocks,
+/// vertex keys and triangles (topology exact), positions and colours up to rounding.
+fn assert_same_block_meshes(tsdf: &Tsdf, gpu: &IncrementalMesher, settings: &MeshSettings, what: &str) -> usize {
+    let cpu = IncrementalMesher::full(tsdf, settings);
+    assert_eq!(cpu.block_keys(), gpu.block_keys(), "{what}: blocks with triangles");
+    let vs = tsdf.config().voxel_size;
+    let (mut pos, mut col) = (0f32, 0f32);
+    for k in cpu.block_keys() {
+        let (a, b) = (cpu.block(k).unwrap(), gpu.block(k).unwrap());
+        assert_eq!(a.keys, b.keys, "{what}: vertex edges of block {k}");
+        assert_eq!(a.triangles, b.triangles, "{what}: triangles of block {k}");
+        for (p, q) in a.positions.iter().zip(&b.positions) {
+            pos = pos.max((*p - *q).abs().max_element());
+        }
+        for (p, q) in a.colors.iter().zip(&b.colors) {
+            col = col.max((0..3).map(|c| (p[c] - q[c]).abs()).fold(0.0, f32::max));
+        }
+    }
+    eprintln!(
+        "{what}: {} triangles in {} blocks; positions differ by {:.2e} voxels at most, colours by {col:.2e}",
+        cpu.triangle_count(),
+        cpu.block_count(),
+        pos / vs
+    );
+    assert!(pos < 1e-3 * vs && col < 1e-4, "{what}: positions differ by {pos} (voxel {vs}), colours by {col}");
+    cpu.triangle_count()
+}
+
+#[test]
+fn gpu_marching_cubes_equals_the_cpu_mesher_block_for_block() {
+    use anygs2mesh::gpu::GpuMesher;
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 5);
+    let ctx = gpu();
+    let mc = GpuMesher::new(ctx.clone()).unwrap();
+    // A uniform grid in one page; a contracted grid over pages of 64 blocks (the gather
+    // path), regridded on the CPU after the third view (the pool must be re-uploaded).
+    let mut contracted = TsdfConfig::for_extent(1.5, 10.0);
+    contracted.space = GridSpace::Contracted { centre: Vec3::new(-0.2, 0.0, 0.1), radius: 0.35 };
+    for (name, cfg, page_blocks) in [("uniform", TsdfConfig::for_extent(4.0, 10.0), None), ("contracted, 64-block pages", contracted, Some(64))] {
+        let mut pool = match page_blocks {
+            None => GpuIntegrator::new(ctx.clone()).unwrap(),
+            Some(n) => GpuIntegrator::with_page_blocks(ctx.clone(), n).unwrap(),
+        };
+        let mut t = Tsdf::new(cfg).unwrap();
+        let ms = MeshSettings::for_truncation(cfg.truncation);
+        let mut inc = IncrementalMesher::new();
+        for (i, cam) in cams.iter().enumerate() {
+            if page_blocks.is_some() && i == 3 {
+                t.regrid(GridSpace::Contracted { centre: Vec3::new(-0.1, 0.0, 0.1), radius: 0.6 }).unwrap();
+                inc = IncrementalMesher::new();
+                inc.apply(mc.mesh(&mut pool, &t, &t.block_keys(), &ms).unwrap());
+                assert_same_block_meshes(&t, &inc, &ms, &format!("{name}, after the regrid"));
+            }
+            let r = pool.integrate(&mut t, cam, &depths[i], Some(&colors[i])).unwrap();
+            // Incremental: only the dirty blocks are meshed on the GPU.
+            inc.apply(mc.mesh(&mut pool, &t, &r.dirty, &ms).unwrap());
+            assert_same_block_meshes(&t, &inc, &ms, &format!("{name}, view {i}"));
+        }
+        if page_blocks.is_some() {
+            assert!(t.block_count() > 64 * 3, "{name}: {} blocks fill only a few pages", t.block_count());
+        }
+        // Other settings over the whole volume: a weight threshold and no jump test.
+        let strict = MeshSettings { min_weight: 3.0, max_crossing_jump: f32::INFINITY };
+        let mut all = IncrementalMesher::new();
+        all.apply(mc.mesh(&mut pool, &t, &t.block_keys(), &strict).unwrap());
+        let tris = assert_same_block_meshes(&t, &all, &strict, &format!("{name}, min weight 3, no jump test"));
+        assert!(tris > 5_000, "{name}: {tris} triangles");
+    }
+}

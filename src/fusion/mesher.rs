@@ -84,6 +84,12 @@ impl IncrementalMesher {
     /// in the re-meshed blocks.
     pub fn update(&mut self, tsdf: &Tsdf, dirty: &[BlockKey], settings: &MeshSettings) -> usize {
         let meshes: Vec<(BlockKey, BlockMesh)> = dirty.par_iter().map(|&k| (k, mesh_block(tsdf, k, settings))).collect();
+        self.apply(meshes)
+    }
+
+    /// Replaces the meshes of the given blocks (made elsewhere, e.g. on the GPU, from the
+    /// same volume); an empty mesh removes its block. Returns their triangle count.
+    pub fn apply(&mut self, meshes: Vec<(BlockKey, BlockMesh)>) -> usize {
         let mut tris = 0;
         for (k, m) in meshes {
             tris += m.triangles.len();

@@ -17,7 +17,7 @@ use std::sync::Arc;
 
 /// Floats per block in the pool: sdf, weight, colour (3), colour weight, 512 each.
 const FLOATS: usize = 3072;
-const BLOCK_BYTES: u64 = (FLOATS * 4) as u64;
+pub(super) const BLOCK_BYTES: u64 = (FLOATS * 4) as u64;
 
 /// TSDF integration on a wgpu device; see the module documentation.
 pub struct GpuIntegrator {
@@ -39,6 +39,14 @@ impl GpuIntegrator {
         Ok(GpuIntegrator { ctx, pipeline, pages: vec![], slots_per_page, mirrored: 0, synced: None })
     }
 
+    /// Like [`GpuIntegrator::new`] with pages of `blocks` block slots at most (the pool
+    /// then spans several pages sooner; for exercising that path on small volumes).
+    pub fn with_page_blocks(ctx: Arc<GpuContext>, blocks: usize) -> Result<Self> {
+        let mut g = Self::new(ctx)?;
+        g.slots_per_page = g.slots_per_page.min(blocks.max(1));
+        Ok(g)
+    }
+
     /// The device in use.
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
@@ -52,6 +60,23 @@ impl GpuIntegrator {
         let view = tsdf.prepare_view(camera, depth, color)?;
         // From here on the pool no longer matches until the write-back below completes.
         self.synced = None;
+        self.mirror(tsdf, in_sync)?;
+        let results = if view.touched.is_empty() {
+            vec![]
+        } else {
+            let ctx = self.ctx.clone();
+            ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots))?
+        };
+        let report = tsdf.finish_view(&view, results);
+        self.synced = Some(tsdf.generation());
+        Ok(report)
+    }
+
+    /// Makes the pool hold `tsdf`'s blocks: pages added for new slots, then either the
+    /// slots allocated since the last view zeroed (`in_sync`: the older ones already
+    /// match) or the whole volume uploaded. A page the device cannot make (out of memory)
+    /// is not kept, and the next call uploads everything again.
+    fn mirror(&mut self, tsdf: &Tsdf, in_sync: bool) -> Result<()> {
         let count = tsdf.block_count();
         let ctx = self.ctx.clone();
         let pages_before = self.pages.len();
@@ -69,21 +94,31 @@ impl GpuIntegrator {
             Ok(())
         });
         if let Err(e) = grown {
-            // A page the device could not make (out of memory) is not kept; the next view
-            // uploads the whole volume again.
             self.pages.truncate(pages_before);
+            self.synced = None;
             return Err(e);
         }
         self.mirrored = count;
-        let results = if view.touched.is_empty() {
-            vec![]
-        } else {
-            let ctx = self.ctx.clone();
-            ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots))?
-        };
-        let report = tsdf.finish_view(&view, results);
+        Ok(())
+    }
+
+    /// Makes the pool equal `tsdf` (for reading it on the device: marching cubes), uploading
+    /// what changed on the CPU since the last integration.
+    pub(super) fn sync(&mut self, tsdf: &Tsdf) -> Result<()> {
+        let in_sync = self.synced == Some(tsdf.generation()) && self.mirrored <= tsdf.block_count();
+        if in_sync && self.mirrored == tsdf.block_count() {
+            return Ok(());
+        }
+        self.synced = None;
+        self.mirror(tsdf, in_sync)?;
         self.synced = Some(tsdf.generation());
-        Ok(report)
+        Ok(())
+    }
+
+    /// The voxel pool's pages and how many block slots each holds (slot `s` lives in
+    /// page `s / slots_per_page`).
+    pub(super) fn pages(&self) -> (&[wgpu::Buffer], usize) {
+        (&self.pages, self.slots_per_page)
     }
 
     /// Zeroes slots `from..to` (blocks the CPU just allocated, all zero there too).
@@ -186,7 +221,11 @@ impl GpuIntegrator {
                 }
                 let bytes =
                     ctx.gather(&self.pages[page], runs.iter().map(|&(start, len)| ((start - page_base) as u64 * BLOCK_BYTES, len as u64 * BLOCK_BYTES)))?;
-                let floats: &[f32] = bytemuck::cast_slice(&bytes);
+                // (an empty or unaligned byte buffer is copied instead of cast: a cast would panic)
+                let floats: std::borrow::Cow<[f32]> = match bytemuck::try_cast_slice(&bytes) {
+                    Ok(f) => std::borrow::Cow::Borrowed(f),
+                    Err(_) => std::borrow::Cow::Owned(bytemuck::pod_collect_to_vec(&bytes)),
+                };
                 for (n, &(slot, _)) in order.iter().enumerate() {
                     write_block(tsdf.block_in_slot_mut(slot), &floats[n * FLOATS..(n + 1) * FLOATS]);
                 }

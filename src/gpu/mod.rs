@@ -12,18 +12,24 @@
 //! - [`GpuIntegrator`]: the voxels of the TSDF live on the GPU, slot for slot as in the
 //!   CPU's [`crate::fusion::Tsdf`]; per view the CPU finds and allocates the touched blocks
 //!   ([`crate::fusion::Tsdf::prepare_view`]), the GPU updates their voxels, and the touched
-//!   blocks are copied back so marching cubes (CPU, incremental) reads the same volume.
+//!   blocks are copied back, so the CPU's volume stays the complete one (regrids, saving,
+//!   a fallback for meshing).
+//! - [`GpuMesher`]: marching cubes over the dirty blocks, reading the GPU's voxel pool;
+//!   only triangles come back, in the CPU mesher's order, and the incremental mesh
+//!   (per-block meshes, welding, deltas) stays on the CPU.
 //!
 //! Both give the CPU's results up to float rounding; `tests/gpu.rs` checks it on every
 //! machine (the test command installs lavapipe).
 
 mod context;
 mod integrate;
+mod mesh;
 mod rasterize;
 mod stages;
 
 pub use context::{GpuContext, adapters};
 pub use integrate::GpuIntegrator;
+pub use mesh::GpuMesher;
 pub use rasterize::{GpuRasterizer, GpuRenderTimings, GpuScene};
 pub use stages::{SceneRenderer, VolumeIntegrator};
 

@@ -1,10 +1,10 @@
 //! The rasterizer and the TSDF integration on the device a session chose: the CPU
 //! functions, or the GPU kernels with their device-resident state.
 
-use super::{ComputeDevice, GpuContext, GpuIntegrator, GpuRasterizer, rasterize::GpuScene};
+use super::{ComputeDevice, GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, rasterize::GpuScene};
 use crate::camera::Camera;
 use crate::error::Result;
-use crate::fusion::{IntegrationReport, Tsdf};
+use crate::fusion::{BlockKey, IncrementalMesher, IntegrationReport, MeshSettings, Tsdf};
 use crate::render::{RenderOutput, RenderSettings, render};
 use crate::scene::GaussianScene;
 use std::sync::Arc;
@@ -65,19 +65,23 @@ impl SceneRenderer {
     }
 }
 
-/// TSDF integration on a device.
+/// TSDF integration and marching cubes on a device.
 pub enum VolumeIntegrator {
-    /// [`Tsdf::integrate`].
+    /// [`Tsdf::integrate`] and [`IncrementalMesher::update`].
     Cpu,
-    /// [`GpuIntegrator`] (voxels resident on the GPU, touched blocks copied back).
-    Wgpu(Box<GpuIntegrator>),
+    /// [`GpuIntegrator`] (voxels resident on the GPU, touched blocks copied back) and
+    /// [`GpuMesher`] (marching cubes on the same voxels; only triangles come back).
+    Wgpu(Box<(GpuIntegrator, GpuMesher)>),
 }
 
 impl VolumeIntegrator {
     pub fn new(device: ComputeDevice) -> Result<Self> {
         Ok(match device {
             ComputeDevice::Cpu => VolumeIntegrator::Cpu,
-            ComputeDevice::Wgpu => VolumeIntegrator::Wgpu(Box::new(GpuIntegrator::new(open("TSDF integration")?)?)),
+            ComputeDevice::Wgpu => {
+                let ctx = open("TSDF integration and marching cubes")?;
+                VolumeIntegrator::Wgpu(Box::new((GpuIntegrator::new(ctx.clone())?, GpuMesher::new(ctx)?)))
+            }
         })
     }
 
@@ -85,7 +89,37 @@ impl VolumeIntegrator {
     pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
         match self {
             VolumeIntegrator::Cpu => tsdf.integrate(camera, depth, color),
-            VolumeIntegrator::Wgpu(g) => g.integrate(tsdf, camera, depth, color),
+            VolumeIntegrator::Wgpu(g) => g.0.integrate(tsdf, camera, depth, color),
         }
+    }
+
+    /// Re-meshes `blocks` of `tsdf` into `mesher` (see [`IncrementalMesher::update`]).
+    /// A GPU that fails here (a lost device, out of memory) is reported and the blocks
+    /// are meshed on the CPU instead: its volume is complete, nothing is lost.
+    pub fn remesh(&mut self, tsdf: &Tsdf, mesher: &mut IncrementalMesher, blocks: &[BlockKey], settings: &MeshSettings) {
+        match self {
+            VolumeIntegrator::Cpu => {
+                mesher.update(tsdf, blocks, settings);
+            }
+            VolumeIntegrator::Wgpu(g) => {
+                let (pool, mc) = &mut **g;
+                match mc.mesh(pool, tsdf, blocks, settings) {
+                    Ok(meshes) => {
+                        mesher.apply(meshes);
+                    }
+                    Err(e) => {
+                        tracing::warn!("marching cubes on the GPU failed, meshing {} block(s) on the CPU: {e}", blocks.len());
+                        mesher.update(tsdf, blocks, settings);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Meshes every block of `tsdf` from scratch (see [`IncrementalMesher::full`]).
+    pub fn mesh_all(&mut self, tsdf: &Tsdf, settings: &MeshSettings) -> IncrementalMesher {
+        let mut m = IncrementalMesher::new();
+        self.remesh(tsdf, &mut m, &tsdf.block_keys(), settings);
+        m
     }
 }

@@ -434,10 +434,10 @@ impl Reconstructor {
         if w != self.config.mesh.min_weight {
             // The threshold changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
-            self.mesher = IncrementalMesher::full(&self.tsdf, &self.config.mesh);
+            self.mesher = self.integrator.mesh_all(&self.tsdf, &self.config.mesh);
             self.remeshed = Remeshed::All;
         } else {
-            self.mesher.update(&self.tsdf, &ir.dirty, &self.config.mesh);
+            self.integrator.remesh(&self.tsdf, &mut self.mesher, &ir.dirty, &self.config.mesh);
             self.remeshed = Remeshed::Blocks(ir.dirty.clone());
         }
         let t4 = Instant::now();
@@ -496,7 +496,7 @@ impl Reconstructor {
                     hi: centre + Vec3::splat(new_half),
                     source: super::roi::RoiSource::Grown { views: self.views, from },
                 };
-                self.mesher = IncrementalMesher::full(&self.tsdf, &self.config.mesh);
+                self.mesher = self.integrator.mesh_all(&self.tsdf, &self.config.mesh);
                 self.remeshed = Remeshed::All;
                 tracing::info!("{}", self.config.roi.describe());
                 if new_half >= cap {
