@@ -54,7 +54,7 @@ fn run(name: &'static str, scene: &GaussianScene, cfg: SessionConfig, cams: &[Ca
         name,
         voxel,
         ms_per_view: ms / views.max(1) as f64,
-        blocks: s.tsdf().block_count(),
+        blocks: s.block_count(),
         triangles: mesh.triangles.len(),
         chamfer: r.chamfer,
         fscore: r.fscore,

@@ -4,14 +4,16 @@
 //! Scene: the Stanford bunny splat of `../shared/data` (100k Gaussians) if present, else
 //! the generated sample (40k disks); 16 orbit views at 640x480; integration at extent/512
 //! of the median depth. On a machine without a GPU the `wgpu` column is Mesa's lavapipe
-//! (Vulkan on the CPU cores): a correctness path, not a fast one. The GPU render is also
+//! (Vulkan on the CPU cores): a correctness path, not a fast one. The wgpu integration
+//! runs as a session runs it (voxels read back on demand), with the read-back-every-view
+//! mode beside it. The GPU render is also
 //! broken down per stage (projection + scan, sort, compositing, readback).
 //!
 //! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120).
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::fusion::{IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
-use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, GpuRenderTimings};
+use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, GpuRenderTimings, ReadBack};
 use anygs2mesh::render::{DepthChoice, RenderSettings, render};
 use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
 use std::time::Instant;
@@ -60,7 +62,13 @@ fn main() {
     let extent = (hi - lo).max_element();
     let cfg = TsdfConfig::for_extent(extent, 100.0 * extent);
     let (mut cpu_t, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+    // As a `--device wgpu` session runs it: voxels read back only on demand (marching
+    // cubes reads the GPU's pool); the eager mode is timed beside it.
     let mut integrator = GpuIntegrator::new(ctx.clone()).unwrap();
+    integrator.set_read_back(ReadBack::OnDemand);
+    let mut eager = GpuIntegrator::new(ctx.clone()).unwrap();
+    let mut eager_t = Tsdf::new(cfg).unwrap();
+    let mut eager_fuse = 0.0;
     let mc = GpuMesher::new(ctx.clone()).unwrap();
     let ms_settings = MeshSettings::for_truncation(cfg.truncation);
     let (mut cpu_mesher, mut gpu_mesher) = (IncrementalMesher::new(), IncrementalMesher::new());
@@ -79,9 +87,15 @@ fn main() {
         let g = integrator.integrate(&mut gpu_t, c, d, Some(rgb)).unwrap();
         gpu_fuse += ms(t);
         let t = Instant::now();
+        eager.integrate(&mut eager_t, c, d, Some(rgb)).unwrap();
+        eager_fuse += ms(t);
+        let t = Instant::now();
         gpu_mesher.apply(mc.mesh(&mut integrator, &gpu_t, &g.dirty, &ms_settings).unwrap());
         gpu_mc += ms(t);
     }
+    let t = Instant::now();
+    integrator.download(&mut gpu_t).unwrap();
+    let download = ms(t);
     let n = views as f64;
     println!("scene {name} ({} Gaussians), {views} views at {w}x{h}, voxel extent/512; wgpu adapter: {}", scene.len(), ctx.describe());
     println!("| stage | cpu ms/view | wgpu ms/view | wgpu / cpu |");
@@ -101,6 +115,8 @@ fn main() {
         gpu_fuse / n,
         gpu_fuse / cpu_fuse
     );
+    println!("| ... TSDF integration reading every changed block back (`ReadBack::EveryView`) | | {:.1} | {:.2}x |", eager_fuse / n, eager_fuse / cpu_fuse);
+    println!("| ... reading the whole volume back once at the end (`download`) | | {download:.1} ms in all | |");
     println!(
         "| marching cubes of the dirty blocks ({:.0} blocks/view; {:.0}k triangles at the end) | {:.1} | {:.1} | {:.2}x |",
         dirty as f64 / n,

@@ -149,6 +149,11 @@ struct TrainArgs {
     /// the weights record it and always run so.
     #[arg(long, value_enum, default_value_t = anygs2mesh::model::Ablation::Full)]
     ablation: anygs2mesh::model::Ablation,
+    /// What the confidence learns to keep: pixels whose `prior` (median) depth is within
+    /// tau of the truth (what `--depth model` fuses by default, `--model-fuse prior`), or
+    /// whose `refined` depth D* is (`--model-fuse refined`).
+    #[arg(long, value_enum, default_value_t = anygs2mesh::train::KeepTarget::Refined)]
+    keep_target: anygs2mesh::train::KeepTarget,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -1074,6 +1079,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.init = a.init;
     cfg.meshes = a.mesh;
     cfg.scope = a.scope;
+    cfg.keep_target = a.keep_target;
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;
     if let Some(c) = &a.crop {

@@ -43,7 +43,7 @@ fn reconstruct(scene: &GaussianScene, cfg: SessionConfig, cams: &[Camera]) -> (M
     for (i, c) in cams.iter().enumerate() {
         s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap_or_else(|e| panic!("view {i}: {e}"));
     }
-    (s.mesh(), s.tsdf().block_count())
+    (s.mesh(), s.block_count())
 }
 
 /// Chamfer and F-score of the part of `mesh` near the object (its ground truth's box,
@@ -246,7 +246,7 @@ fn a_live_region_grows_with_the_views_and_the_object_beyond_it_gets_full_resolut
         }
         s
     };
-    let grown = run(cfg.clone());
+    let mut grown = run(cfg.clone());
     let fixed = run(SessionConfig { region_growth: anygs2mesh::stream::RegionGrowth::Fixed, ..cfg.clone() });
     let roi = &grown.config().roi;
     eprintln!("{}", roi.describe());
@@ -254,9 +254,10 @@ fn a_live_region_grows_with_the_views_and_the_object_beyond_it_gets_full_resolut
     let (blo, bhi) = padded_bounds(&gt_b, 0.0);
     assert!(roi.lo.cmple(blo).all() && roi.hi.cmpge(bhi).all(), "the grown region {roi:?} holds the second copy {blo}..{bhi}");
     assert!(roi.extent() <= anygs2mesh::stream::MAX_GROWTH * first.extent() * 1.0001);
-    assert_eq!(grown.tsdf().config().voxel_size, cfg.tsdf.voxel_size, "resolution inside never drops");
+    assert_eq!(grown.tsdf().unwrap().config().voxel_size, cfg.tsdf.voxel_size, "resolution inside never drops");
     // Incremental meshing after the regrid equals a full re-mesh.
-    let full = anygs2mesh::fusion::IncrementalMesher::full(grown.tsdf(), &grown.config().mesh).assemble();
+    let settings = grown.config().mesh;
+    let full = anygs2mesh::fusion::IncrementalMesher::full(grown.tsdf().unwrap(), &settings).assemble();
     assert_eq!(full, grown.mesh(), "incremental == full re-mesh after growing");
     // Scored over what the cameras saw (they only see the spheres' fronts).
     let seen_score = |mesh: &Mesh, gt: &Mesh| {

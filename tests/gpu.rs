@@ -410,3 +410,53 @@ fn gpu_marching_cubes_equals_the_cpu_mesher_block_for_block() {
         assert!(tris > 5_000, "{name}: {tris} triangles");
     }
 }
+
+#[test]
+fn on_demand_read_back_keeps_the_voxels_on_the_gpu_until_downloaded() {
+    use anygs2mesh::gpu::{GpuMesher, ReadBack};
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 4);
+    let ctx = gpu();
+    let cfg = TsdfConfig::for_extent(4.0, 10.0);
+    let (mut eager, mut lazy) = (GpuIntegrator::new(ctx.clone()).unwrap(), GpuIntegrator::with_page_blocks(ctx.clone(), 128).unwrap());
+    lazy.set_read_back(ReadBack::OnDemand);
+    let mc = GpuMesher::new(ctx).unwrap();
+    let ms = MeshSettings::for_truncation(cfg.truncation);
+    let (mut a, mut b) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+    let mut inc = IncrementalMesher::new();
+    for (i, cam) in cams.iter().enumerate() {
+        eager.integrate(&mut a, cam, &depths[i], Some(&colors[i])).unwrap();
+        let r = lazy.integrate(&mut b, cam, &depths[i], Some(&colors[i])).unwrap();
+        assert!(lazy.pending_blocks() > 0, "view {i}: the changed blocks wait on the GPU");
+        // The CPU copy is behind (allocated blocks only, zero voxels on the first view)...
+        if i == 0 {
+            assert!(b.block_keys().iter().all(|k| b.block(*k).unwrap().weight.iter().all(|&w| w == 0.0)), "nothing came back yet");
+        }
+        // ... while marching cubes on the GPU sees the newest voxels.
+        inc.apply(mc.mesh(&mut lazy, &b, &r.dirty, &ms).unwrap());
+        assert_eq!(IncrementalMesher::full(&a, &ms).canonical_triangles(), inc.canonical_triangles(), "view {i}: the GPU mesh is the eager volume's");
+        if i == 1 {
+            // A download midway, then more views on top of it.
+            lazy.download(&mut b).unwrap();
+            assert_eq!(lazy.pending_blocks(), 0);
+            compare_exact(&a, &b, i);
+        }
+    }
+    lazy.download(&mut b).unwrap();
+    compare_exact(&a, &b, cams.len());
+    assert!(b.block_count() > 3 * 128, "the volume spans several pages ({} blocks)", b.block_count());
+    // Changing the CPU volume under pending GPU blocks is refused, naming the loss.
+    lazy.integrate(&mut b, &cams[0], &depths[0], Some(&colors[0])).unwrap();
+    b.regrid(GridSpace::Contracted { centre: Vec3::ZERO, radius: 3.0 }).unwrap();
+    let e = lazy.download(&mut b).unwrap_err();
+    assert!(e.to_string().contains("not read back"), "{e}");
+}
+
+/// Two volumes integrated by the same kernel: equal bit for bit.
+fn compare_exact(a: &Tsdf, b: &Tsdf, view: usize) {
+    assert_eq!(a.block_keys(), b.block_keys(), "view {view}: allocated blocks");
+    for k in a.block_keys() {
+        let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
+        assert!(x.sdf == y.sdf && x.weight == y.weight && x.color == y.color && x.color_weight == y.color_weight, "view {view}: block {k} differs");
+    }
+}

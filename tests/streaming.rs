@@ -169,7 +169,8 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
     }
     assert!(sess.mesh() == m1, "streaming through the pipeline differs from batch");
     // And the incremental mesh equals a full re-mesh of the final volume.
-    let full = IncrementalMesher::full(sess.tsdf(), &sess.config().mesh);
+    let settings = sess.config().mesh;
+    let full = IncrementalMesher::full(sess.tsdf().unwrap(), &settings);
     assert_eq!(full.canonical_triangles(), sess.mesher().canonical_triangles());
 }
 

@@ -19,6 +19,18 @@ use std::sync::Arc;
 const FLOATS: usize = 3072;
 pub(super) const BLOCK_BYTES: u64 = (FLOATS * 4) as u64;
 
+/// When the blocks the GPU changed are copied back into the CPU's volume.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ReadBack {
+    /// After every view: the CPU's volume is always complete (and survives a lost device).
+    #[default]
+    EveryView,
+    /// Only on [`GpuIntegrator::download`]: a view costs no copy of its blocks (12 KiB
+    /// each); marching cubes reads the GPU's pool ([`super::GpuMesher`]), and whoever
+    /// reads the CPU's voxels downloads first.
+    OnDemand,
+}
+
 /// TSDF integration on a wgpu device; see the module documentation.
 pub struct GpuIntegrator {
     ctx: Arc<GpuContext>,
@@ -28,6 +40,10 @@ pub struct GpuIntegrator {
     /// Slots of the volume the pool holds, and the volume's generation when it matched.
     mirrored: usize,
     synced: Option<u64>,
+    read_back: ReadBack,
+    /// [`ReadBack::OnDemand`]: slots changed on the GPU since the last download (the
+    /// pool holds newer voxels than the CPU there; may repeat).
+    stale: Vec<u32>,
 }
 
 impl GpuIntegrator {
@@ -36,7 +52,55 @@ impl GpuIntegrator {
         let pipeline = ctx.scoped("compiling the TSDF shader", || Ok(ctx.pipeline("tsdf integrate", include_str!("integrate.wgsl"), "main")))?;
         let page_bytes = ctx.max_binding().min(256 << 20);
         let slots_per_page = (page_bytes / BLOCK_BYTES).max(1) as usize;
-        Ok(GpuIntegrator { ctx, pipeline, pages: vec![], slots_per_page, mirrored: 0, synced: None })
+        Ok(GpuIntegrator { ctx, pipeline, pages: vec![], slots_per_page, mirrored: 0, synced: None, read_back: ReadBack::EveryView, stale: vec![] })
+    }
+
+    /// Sets when changed blocks come back to the CPU (from now on; blocks not yet read
+    /// back stay pending until [`GpuIntegrator::download`]).
+    pub fn set_read_back(&mut self, read_back: ReadBack) {
+        self.read_back = read_back;
+    }
+
+    /// Blocks whose newest voxels are on the GPU only (counted with repeats until the
+    /// next download).
+    pub fn pending_blocks(&self) -> usize {
+        self.stale.len()
+    }
+
+    /// Copies the blocks changed on the GPU since the last download into `tsdf` (the
+    /// volume this integrator has been integrating), so its voxels equal the GPU's.
+    pub fn download(&mut self, tsdf: &mut Tsdf) -> Result<()> {
+        if self.stale.is_empty() {
+            return Ok(());
+        }
+        if self.synced != Some(tsdf.generation()) {
+            let n = self.stale.len();
+            self.stale.clear();
+            return Err(Error::Gpu(format!("the CPU volume changed while {n} block(s) integrated on the GPU were not read back; they are lost")));
+        }
+        let mut slots = std::mem::take(&mut self.stale);
+        slots.sort_unstable();
+        slots.dedup();
+        let ctx = self.ctx.clone();
+        let r = ctx.scoped("reading the voxels back", || {
+            for page in 0..self.pages.len() {
+                let lo = (page * self.slots_per_page) as u32;
+                let hi = lo + self.slots_per_page as u32;
+                let mine: Vec<u32> = slots.iter().copied().filter(|&s| s >= lo && s < hi).collect();
+                self.copy_back(tsdf, page, &mine)?;
+            }
+            Ok(())
+        });
+        if r.is_err() {
+            self.stale = slots;
+        }
+        r
+    }
+
+    /// Forgets the pool (the CPU volume was replaced): the next view uploads everything.
+    pub fn forget(&mut self) {
+        self.stale.clear();
+        self.synced = None;
     }
 
     /// Like [`GpuIntegrator::new`] with pages of `blocks` block slots at most (the pool
@@ -65,7 +129,21 @@ impl GpuIntegrator {
             vec![]
         } else {
             let ctx = self.ctx.clone();
-            ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots))?
+            match ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots)) {
+                Ok(r) => r,
+                Err(e) => {
+                    // Earlier views' blocks still pending come back first (if the device
+                    // still answers), so the CPU volume keeps them.
+                    if !self.stale.is_empty() {
+                        self.synced = Some(tsdf.generation());
+                        if let Err(d) = self.download(tsdf) {
+                            tracing::warn!("{d}");
+                        }
+                        self.synced = None;
+                    }
+                    return Err(e);
+                }
+            }
         };
         let report = tsdf.finish_view(&view, results);
         self.synced = Some(tsdf.generation());
@@ -77,6 +155,13 @@ impl GpuIntegrator {
     /// match) or the whole volume uploaded. A page the device cannot make (out of memory)
     /// is not kept, and the next call uploads everything again.
     fn mirror(&mut self, tsdf: &Tsdf, in_sync: bool) -> Result<()> {
+        if !in_sync && !self.stale.is_empty() {
+            let n = self.stale.len();
+            self.stale.clear();
+            return Err(Error::Gpu(format!(
+                "the CPU volume changed while {n} block(s) integrated on the GPU were not read back (download first); they are lost"
+            )));
+        }
         let count = tsdf.block_count();
         let ctx = self.ctx.clone();
         let pages_before = self.pages.len();
@@ -162,7 +247,7 @@ impl GpuIntegrator {
     /// Runs the kernel over the touched blocks, page by page, and writes the updated
     /// blocks back into `tsdf`. Returns `(key, voxels updated, neighbour mask)` per block.
     fn run(
-        &self,
+        &mut self,
         tsdf: &mut Tsdf,
         cam: &Camera,
         depth: &[f32],
@@ -182,6 +267,7 @@ impl GpuIntegrator {
             by_page[s as usize / self.slots_per_page].push(i);
         }
         let mut results = Vec::with_capacity(touched.len());
+        let mut stale = vec![];
         for (page, items) in by_page.iter().enumerate() {
             for chunk in items.chunks(per_dispatch) {
                 let work: Vec<[i32; 4]> = chunk
@@ -206,38 +292,50 @@ impl GpuIntegrator {
                 }
                 ctx.queue.submit([enc.finish()]);
                 let res: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&result_buf, 8 * work.len() as u64)?);
-                // Only the blocks that changed come back, straight from the pool (runs of
-                // consecutive slots in one copy each).
-                let changed: Vec<usize> = (0..chunk.len()).filter(|&j| res[2 * j] > 0).collect();
-                let mut order: Vec<(u32, usize)> = changed.iter().map(|&j| (slots[chunk[j]], j)).collect();
-                order.sort_unstable();
-                let page_base = (page * self.slots_per_page) as u32;
-                let mut runs: Vec<(u32, u32)> = vec![];
-                for &(slot, _) in &order {
-                    match runs.last_mut() {
-                        Some((start, len)) if *start + *len == slot => *len += 1,
-                        _ => runs.push((slot, 1)),
-                    }
-                }
-                let bytes =
-                    ctx.gather(&self.pages[page], runs.iter().map(|&(start, len)| ((start - page_base) as u64 * BLOCK_BYTES, len as u64 * BLOCK_BYTES)))?;
-                // (an empty or unaligned byte buffer is copied instead of cast: a cast would panic)
-                let floats: std::borrow::Cow<[f32]> = match bytemuck::try_cast_slice(&bytes) {
-                    Ok(f) => std::borrow::Cow::Borrowed(f),
-                    Err(_) => std::borrow::Cow::Owned(bytemuck::pod_collect_to_vec(&bytes)),
-                };
-                for (n, &(slot, _)) in order.iter().enumerate() {
-                    write_block(tsdf.block_in_slot_mut(slot), &floats[n * FLOATS..(n + 1) * FLOATS]);
+                // Only the blocks that changed come back (now, or on the next download).
+                let changed: Vec<u32> = (0..chunk.len()).filter(|&j| res[2 * j] > 0).map(|j| slots[chunk[j]]).collect();
+                match self.read_back {
+                    ReadBack::EveryView => self.copy_back(tsdf, page, &changed)?,
+                    ReadBack::OnDemand => stale.extend(changed),
                 }
                 for (j, &i) in chunk.iter().enumerate() {
                     results.push((touched[i], res[2 * j] as usize, res[2 * j + 1] as u8));
                 }
             }
         }
+        self.stale.extend(stale);
         if results.iter().any(|r| r.1 > 512) {
             return Err(Error::Gpu("the integration kernel reported more than 512 voxels in a block (a driver fault)".into()));
         }
         Ok(results)
+    }
+}
+
+impl GpuIntegrator {
+    /// Copies the blocks in `slots` (all in `page`) from the pool into `tsdf`, runs of
+    /// consecutive slots in one copy each.
+    fn copy_back(&self, tsdf: &mut Tsdf, page: usize, slots: &[u32]) -> Result<()> {
+        let mut order = slots.to_vec();
+        order.sort_unstable();
+        let page_base = (page * self.slots_per_page) as u32;
+        let mut runs: Vec<(u32, u32)> = vec![];
+        for &slot in &order {
+            match runs.last_mut() {
+                Some((start, len)) if *start + *len == slot => *len += 1,
+                _ => runs.push((slot, 1)),
+            }
+        }
+        let bytes =
+            self.ctx.gather(&self.pages[page], runs.iter().map(|&(start, len)| ((start - page_base) as u64 * BLOCK_BYTES, len as u64 * BLOCK_BYTES)))?;
+        // (an empty or unaligned byte buffer is copied instead of cast: a cast would panic)
+        let floats: std::borrow::Cow<[f32]> = match bytemuck::try_cast_slice(&bytes) {
+            Ok(f) => std::borrow::Cow::Borrowed(f),
+            Err(_) => std::borrow::Cow::Owned(bytemuck::pod_collect_to_vec(&bytes)),
+        };
+        for (n, &slot) in order.iter().enumerate() {
+            write_block(tsdf.block_in_slot_mut(slot), &floats[n * FLOATS..(n + 1) * FLOATS]);
+        }
+        Ok(())
     }
 }
 

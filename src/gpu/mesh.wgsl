@@ -36,6 +36,8 @@ const FLOATS: u32 = 3072u;
 var<workgroup> f_sdf: array<f32, 729>;
 var<workgroup> f_obs: array<u32, 729>;
 var<workgroup> prefix: array<u32, 64>;
+// bit 0: some observed voxel is negative, bit 1: some is not (both: a surface may cross)
+var<workgroup> signs: atomic<u32>;
 
 fn item_index(wid: vec3<u32>) -> u32 {
     return params.items.y + wid.x + wid.y * 65535u;
@@ -90,7 +92,16 @@ fn load_field(item: u32, t: u32) {
         }
         f_sdf[i] = s;
         f_obs[i] = o;
+        if (o == 1u) {
+            atomicOr(&signs, select(2u, 1u, s < 0.0));
+        }
     }
+}
+
+// After `load_field` and a barrier: whether an observed sign change exists in the field
+// (without one no cube has triangles; the CPU mesher skips such blocks the same way).
+fn field_crosses() -> bool {
+    return workgroupUniformLoad(&signs) == 3u;
 }
 
 // The case of cube (x, y, z) (0 when a corner is unobserved or no edge crosses) after
@@ -145,8 +156,18 @@ fn count(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index)
     if (item >= params.items.x) {
         return;
     }
+    if (t == 0u) {
+        atomicStore(&signs, 0u);
+    }
+    workgroupBarrier();
     load_field(item, t);
     workgroupBarrier();
+    if (!field_crosses()) {
+        if (t == 0u) {
+            counts[item] = 0u;
+        }
+        return;
+    }
     prefix[t] = row_triangles(t % 8u, t / 8u);
     workgroupBarrier();
     if (t == 0u) {
@@ -176,8 +197,15 @@ fn emit(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     if (item >= params.items.x) {
         return;
     }
+    if (t == 0u) {
+        atomicStore(&signs, 0u);
+    }
+    workgroupBarrier();
     load_field(item, t);
     workgroupBarrier();
+    if (!field_crosses()) {
+        return;
+    }
     let y = t % 8u;
     let z = t / 8u;
     prefix[t] = row_triangles(y, z);

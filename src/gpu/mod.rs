@@ -12,8 +12,9 @@
 //! - [`GpuIntegrator`]: the voxels of the TSDF live on the GPU, slot for slot as in the
 //!   CPU's [`crate::fusion::Tsdf`]; per view the CPU finds and allocates the touched blocks
 //!   ([`crate::fusion::Tsdf::prepare_view`]), the GPU updates their voxels, and the touched
-//!   blocks are copied back, so the CPU's volume stays the complete one (regrids, saving,
-//!   a fallback for meshing).
+//!   blocks come back to the CPU after every view or, in a session, only on demand
+//!   ([`ReadBack`]: before a regrid, for [`crate::stream::Reconstructor::tsdf`], for the
+//!   CPU fallback of meshing).
 //! - [`GpuMesher`]: marching cubes over the dirty blocks, reading the GPU's voxel pool;
 //!   only triangles come back, in the CPU mesher's order, and the incremental mesh
 //!   (per-block meshes, welding, deltas) stays on the CPU.
@@ -28,7 +29,7 @@ mod rasterize;
 mod stages;
 
 pub use context::{GpuContext, adapters};
-pub use integrate::GpuIntegrator;
+pub use integrate::{GpuIntegrator, ReadBack};
 pub use mesh::GpuMesher;
 pub use rasterize::{GpuRasterizer, GpuRenderTimings, GpuScene};
 pub use stages::{SceneRenderer, VolumeIntegrator};

@@ -1,7 +1,7 @@
 //! The rasterizer and the TSDF integration on the device a session chose: the CPU
 //! functions, or the GPU kernels with their device-resident state.
 
-use super::{ComputeDevice, GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, rasterize::GpuScene};
+use super::{ComputeDevice, GpuContext, GpuIntegrator, GpuMesher, GpuRasterizer, ReadBack, rasterize::GpuScene};
 use crate::camera::Camera;
 use crate::error::Result;
 use crate::fusion::{BlockKey, IncrementalMesher, IntegrationReport, MeshSettings, Tsdf};
@@ -69,8 +69,9 @@ impl SceneRenderer {
 pub enum VolumeIntegrator {
     /// [`Tsdf::integrate`] and [`IncrementalMesher::update`].
     Cpu,
-    /// [`GpuIntegrator`] (voxels resident on the GPU, touched blocks copied back) and
-    /// [`GpuMesher`] (marching cubes on the same voxels; only triangles come back).
+    /// [`GpuIntegrator`] (voxels resident on the GPU, read back on demand:
+    /// [`VolumeIntegrator::download`]) and [`GpuMesher`] (marching cubes on the same
+    /// voxels; only triangles come back).
     Wgpu(Box<(GpuIntegrator, GpuMesher)>),
 }
 
@@ -80,7 +81,9 @@ impl VolumeIntegrator {
             ComputeDevice::Cpu => VolumeIntegrator::Cpu,
             ComputeDevice::Wgpu => {
                 let ctx = open("TSDF integration and marching cubes")?;
-                VolumeIntegrator::Wgpu(Box::new((GpuIntegrator::new(ctx.clone())?, GpuMesher::new(ctx)?)))
+                let mut pool = GpuIntegrator::new(ctx.clone())?;
+                pool.set_read_back(ReadBack::OnDemand);
+                VolumeIntegrator::Wgpu(Box::new((pool, GpuMesher::new(ctx)?)))
             }
         })
     }
@@ -93,10 +96,27 @@ impl VolumeIntegrator {
         }
     }
 
+    /// Makes `tsdf`'s voxels (on the CPU) equal the device's: call before reading or
+    /// changing them on the CPU (a regrid, an export). A no-op on the CPU.
+    pub fn download(&mut self, tsdf: &mut Tsdf) -> Result<()> {
+        match self {
+            VolumeIntegrator::Cpu => Ok(()),
+            VolumeIntegrator::Wgpu(g) => g.0.download(tsdf),
+        }
+    }
+
+    /// The volume was replaced on the CPU (a reset): the device forgets its copy.
+    pub fn forget(&mut self) {
+        if let VolumeIntegrator::Wgpu(g) = self {
+            g.0.forget();
+        }
+    }
+
     /// Re-meshes `blocks` of `tsdf` into `mesher` (see [`IncrementalMesher::update`]).
     /// A GPU that fails here (a lost device, out of memory) is reported and the blocks
-    /// are meshed on the CPU instead: its volume is complete, nothing is lost.
-    pub fn remesh(&mut self, tsdf: &Tsdf, mesher: &mut IncrementalMesher, blocks: &[BlockKey], settings: &MeshSettings) {
+    /// are meshed on the CPU instead, from the voxels read back (if the device still
+    /// answers; else from the CPU's last copy).
+    pub fn remesh(&mut self, tsdf: &mut Tsdf, mesher: &mut IncrementalMesher, blocks: &[BlockKey], settings: &MeshSettings) {
         match self {
             VolumeIntegrator::Cpu => {
                 mesher.update(tsdf, blocks, settings);
@@ -109,6 +129,9 @@ impl VolumeIntegrator {
                     }
                     Err(e) => {
                         tracing::warn!("marching cubes on the GPU failed, meshing {} block(s) on the CPU: {e}", blocks.len());
+                        if let Err(d) = pool.download(tsdf) {
+                            tracing::warn!("{d}");
+                        }
                         mesher.update(tsdf, blocks, settings);
                     }
                 }
@@ -117,7 +140,7 @@ impl VolumeIntegrator {
     }
 
     /// Meshes every block of `tsdf` from scratch (see [`IncrementalMesher::full`]).
-    pub fn mesh_all(&mut self, tsdf: &Tsdf, settings: &MeshSettings) -> IncrementalMesher {
+    pub fn mesh_all(&mut self, tsdf: &mut Tsdf, settings: &MeshSettings) -> IncrementalMesher {
         let mut m = IncrementalMesher::new();
         self.remesh(tsdf, &mut m, &tsdf.block_keys(), settings);
         m

@@ -336,6 +336,7 @@ impl Reconstructor {
     /// over with the same settings. Used for [`SceneUpdate::Reset`].
     pub fn reset_volume(&mut self) -> Result<()> {
         self.tsdf = Tsdf::new(self.config.tsdf)?;
+        self.integrator.forget();
         self.mesher = IncrementalMesher::new();
         self.remeshed = Remeshed::All;
         self.views = 0;
@@ -369,8 +370,16 @@ impl Reconstructor {
         self.views
     }
 
-    pub fn tsdf(&self) -> &Tsdf {
-        &self.tsdf
+    /// The volume, its voxels read back from the device first when the session runs on
+    /// wgpu (an error if the device no longer answers).
+    pub fn tsdf(&mut self) -> Result<&Tsdf> {
+        self.integrator.download(&mut self.tsdf)?;
+        Ok(&self.tsdf)
+    }
+
+    /// Blocks allocated in the volume (no read-back needed).
+    pub fn block_count(&self) -> usize {
+        self.tsdf.block_count()
     }
 
     pub fn mesher(&self) -> &IncrementalMesher {
@@ -434,10 +443,10 @@ impl Reconstructor {
         if w != self.config.mesh.min_weight {
             // The threshold changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
-            self.mesher = self.integrator.mesh_all(&self.tsdf, &self.config.mesh);
+            self.mesher = self.integrator.mesh_all(&mut self.tsdf, &self.config.mesh);
             self.remeshed = Remeshed::All;
         } else {
-            self.integrator.remesh(&self.tsdf, &mut self.mesher, &ir.dirty, &self.config.mesh);
+            self.integrator.remesh(&mut self.tsdf, &mut self.mesher, &ir.dirty, &self.config.mesh);
             self.remeshed = Remeshed::Blocks(ir.dirty.clone());
         }
         let t4 = Instant::now();
@@ -484,6 +493,12 @@ impl Reconstructor {
             GridSpace::Cropped { .. } => GridSpace::Cropped { lo: centre - Vec3::splat(new_half), hi: centre + Vec3::splat(new_half) },
             GridSpace::Uniform => return,
         };
+        // The regrid resamples the CPU's voxels: they must be the device's first.
+        if let Err(e) = self.integrator.download(&mut self.tsdf) {
+            tracing::warn!("the region of interest stays at half side {half:.4}: {e}");
+            self.growth_stopped = true;
+            return;
+        }
         match self.tsdf.regrid(space) {
             Ok(()) => {
                 self.config.tsdf.space = space;
@@ -496,7 +511,7 @@ impl Reconstructor {
                     hi: centre + Vec3::splat(new_half),
                     source: super::roi::RoiSource::Grown { views: self.views, from },
                 };
-                self.mesher = self.integrator.mesh_all(&self.tsdf, &self.config.mesh);
+                self.mesher = self.integrator.mesh_all(&mut self.tsdf, &self.config.mesh);
                 self.remeshed = Remeshed::All;
                 tracing::info!("{}", self.config.roi.describe());
                 if new_half >= cap {

@@ -56,6 +56,9 @@ pub struct LossView<'a> {
     pub gt_depth: Tensor<2>,
     pub gt_normal: Tensor<3>,
     pub scale: f32,
+    /// `[H, W]` prior depth (0 = none) when the confidence vouches for the prior rather
+    /// than for `depth` ([`keep_target`]).
+    pub prior: Option<Tensor<2>>,
 }
 
 /// Loss terms (scalars, `[1]`).
@@ -88,10 +91,13 @@ pub fn robust_depth(v: &LossView) -> Tensor<1> {
     rho.sum() / m.sum().clamp_min(1.0)
 }
 
-/// The keep target of every pixel: ground truth exists and `D*` is within `tau` of it.
+/// The keep target of every pixel: ground truth exists and the judged depth (`D*`, or
+/// the prior when [`LossView::prior`] is given: then a pixel without a prior is a
+/// reject) is within `tau` of it.
 pub fn keep_target(v: &LossView) -> Tensor<2> {
     let tau = TAU_REL * v.scale;
-    let close = (v.depth.clone().detach() - v.gt_depth.clone()).abs().lower_elem(tau).float();
+    let judged = v.prior.clone().unwrap_or_else(|| v.depth.clone().detach());
+    let close = (judged - v.gt_depth.clone()).abs().lower_elem(tau).float();
     close * v.gt_depth.clone().greater_elem(0.0).float()
 }
 
@@ -314,6 +320,7 @@ mod tests {
                 gt_depth: float(plane_depth(c), [24, 32], dev),
                 gt_normal: Tensor::zeros([3, 24, 32], dev),
                 scale: 2.0,
+                prior: None,
             }
         }
         let (a, b) = (mk(&ca, 1.0, &dev), mk(&cb, 1.0, &dev));
@@ -341,6 +348,7 @@ mod tests {
             gt_depth: float(gt, [24, 32], &dev),
             gt_normal: Tensor::zeros([3, 24, 32], &dev),
             scale: 2.0,
+            prior: None,
         };
         let r: f32 = robust_depth(&v).into_scalar();
         // exact pixels cost 0, the floaters (error >> tau) cost ~1 each
@@ -350,5 +358,23 @@ mod tests {
         // C = 0.5 everywhere: ln 2 whatever the balance
         let b: f32 = confidence_bce(&v).into_scalar();
         assert!((b - std::f32::consts::LN_2).abs() < 1e-4, "{b}");
+        // Judging the prior instead: exact on the odd pixels, missing on every fourth.
+        let gt = plane_depth(&c);
+        let prior: Vec<f32> = gt
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                if i % 4 == 0 {
+                    0.0
+                } else if i % 2 == 1 {
+                    *d
+                } else {
+                    1.3 * d
+                }
+            })
+            .collect();
+        let v = LossView { prior: Some(float(prior, [24, 32], &dev)), ..v };
+        let t = crate::model::util::to_vec(keep_target(&v));
+        assert!(t.iter().enumerate().all(|(i, &k)| k == if i % 2 == 1 { 1.0 } else { 0.0 }), "the prior's target");
     }
 }

@@ -85,6 +85,21 @@ pub struct TrainConfig {
     /// weights runs the same way.
     #[serde(default)]
     pub ablation: crate::model::Ablation,
+    /// Which depth the confidence's keep target judges (the one fusion will use).
+    #[serde(default)]
+    pub keep_target: KeepTarget,
+}
+
+/// Which depth the confidence learns to vouch for: a pixel's keep target is 1 when that
+/// depth lies within `tau` of the truth ([`loss::keep_target`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum KeepTarget {
+    /// The refined depth `D*` (what `--model-fuse refined` fuses; the shipped weights).
+    #[default]
+    Refined,
+    /// The median prior `D0` (what the default `--model-fuse prior` fuses); a pixel
+    /// without a prior is a reject.
+    Prior,
 }
 
 /// Which parameters an optimisation step updates.
@@ -124,6 +139,7 @@ impl TrainConfig {
             scope: TrainScope::All,
             crop: None,
             ablation: crate::model::Ablation::Full,
+            keep_target: KeepTarget::Refined,
         }
     }
 
@@ -503,6 +519,7 @@ fn train_step(
             gt_depth: float(gt_depth, [h, w], &dev),
             gt_normal: float(normal, [3, h, w], &dev),
             scale: p.scale,
+            prior: (cfg.keep_target == KeepTarget::Prior).then(|| float(prior.clone(), [h, w], &dev)),
         });
     }
     let l = total_loss(&lviews, cfg.losses);
