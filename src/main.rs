@@ -154,6 +154,11 @@ struct TrainArgs {
     /// whose `refined` depth D* is (`--model-fuse refined`).
     #[arg(long, value_enum, default_value_t = anygs2mesh::train::KeepTarget::Refined)]
     keep_target: anygs2mesh::train::KeepTarget,
+    /// `cached-stream` (with `--scope shdr` and `--scenes`): stream every scene once
+    /// through the frozen network up to SHDR, as `mesh` does (KV cache, cues), and train
+    /// SHDR alone on the cached inputs; `per-step`: the whole network on every sample.
+    #[arg(long, value_enum, default_value_t = anygs2mesh::train::TrunkPass::PerStep)]
+    trunk: anygs2mesh::train::TrunkPass,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -1080,6 +1085,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.meshes = a.mesh;
     cfg.scope = a.scope;
     cfg.keep_target = a.keep_target;
+    cfg.trunk = a.trunk;
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;
     if let Some(c) = &a.crop {

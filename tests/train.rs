@@ -146,3 +146,51 @@ fn training_on_fitted_scene_folders_with_a_frozen_trunk_moves_only_the_heads() {
     let e = format!("{:#}", train(&t, &out.path().join("run2"), None, false, &stop).unwrap_err());
     assert!(e.contains(&first) && e.contains(".npy"), "{e}");
 }
+
+#[test]
+fn training_shdr_on_a_cached_stream_moves_only_shdr_and_needs_a_frozen_trunk() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let stop = AtomicBool::new(false);
+    let scenes = tempfile::tempdir().unwrap();
+    let s0 = scenes.path().join("a");
+    fitted_folder(&s0);
+    let out = tempfile::tempdir().unwrap();
+    let mut t = cfg(3);
+    t.scenes = vec![s0.clone()];
+    t.views = (3, 3);
+    t.crop = Some((20, 16));
+    t.trunk = anygs2mesh::train::TrunkPass::CachedStream;
+    t.keep_target = anygs2mesh::train::KeepTarget::Prior;
+    let init = anygs2mesh::model::network::Network::new(micro(), Device::flex()).unwrap();
+    let init_path = out.path().join("init.safetensors");
+    weights::save(&init, &init_path).unwrap();
+    t.init = Some(init_path);
+    // The cached part must be frozen.
+    t.scope = anygs2mesh::train::TrainScope::Heads;
+    let e = train(&t, &out.path().join("heads"), None, false, &stop).unwrap_err().to_string();
+    assert!(e.contains("--scope shdr"), "{e}");
+    t.scope = anygs2mesh::train::TrainScope::Shdr;
+    let r = train(&t, &out.path().join("run"), None, false, &stop).unwrap();
+    assert_eq!(r.steps_run, 3);
+    let net = weights::load(&r.weights, Device::flex()).unwrap();
+    let v = |n: &anygs2mesh::model::network::Network| {
+        (
+            anygs2mesh::model::util::to_vec(n.net.gsrt.global_blocks[1].attn.qkv.weight.val()),
+            anygs2mesh::model::util::to_vec(n.net.shdr.align.scale.weight.val()),
+            anygs2mesh::model::util::to_vec(n.net.shdr.fusion.out.weight.val()),
+        )
+    };
+    let ((trunk0, align0, fusion0), (trunk1, align1, fusion1)) = (v(&init), v(&net));
+    assert_eq!(trunk0, trunk1, "the frozen trunk moved");
+    assert_eq!(align0, align1, "SHDR's frozen alignment moved");
+    assert!(fusion0.iter().zip(&fusion1).any(|(a, b)| (a - b).abs() > 1e-7), "SHDR's fusion did not train");
+    let csv = std::fs::read_to_string(out.path().join("run").join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    for line in csv.lines().skip(1) {
+        let row: Vec<&str> = line.split(',').collect();
+        assert_eq!(row[12], "3", "three views per sample: {csv}");
+        let pixels: usize = row[13].parse().unwrap();
+        assert!(pixels > 0 && pixels <= 3 * 20 * 16, "the losses cover the windows only: {pixels} pixels");
+        assert!(row[2].parse::<f32>().unwrap().is_finite());
+    }
+}

@@ -148,6 +148,38 @@ impl StreamState {
     }
 }
 
+/// What SHDR reads for one view (units of the view's depth scale; `[1, C, H, W]`).
+#[derive(Debug, Clone)]
+pub struct ShdrInputs {
+    pub rgb: Tensor<4>,
+    /// The Gaussian head's depth (0 where it renders nothing) and where it is valid.
+    pub d3d: Tensor<4>,
+    pub valid3d: Tensor<4>,
+    /// The DPT head's depth.
+    pub d2d: Tensor<4>,
+    /// Prior validity, agreement with the previous views, history length.
+    pub cues: Tensor<4>,
+    /// The prior's validity.
+    pub valid0: Tensor<4>,
+    /// The view's depth scale (metres per unit).
+    pub scale: f32,
+}
+
+impl ShdrInputs {
+    /// The same inputs cut from the autodiff graph (constants for a frozen trunk).
+    pub fn detach(self) -> Self {
+        ShdrInputs {
+            rgb: self.rgb.detach(),
+            d3d: self.d3d.detach(),
+            valid3d: self.valid3d.detach(),
+            d2d: self.d2d.detach(),
+            cues: self.cues.detach(),
+            valid0: self.valid0.detach(),
+            scale: self.scale,
+        }
+    }
+}
+
 /// Host-side preparation of one view.
 struct Prepared {
     camera: Camera,
@@ -397,6 +429,12 @@ impl Network {
 
     /// Runs the trunk and heads for `views` (one in streaming mode, all in batch mode).
     fn run(&self, views: &[Prepared], poses: &[[f32; 9]], first: &[bool], scene: &SceneContext, mode: &mut Causal) -> Vec<ViewPrediction> {
+        let inputs = self.run_to_shdr(views, poses, first, scene, mode);
+        inputs.iter().enumerate().map(|(i, x)| self.finish(x, i)).collect()
+    }
+
+    /// Runs the trunk and the heads up to SHDR's inputs.
+    fn run_to_shdr(&self, views: &[Prepared], poses: &[[f32; 9]], first: &[bool], scene: &SceneContext, mode: &mut Causal) -> Vec<ShdrInputs> {
         let net = &self.net;
         let c = &self.config;
         let sp = self.specials();
@@ -434,8 +472,7 @@ impl Network {
         views
             .iter()
             .zip(inter)
-            .enumerate()
-            .map(|(vi, (p, layers))| {
+            .map(|(p, layers)| {
                 let m = p.rows * p.cols;
                 let pick = |l: usize| layers.iter().find(|(i, _)| *i == l).expect("DPT layer kept").1.clone().narrow(1, sp, m);
                 let layers: [Tensor<3>; 4] = c.dpt.layers.map(pick);
@@ -443,14 +480,13 @@ impl Network {
                 let raw = net.depth_head.forward(layers, p.rows, p.cols, p.rows * ps, p.cols * ps).raw;
                 let raw = raw.narrow(2, 0, p.h).narrow(3, 0, p.w);
                 let d2d = (raw.narrow(1, 0, 1) + p.log_d0.clone()).clamp(-10.0, 10.0).exp();
-                self.finish(p, d2d, scene, vi)
+                self.shdr_inputs(p, d2d, scene)
             })
             .collect()
     }
 
-    /// Renders `D3D`, runs SHDR and converts to metric depth. `index`: the view's place in
-    /// the pass (it picks the training crop).
-    fn finish(&self, p: &Prepared, d2d: Tensor<4>, scene: &SceneContext, index: usize) -> ViewPrediction {
+    /// Renders `D3D` and gathers what SHDR reads.
+    fn shdr_inputs(&self, p: &Prepared, d2d: Tensor<4>, scene: &SceneContext) -> ShdrInputs {
         let r = render_depth(&scene.gaussians, &p.camera, self.config.gauss_head.max_per_pixel);
         let (h, w) = (p.h, p.w);
         let mut valid3d = r.alpha.clone().greater_equal_elem(0.5).float() * r.depth.clone().greater_elem(0.0).float();
@@ -458,9 +494,16 @@ impl Network {
             valid3d = valid3d.zeros_like();
         }
         let d3d = (r.depth / p.scale).reshape([1, 1, h, w]) * valid3d.clone().reshape([1, 1, h, w]);
-        let s = p.scale;
+        ShdrInputs { rgb: p.rgb.clone(), d3d, d2d, valid3d: valid3d.reshape([1, 1, h, w]), cues: p.cues.clone(), valid0: p.valid0.clone(), scale: p.scale }
+    }
+
+    /// Runs SHDR on `x` and converts to metric depth. `index`: the view's place in the
+    /// pass (it picks the training crop).
+    pub fn finish(&self, x: &ShdrInputs, index: usize) -> ViewPrediction {
+        let [_, _, h, w] = x.d2d.dims();
+        let (d3d, d2d, s) = (x.d3d.clone(), x.d2d.clone(), x.scale);
         if self.ablation == Ablation::WithoutShdr {
-            let prior_valid = p.valid0.clone().reshape([h, w]);
+            let prior_valid = x.valid0.clone().reshape([h, w]);
             return ViewPrediction {
                 depth: d2d.clone().reshape([h, w]).mul_scalar(s),
                 confidence: prior_valid.clone(),
@@ -473,13 +516,13 @@ impl Network {
             };
         }
         let window = self.shdr_crop.map(|c| c.window(index, h, w));
-        let out = self.net.shdr.forward(p.rgb.clone(), d3d.clone(), d2d, valid3d.reshape([1, 1, h, w]), p.cues.clone(), window);
+        let out = self.net.shdr.forward(x.rgb.clone(), d3d.clone(), d2d, x.valid3d.clone(), x.cues.clone(), window);
         let [y0, x0, h, w] = window.unwrap_or([0, 0, h, w]);
         let cut = |t: Tensor<4>| t.narrow(2, y0, h).narrow(3, x0, w).reshape([h, w]);
         ViewPrediction {
             depth: out.refined.reshape([h, w]).clamp_min(0.0).mul_scalar(s),
             confidence: out.confidence.reshape([h, w]),
-            prior_valid: cut(p.valid0.clone()),
+            prior_valid: cut(x.valid0.clone()),
             d2d: out.aligned.reshape([h, w]).mul_scalar(s),
             d3d: cut(d3d).mul_scalar(s),
             weight: out.weight.reshape([h, w]),
@@ -491,6 +534,13 @@ impl Network {
     /// Streaming: encodes `view` against `state`'s KV cache and appends it. On error the
     /// state is unchanged.
     pub fn forward_view(&self, view: &ViewInput, scene: &SceneContext, state: &mut StreamState) -> Result<ViewPrediction, ModelError> {
+        let x = self.forward_view_to_shdr(view, scene, state)?;
+        Ok(self.finish(&x, 0))
+    }
+
+    /// [`Network::forward_view`] up to SHDR's inputs (training SHDR on a frozen trunk
+    /// caches them: the trunk's outputs for a stream do not change while SHDR trains).
+    pub fn forward_view_to_shdr(&self, view: &ViewInput, scene: &SceneContext, state: &mut StreamState) -> Result<ShdrInputs, ModelError> {
         let p = self.prepare(view, scene, &state.cues)?;
         let first = state.views == 0;
         let anchor = state.anchor.clone().unwrap_or(Anchor { rotation: view.camera.rotation, translation: view.camera.translation, scale: p.scale });
@@ -500,7 +550,7 @@ impl Network {
         let views = [p];
         let mut out = {
             let mut mode = Causal::Stream(&mut state.cache);
-            self.run(&views, &[pose], &[first], scene, &mut mode)
+            self.run_to_shdr(&views, &[pose], &[first], scene, &mut mode)
         };
         state.cache.commit(state.views, tokens);
         state.cues.remember(view.camera, &views[0].prior);

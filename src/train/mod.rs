@@ -88,6 +88,55 @@ pub struct TrainConfig {
     /// Which depth the confidence's keep target judges (the one fusion will use).
     #[serde(default)]
     pub keep_target: KeepTarget,
+    /// How the (frozen) trunk runs under `scope: Shdr` on fitted scenes.
+    #[serde(default)]
+    pub trunk: TrunkPass,
+}
+
+/// How samples get through the network before SHDR.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum TrunkPass {
+    /// Every step renders its views' priors and runs the whole network on them (one
+    /// block-causal pass over the sample's views).
+    #[default]
+    PerStep,
+    /// Once, at the start: every fitted scene's views are streamed in capture order
+    /// through the network up to SHDR (KV cache, agreement cues and anchor exactly as in
+    /// a `mesh` run), and the inputs SHDR reads are kept in memory (about 3 MB per
+    /// 320x240 view). Steps then run SHDR alone on runs of consecutive cached views: the
+    /// same loss at a fraction of the cost, in inference conditions. Needs `scope: Shdr`
+    /// (the cached part must not train) and fitted scenes.
+    CachedStream,
+}
+
+/// One view's cached SHDR inputs ([`TrunkPass::CachedStream`]) and its prior depth
+/// (masked median, metres, 0 = none).
+struct CachedView {
+    inputs: crate::model::network::ShdrInputs,
+    prior: Vec<f32>,
+}
+
+/// Streams every view of every scene through `net` up to SHDR (see
+/// [`TrunkPass::CachedStream`]).
+fn cache_streams(net: &Network, scenes: &[fitted::FittedScene]) -> Result<Vec<Vec<CachedView>>> {
+    let settings = RenderSettings::default();
+    let mut out = Vec::with_capacity(scenes.len());
+    for fs in scenes {
+        let t0 = Instant::now();
+        let ctx = net.encode_scene(&fs.scene, 0)?;
+        let mut state = crate::model::network::StreamState::new(&net.config);
+        let mut views = Vec::with_capacity(fs.cameras.len());
+        for c in &fs.cameras {
+            let priors = render(&fs.scene, c, &settings);
+            let depth = priors.masked_depth(DepthChoice::Median);
+            let view = ViewInput { camera: c, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
+            let inputs = net.forward_view_to_shdr(&view, &ctx, &mut state)?.detach();
+            views.push(CachedView { inputs, prior: depth });
+        }
+        tracing::info!("cached the trunk's stream of {} ({} views, {:.0} s)", fs.dir.display(), views.len(), t0.elapsed().as_secs_f64());
+        out.push(views);
+    }
+    Ok(out)
 }
 
 /// Which depth the confidence learns to vouch for: a pixel's keep target is 1 when that
@@ -140,6 +189,7 @@ impl TrainConfig {
             crop: None,
             ablation: crate::model::Ablation::Full,
             keep_target: KeepTarget::Refined,
+            trunk: TrunkPass::PerStep,
         }
     }
 
@@ -318,6 +368,15 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         })?),
         None => None,
     };
+    let cache = match cfg.trunk {
+        TrunkPass::PerStep => None,
+        TrunkPass::CachedStream => {
+            if cfg.scope != TrainScope::Shdr || fitted.is_empty() {
+                return Err(fail("--trunk cached-stream needs --scope shdr (the cached part must not train) and --scenes (fitted scenes to stream)"));
+            }
+            Some(cache_streams(&net, &fitted)?)
+        }
+    };
     let bar = if progress { indicatif::ProgressBar::new(cfg.steps) } else { indicatif::ProgressBar::hidden() };
     bar.set_style(indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {elapsed_precise} eta {eta} {msg}").unwrap());
     bar.set_position(start);
@@ -326,7 +385,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let mut step = start;
     while step < cfg.steps && !stop.load(std::sync::atomic::Ordering::SeqCst) {
         let t0 = Instant::now();
-        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, &fitted, step, &pretrained, &fast) {
+        let m = match train_step(&mut net, &mut optim, cfg, &data_cfg, &fitted, cache.as_deref(), step, &pretrained, &fast) {
             Ok(m) => m,
             Err(e) => {
                 tracing::warn!("step {step}: skipped ({e})");
@@ -471,35 +530,52 @@ fn train_step(
     cfg: &TrainConfig,
     data_cfg: &DataConfig,
     scenes: &[fitted::FittedScene],
+    cache: Option<&[Vec<CachedView>]>,
     step: u64,
     pretrained: &[(ParamId, usize)],
     fast: &[(ParamId, usize)],
 ) -> Result<StepMetrics> {
     let t0 = Instant::now();
-    let s = step_data(cfg, data_cfg, scenes, step);
-    let settings = RenderSettings::default();
-    let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
-    let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
-    let views: Vec<ViewInput> =
-        s.cameras.iter().enumerate().map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask }).collect();
-    let t1 = Instant::now();
     net.shdr_crop = cfg.crop.map(|(w, h)| crate::model::network::ShdrCrop { height: h, width: w, seed: cfg.seed.wrapping_mul(0x1_0000_01b3) ^ step });
-    let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;
-    let t2 = Instant::now();
-    let preds = net.forward_batch(&views, &ctx)?;
+    let (cameras, truth, depths, preds, t1, t2) = match cache {
+        Some(cache) => {
+            // A run of consecutive views of one scene, SHDR alone on their cached inputs.
+            let p = fitted::pick(scenes, cfg.views, cfg.seed, step);
+            let fs = &scenes[p.scene];
+            let cameras: Vec<crate::camera::Camera> = p.views.iter().map(|&v| fs.cameras[v].clone()).collect();
+            let truth: Vec<raster::GroundTruth> = p.views.iter().map(|&v| fitted::ground_truth(fs, v)).collect();
+            let depths: Vec<Vec<f32>> = p.views.iter().map(|&v| cache[p.scene][v].prior.clone()).collect();
+            let t1 = Instant::now();
+            let preds: Vec<_> = p.views.iter().enumerate().map(|(i, &v)| net.finish(&cache[p.scene][v].inputs, i)).collect();
+            (cameras, truth, depths, preds, t1, t1)
+        }
+        None => {
+            let s = step_data(cfg, data_cfg, scenes, step);
+            let settings = RenderSettings::default();
+            let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
+            let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
+            let views: Vec<ViewInput> =
+                s.cameras.iter().enumerate().map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask }).collect();
+            let t1 = Instant::now();
+            let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;
+            let t2 = Instant::now();
+            let preds = net.forward_batch(&views, &ctx)?;
+            (s.cameras, s.truth, depths, preds, t1, t2)
+        }
+    };
     let t3 = Instant::now();
     let dev = net.device.clone();
     let mut lviews = vec![];
     let mut stats = PixelStats::default();
     // the cameras, ground truth and priors of the windows the predictions cover
-    let windows: Vec<[usize; 4]> = preds.iter().zip(&s.cameras).map(|(p, c)| p.window.unwrap_or([0, 0, c.height as usize, c.width as usize])).collect();
-    let cams: Vec<crate::camera::Camera> = s.cameras.iter().zip(&windows).map(|(c, &win)| crop_camera(c, win)).collect();
+    let windows: Vec<[usize; 4]> = preds.iter().zip(&cameras).map(|(p, c)| p.window.unwrap_or([0, 0, c.height as usize, c.width as usize])).collect();
+    let cams: Vec<crate::camera::Camera> = cameras.iter().zip(&windows).map(|(c, &win)| crop_camera(c, win)).collect();
     for (i, p) in preds.iter().enumerate() {
         let c = &cams[i];
         let (w, h) = (c.width as usize, c.height as usize);
-        let full_w = s.cameras[i].width as usize;
-        let gt_depth = crop_plane(&s.truth[i].depth, full_w, 1, windows[i]);
-        let gt_normal = crop_plane(&s.truth[i].normal, full_w, 3, windows[i]);
+        let full_w = cameras[i].width as usize;
+        let gt_depth = crop_plane(&truth[i].depth, full_w, 1, windows[i]);
+        let gt_normal = crop_plane(&truth[i].normal, full_w, 3, windows[i]);
         let prior = crop_plane(&depths[i], full_w, 1, windows[i]);
         let mut normal = vec![0.0f32; 3 * w * h];
         for k in 0..w * h {
@@ -568,7 +644,7 @@ fn train_step(
         kept_outliers: stats.kept_outliers as f32,
         prior_kept: stats.prior_kept as f32,
         prior_outliers: stats.prior_outliers as f32,
-        views: views.len(),
+        views: preds.len(),
         pixels: stats.pixels,
         ms: 0.0,
     })
