@@ -5,7 +5,7 @@
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
-#   [SPLIT=val] [MODEL_ROWS=rules] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scenes)
+#   [SPLIT=val] [MODEL_ROWS=rules|prior] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scenes)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -24,11 +24,14 @@ runs=(median expected consistent)
 # (none, or consistent); the product default is prior at 0.5 with the consistent check.
 # (At 0.3 the shipped and the untrained confidence keep every pixel: those rows equal the
 # median's, measured last round, so they are not run.)
-# MODEL_ROWS=rules runs only the four fuse rules (no ablations): a quicker look at new weights.
+# MODEL_ROWS=rules runs only the four fuse rules (no ablations), MODEL_ROWS=prior only the
+# two that fuse the prior (the `--depth model` default and it without the check): quicker
+# looks at new weights.
 if [ "$WEIGHTS" != none ]; then
-  runs+=("model:$WEIGHTS:full:prior:0.5:none" "model:$WEIGHTS:full:refined:0.5:none"
-    "model:$WEIGHTS:full:prior:0.5:consistent" "model:$WEIGHTS:full:refined:0.5:consistent")
-  [ "${MODEL_ROWS:-all}" = rules ] || runs+=("model:$WEIGHTS:without3d:prior:0.5:none" "model:$WEIGHTS:without-shdr:refined:0.5:none")
+  rows_kind=${MODEL_ROWS:-all}
+  runs+=("model:$WEIGHTS:full:prior:0.5:consistent" "model:$WEIGHTS:full:prior:0.5:none")
+  [ "$rows_kind" = prior ] || runs+=("model:$WEIGHTS:full:refined:0.5:none" "model:$WEIGHTS:full:refined:0.5:consistent")
+  [ "$rows_kind" != all ] || runs+=("model:$WEIGHTS:without3d:prior:0.5:none" "model:$WEIGHTS:without-shdr:refined:0.5:none")
 fi
 [ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.5:none")
 rows=()
