@@ -1,8 +1,8 @@
 //! Streaming benchmark: latency per view from receipt (the source hands the view to the
 //! pipeline) to the published mesh update (the iceoryx2 mesh publisher has sent it), and
-//! views per second, Gaussian-depth (median prior) mode.
+//! views per second, with the session's default depth (`consistent`: the median prior checked against the previous views).
 //!
-//! 1. Latency against mesh size: a sweep of voxel sizes (extent / 256, 512, 768) at
+//! 1. Latency against mesh size: a sweep of voxel sizes (extent / 256, 480, 512, 640, 768; extent/480 gives the 1.7M triangles on the bunny) at
 //!    640x480, one view in flight, publishing deltas (the product) side by side with
 //!    welding and encoding the whole mesh after every view (what was published before
 //!    deltas): the ratio is the point.
@@ -186,7 +186,7 @@ fn main() {
     let views = if quick { 3 } else { 24 };
     let cams = |w: u32, h: u32| orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, ..Default::default() });
     let (w, h) = if quick { (160, 120) } else { (640, 480) };
-    let divs: &[f32] = if quick { &[128.0] } else { &[256.0, 512.0, 768.0] };
+    let divs: &[f32] = if quick { &[128.0] } else { &[256.0, 480.0, 512.0, 640.0, 768.0] };
     println!("Latency against mesh size, {w}x{h}, one view in flight, {views} views:");
     println!();
     println!(
