@@ -104,24 +104,31 @@ fn fitted_folder(dir: &std::path::Path) {
     }
 }
 
+/// A run of `steps` on one fitted folder written at `scene` (3 views per sample; SHDR
+/// and the losses on a 20x16 window of each 48x36 view), starting from fresh micro
+/// weights saved in `out`. Returns the config and those weights.
+fn fitted_config(scene: &std::path::Path, out: &std::path::Path, steps: u64) -> (TrainConfig, anygs2mesh::model::network::Network) {
+    fitted_folder(scene);
+    let mut t = cfg(steps);
+    t.scenes = vec![scene.to_path_buf()];
+    t.views = (3, 3);
+    t.crop = Some((20, 16));
+    let init = anygs2mesh::model::network::Network::new(micro(), Device::flex()).unwrap();
+    let init_path = out.join("init.safetensors");
+    weights::save(&init, &init_path).unwrap();
+    t.init = Some(init_path);
+    (t, init)
+}
+
 #[test]
 fn training_on_fitted_scene_folders_with_a_frozen_trunk_moves_only_the_heads() {
     let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let stop = AtomicBool::new(false);
     let scenes = tempfile::tempdir().unwrap();
     let s0 = scenes.path().join("a");
-    fitted_folder(&s0);
     let out = tempfile::tempdir().unwrap();
-    let mut t = cfg(2);
-    t.scenes = vec![s0.clone()];
-    t.views = (3, 3);
+    let (mut t, init) = fitted_config(&s0, out.path(), 2);
     t.scope = anygs2mesh::train::TrainScope::Heads;
-    // SHDR and the losses on a 20x16 window of each 48x36 view
-    t.crop = Some((20, 16));
-    let init = anygs2mesh::model::network::Network::new(micro(), Device::flex()).unwrap();
-    let init_path = out.path().join("init.safetensors");
-    weights::save(&init, &init_path).unwrap();
-    t.init = Some(init_path);
     let r = train(&t, &out.path().join("run"), None, false, &stop).unwrap();
     assert_eq!(r.steps_run, 2);
     let net = weights::load(&r.weights, Device::flex()).unwrap();
@@ -153,18 +160,10 @@ fn training_shdr_on_a_cached_stream_moves_only_shdr_and_needs_a_frozen_trunk() {
     let stop = AtomicBool::new(false);
     let scenes = tempfile::tempdir().unwrap();
     let s0 = scenes.path().join("a");
-    fitted_folder(&s0);
     let out = tempfile::tempdir().unwrap();
-    let mut t = cfg(3);
-    t.scenes = vec![s0.clone()];
-    t.views = (3, 3);
-    t.crop = Some((20, 16));
+    let (mut t, init) = fitted_config(&s0, out.path(), 3);
     t.trunk = anygs2mesh::train::TrunkPass::CachedStream;
     t.keep_target = anygs2mesh::train::KeepTarget::Prior;
-    let init = anygs2mesh::model::network::Network::new(micro(), Device::flex()).unwrap();
-    let init_path = out.path().join("init.safetensors");
-    weights::save(&init, &init_path).unwrap();
-    t.init = Some(init_path);
     // The cached part must be frozen.
     t.scope = anygs2mesh::train::TrainScope::Heads;
     let e = train(&t, &out.path().join("heads"), None, false, &stop).unwrap_err().to_string();

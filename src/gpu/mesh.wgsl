@@ -98,9 +98,16 @@ fn load_field(item: u32, t: u32) {
     }
 }
 
-// After `load_field` and a barrier: whether an observed sign change exists in the field
-// (without one no cube has triangles; the CPU mesher skips such blocks the same way).
-fn field_crosses() -> bool {
+// Loads `item`'s field (every thread of the workgroup calls it) and says, the same for
+// every thread, whether an observed sign change exists in it (without one no cube has
+// triangles; the CPU mesher skips such blocks the same way).
+fn load_crossing_field(item: u32, t: u32) -> bool {
+    if (t == 0u) {
+        atomicStore(&signs, 0u);
+    }
+    workgroupBarrier();
+    load_field(item, t);
+    workgroupBarrier();
     return workgroupUniformLoad(&signs) == 3u;
 }
 
@@ -156,13 +163,7 @@ fn count(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index)
     if (item >= params.items.x) {
         return;
     }
-    if (t == 0u) {
-        atomicStore(&signs, 0u);
-    }
-    workgroupBarrier();
-    load_field(item, t);
-    workgroupBarrier();
-    if (!field_crosses()) {
+    if (!load_crossing_field(item, t)) {
         if (t == 0u) {
             counts[item] = 0u;
         }
@@ -197,13 +198,7 @@ fn emit(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
     if (item >= params.items.x) {
         return;
     }
-    if (t == 0u) {
-        atomicStore(&signs, 0u);
-    }
-    workgroupBarrier();
-    load_field(item, t);
-    workgroupBarrier();
-    if (!field_crosses()) {
+    if (!load_crossing_field(item, t)) {
         return;
     }
     let y = t % 8u;
