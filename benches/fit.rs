@@ -11,11 +11,16 @@
 //! No peer runs beside it: gsplat's PyTorch path rasterizes through a CUDA kernel, so there
 //! is no CPU gsplat trainer to time (see the README).
 //!
+//! `FIT_BENCH_DEVICES=cpu,wgpu` times each case on both devices side by side (`fit
+//! --device`: the compositing and its backward on the wgpu adapter, the rest on the CPU);
+//! `FIT_BENCH_CASES=converged:20000,random_init:20000` picks cases.
+//!
 //! Output: one JSON line per case (also written to `$FIT_BENCH_OUT/ours.json` when set,
 //! with the scenes, cameras and images).
 
 use anygs2mesh::fit::dataset::FitView;
 use anygs2mesh::fit::{FitConfig, Fitter, init};
+use anygs2mesh::gpu::ComputeDevice;
 use anygs2mesh::render::grad::GaussianParams;
 use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
 use rand::SeedableRng;
@@ -55,12 +60,29 @@ fn main() {
     world.colors.extend(room.positions.iter().map(|p| tr.at(*p)));
     world.positions.extend(&room.positions);
     world.triangles.extend(room.triangles.iter().map(|t| t.map(|i| i + base)));
-    let cases: &[(&str, usize)] = if full {
+    let all: &[(&str, usize)] = if full {
         &[("converged", 20_000), ("converged", 50_000), ("converged", 100_000), ("random_init", 20_000), ("random_init", 50_000), ("random_init", 100_000)]
     } else {
         &[("converged", 20_000)]
     };
-    for &(kind, n) in cases {
+    let picked: Vec<(String, usize)> = match std::env::var("FIT_BENCH_CASES") {
+        Ok(list) => list
+            .split(',')
+            .map(|c| {
+                let (k, n) = c.split_once(':').expect("FIT_BENCH_CASES: kind:count,...");
+                (k.to_string(), n.parse().expect("FIT_BENCH_CASES: a count"))
+            })
+            .collect(),
+        Err(_) => all.iter().map(|(k, n)| (k.to_string(), *n)).collect(),
+    };
+    let devices: Vec<ComputeDevice> = std::env::var("FIT_BENCH_DEVICES")
+        .unwrap_or_else(|_| "cpu".into())
+        .split(',')
+        .map(|d| <ComputeDevice as clap::ValueEnum>::from_str(d, true).expect("FIT_BENCH_DEVICES: cpu and/or wgpu"))
+        .collect();
+    // Each case on every device in turn (side by side in one run).
+    let runs: Vec<(&str, usize, ComputeDevice)> = picked.iter().flat_map(|(k, n)| devices.iter().map(move |&d| (k.as_str(), *n, d))).collect();
+    for (kind, n, device) in runs {
         let params = if kind == "converged" {
             // Splats on the surfaces (object and room), as a fitted scene ends up.
             let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(n as u64);
@@ -73,6 +95,7 @@ fn main() {
         // the start is forced by the schedule of a 1000-iteration run being past it.
         let config = FitConfig { iterations: 1_000_000, test_every: 0, max_sh_degree: 3, ..Default::default() };
         let mut fitter = Fitter::new(config, &views, params).unwrap();
+        fitter.set_device(device).unwrap();
         fitter.schedule.sh_every = 1;
         fitter.schedule.densify_from = u32::MAX;
         // Warm-up (allocations, page faults), then the timed steps.
@@ -101,6 +124,7 @@ fn main() {
         let product_ms = 1e3 * tr.elapsed().as_secs_f64() / reps as f64;
         let row = serde_json::json!({
             "scene": kind,
+            "device": format!("{device:?}").to_lowercase(),
             "gaussians": fitter.params.len(),
             "resolution": "256x256",
             "threads": rayon::current_num_threads(),
@@ -115,7 +139,9 @@ fn main() {
         rows.push(row);
         if let Some(d) = &out_dir {
             std::fs::create_dir_all(d).unwrap();
-            anygs2mesh::scene::write_inria_ply(&fitter.scene(), &d.join(format!("scene_{kind}_{n}.ply"))).unwrap();
+            if device == ComputeDevice::Cpu {
+                anygs2mesh::scene::write_inria_ply(&fitter.scene(), &d.join(format!("scene_{kind}_{n}.ply"))).unwrap();
+            }
         }
     }
     if let Some(d) = &out_dir {

@@ -35,7 +35,7 @@ fn fitter(views: &[FitView], iterations: u32) -> Fitter {
 fn fitting_raises_held_out_psnr_and_densifies() {
     let views = small_views(12, 64, false);
     let mut f = fitter(&views, 600);
-    let before = f.evaluate(&views);
+    let before = f.evaluate(&views).unwrap();
     let n0 = f.params.len();
     let mut densified = 0;
     while !f.done() {
@@ -44,7 +44,7 @@ fn fitting_raises_held_out_psnr_and_densifies() {
             densified += d.cloned + d.split;
         }
     }
-    let after = f.evaluate(&views);
+    let after = f.evaluate(&views).unwrap();
     eprintln!(
         "held-out PSNR {:.2} -> {:.2} dB, SSIM {:.3} -> {:.3}, Gaussians {n0} -> {}, {densified} cloned/split",
         before.mean_psnr,

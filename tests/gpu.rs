@@ -338,6 +338,18 @@ fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
     assert!(!d.join("none.ply").exists());
     let rel = (a.triangles.len() as f64 - b.triangles.len() as f64).abs() / a.triangles.len() as f64;
     assert!(a.triangles.len() > 1000 && rel < 1e-3, "triangles {} (cpu) vs {} (wgpu)", a.triangles.len(), b.triangles.len());
+    // `fit --device wgpu`: names the adapter, records the device in its report.
+    let photo = d.join("photo");
+    run(&["photo-scene", "--mesh", "sample", "-o", photo.to_str().unwrap(), "--views", "4", "--resolution", "32x32", "--render-only"]);
+    let fitted = d.join("fitted.ply");
+    let images = photo.join("images");
+    let cams = photo.join("cameras.json");
+    let err =
+        run(&["fit", images.to_str().unwrap(), "--cameras", cams.to_str().unwrap(), "-o", fitted.to_str().unwrap(), "--iterations", "20", "--device", "wgpu"]);
+    assert!(err.contains("device: wgpu on "), "the adapter is named: {err}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(d.join("fitted.fit.json")).unwrap()).unwrap();
+    assert_eq!(report["device"], "wgpu", "{report}");
+    assert_eq!(report["iterations"], 20);
 }
 
 /// Every block mesh of `gpu` equals the CPU mesher's of the same volume: the same blocks,
@@ -459,4 +471,175 @@ fn compare_exact(a: &Tsdf, b: &Tsdf, view: usize) {
         let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
         assert!(x.sdf == y.sdf && x.weight == y.weight && x.color == y.color && x.color_weight == y.color_weight, "view {view}: block {k} differs");
     }
+}
+
+// ---- The differentiable render's compositing and its backward (fit --device wgpu) ----
+
+/// Largest absolute difference of two gradient arrays, and the largest magnitude of the
+/// CPU's (so a check against zeros cannot pass).
+fn grad_gap(name: &str, gpu: &[f32], cpu: &[f32], rel: f32) {
+    assert_eq!(gpu.len(), cpu.len(), "{name}: length");
+    let worst = gpu.iter().zip(cpu).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let scale = cpu.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    eprintln!("{name}: max |gpu - cpu| {worst:.3e}, max |cpu| {scale:.3e}");
+    assert!(scale > 0.0, "{name}: the CPU's gradient is all zeros");
+    assert!(worst.is_finite() && worst <= rel * scale, "{name}: {worst:e} > {rel:e} x {scale:e}");
+}
+
+fn all_grads(g: &anygs2mesh::render::grad::Gradients<f32>) -> Vec<(&'static str, Vec<f32>)> {
+    let flat2 = |v: &[[f32; 2]]| v.iter().flatten().copied().collect::<Vec<_>>();
+    let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<_>>();
+    vec![
+        ("mean2d", flat2(&g.mean2d)),
+        ("conic", flat3(&g.conic)),
+        ("weight", g.weight.clone()),
+        ("means", flat3(&g.params.means)),
+        ("log_scales", flat3(&g.params.log_scales)),
+        ("quats", g.params.quats.iter().flatten().copied().collect()),
+        ("opacity_logits", g.params.opacity_logits.clone()),
+        ("sh", flat3(&g.params.sh)),
+    ]
+}
+
+/// Random Gaussians in front of a camera at z = -2 (some behind it, some translucent, some
+/// opaque enough to stop the transmittance), SH degree 3.
+fn random_gaussians(n: usize, seed: u64) -> anygs2mesh::render::grad::GaussianParams<f32> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(seed);
+    let mut p = anygs2mesh::render::grad::GaussianParams::<f32>::zeros(0);
+    for i in 0..n {
+        p.means.push([rng.random_range(-1.3..1.3), rng.random_range(-1.0..1.0), rng.random_range(-2.5..3.0)]);
+        p.log_scales.push(std::array::from_fn(|_| rng.random_range(-4.0f32..-1.8)));
+        p.quats.push(std::array::from_fn(|_| rng.random_range(-1.0..1.0)));
+        p.opacity_logits.push(if i % 3 == 0 { rng.random_range(2.0..6.0) } else { rng.random_range(-3.0..1.0) });
+        for _ in 0..anygs2mesh::render::grad::SH_STORED {
+            p.sh.push(std::array::from_fn(|_| rng.random_range(-0.6..0.6)));
+        }
+    }
+    p
+}
+
+#[test]
+fn differentiable_compositing_and_its_backward_on_the_gpu_equal_the_cpu() {
+    use anygs2mesh::gpu::GpuTileRaster;
+    use anygs2mesh::render::grad::{self, GradSettings};
+    use rand::{Rng, SeedableRng};
+    let raster = GpuTileRaster::new(gpu()).unwrap();
+    let params = random_gaussians(4000, 7);
+    // 150 x 90: partial tiles on the right and bottom edges.
+    let cam = Camera::from_cam_to_world("grad".into(), 150, 90, [120.0, 120.0, 74.0, 46.0], Mat3::IDENTITY, Vec3::new(0.03, -0.02, -2.0));
+    let settings = GradSettings { render: RenderSettings { background: [0.2, 0.5, 0.7], ..Default::default() }, ..Default::default() };
+    let cpu = grad::forward(&params, &cam, &settings);
+    let gpu_fwd = grad::forward_with(&params, &cam, &settings, &raster).unwrap();
+    let npx = (cam.width * cam.height) as usize;
+    assert!(cpu.intersections() > 20 * npx / 256, "a busy image: {} intersections", cpu.intersections());
+    let stopped = cpu.final_transmittance().iter().filter(|&&t| t < 0.05).count();
+    assert!(stopped > npx / 20, "some pixels reach the transmittance stop: {stopped}");
+    let rgb_max = cpu.rgb.iter().zip(&gpu_fwd.rgb).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let t_max = cpu.final_transmittance().iter().zip(gpu_fwd.final_transmittance()).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let last_off = cpu.last_contributor().iter().zip(gpu_fwd.last_contributor()).filter(|(a, b)| a != b).count();
+    eprintln!("forward: rgb max diff {rgb_max:.2e}, final T max diff {t_max:.2e}, last contributor differs on {last_off} of {npx} pixels");
+    assert!(rgb_max < 1e-4 && t_max < 1e-4, "rgb {rgb_max}, T {t_max}");
+    assert!(last_off * 1000 <= npx, "last contributor differs on {last_off} pixels");
+    // The backward from the same forward (the CPU's), so only the backward is compared.
+    let mut rng = rand_pcg::Pcg64Mcg::seed_from_u64(9);
+    let v_rgb: Vec<f32> = (0..3 * npx).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let v_alpha: Vec<f32> = (0..npx).map(|_| rng.random_range(-1.0..1.0)).collect();
+    for alpha in [None, Some(v_alpha.as_slice())] {
+        let a = grad::backward(&params, &cpu, &v_rgb, alpha);
+        let b = grad::backward_with(&params, &cpu, &v_rgb, alpha, &raster).unwrap();
+        for ((name, x), (_, y)) in all_grads(&b).into_iter().zip(all_grads(&a)) {
+            grad_gap(&format!("{name} (alpha gradient: {})", alpha.is_some()), &x, &y, 2e-4);
+        }
+        // Deterministic on the device.
+        let again = grad::backward_with(&params, &cpu, &v_rgb, alpha, &raster).unwrap();
+        assert_eq!(again.params, b.params, "the GPU's gradients repeat bit for bit");
+    }
+}
+
+#[test]
+fn gpu_gradients_match_gsplat_on_the_reference_cases() {
+    use anygs2mesh::gpu::GpuTileRaster;
+    use anygs2mesh::render::grad::{self, GradSettings, SplatExtent, ViewDirGradient};
+    let raster = GpuTileRaster::new(gpu()).unwrap();
+    for case in ["tiny_case", "basic_case"] {
+        let t = common::read_safetensors(&common::data_dir().join("golden/grads").join(format!("{case}_grads.safetensors")));
+        let params = common::golden_params(&t);
+        // The reference's conventions: constant view direction, three-sigma tiles.
+        let settings =
+            GradSettings { render: RenderSettings::default(), sh_degree: 3, view_dir: ViewDirGradient::Detached, extent: SplatExtent::ThreeSigmaTiles };
+        let cam = common::golden_camera();
+        let fwd = grad::forward_with(&params, &cam, &settings, &raster).unwrap();
+        let npx = 82 * 123;
+        let img = &t["out_img"].data;
+        let ours: Vec<f32> = (0..npx).flat_map(|p| [fwd.rgb[3 * p], fwd.rgb[3 * p + 1], fwd.rgb[3 * p + 2], fwd.alpha[p]]).collect();
+        let worst = ours.iter().zip(img).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        eprintln!("{case} out_img: max diff {worst:.2e}");
+        assert!(worst < 1e-5, "{case}: image differs by {worst}");
+        let v = &t["v_out_img"].data;
+        let v_rgb: Vec<f32> = (0..npx).flat_map(|p| [v[4 * p], v[4 * p + 1], v[4 * p + 2]]).collect();
+        let v_alpha: Vec<f32> = (0..npx).map(|p| v[4 * p + 3]).collect();
+        let g = grad::backward_with(&params, &fwd, &v_rgb, Some(&v_alpha), &raster).unwrap();
+        let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<_>>();
+        // gsplat's own values, with the CPU path's absolute tolerances (tests/gradients.rs).
+        for (name, ours, key, atol) in [
+            ("v_xy", g.mean2d.iter().flatten().copied().collect::<Vec<_>>(), "v_xy", 1e-6f32),
+            ("v_conics", flat(&g.conic), "v_conics", 1e-5),
+            ("v_means", flat(&g.params.means), "v_means", 1e-5),
+            ("v_scales", flat(&g.params.log_scales), "v_scales", 1e-5),
+            ("v_quats", g.params.quats.iter().flatten().copied().collect(), "v_quats", 1e-5),
+            ("v_opacities", g.params.opacity_logits.clone(), "v_opacities", 1e-5),
+            ("v_coeffs", flat(&g.params.sh), "v_coeffs", 1e-5),
+        ] {
+            let r = &t[key].data;
+            let worst = ours.iter().zip(r).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            let scale = r.iter().map(|v| v.abs()).fold(0f32, f32::max);
+            eprintln!("{case} {name}: max diff {worst:.2e} (max |ref| {scale:.2e})");
+            assert!(ours.len() == r.len() && scale > 0.0 && worst <= atol, "{case} {name}: {worst:e} > {atol:e}");
+        }
+    }
+}
+
+#[test]
+fn fitting_on_the_gpu_follows_the_cpu_step_for_step() {
+    use anygs2mesh::fit::dataset::FitView;
+    use anygs2mesh::fit::{FitConfig, Fitter, init};
+    use anygs2mesh::gpu::ComputeDevice;
+    use anygs2mesh::synth::photo::{self, PhotoSpec, Surface};
+    let _ = gpu();
+    let mut object = sample_scene().ground_truth(48);
+    photo::normalize_mesh(&mut object);
+    let (texture, _) = photo::scene_textures(11);
+    let surfaces = [Surface { mesh: &object, texture, specular: 0.3, is_object: true }];
+    let views: Vec<FitView> = photo::photo_cameras(&PhotoSpec { views: 8, width: 56, height: 48, ..Default::default() })
+        .into_iter()
+        .map(|camera| {
+            let v = photo::render_view(&surfaces, &camera);
+            FitView { camera, image: v.rgb, path: Default::default() }
+        })
+        .collect();
+    let points = init::random_frustum_points(&views, 2000, 5);
+    let config = FitConfig { iterations: 40, test_every: 4, seed: 3, ..Default::default() };
+    let start = init::gaussians_from_points(&points);
+    let mut cpu = Fitter::new(config.clone(), &views, start.clone()).unwrap();
+    let mut wgpu = Fitter::new(config, &views, start.clone()).unwrap();
+    wgpu.set_device(ComputeDevice::Wgpu).unwrap();
+    assert_eq!(wgpu.device(), ComputeDevice::Wgpu);
+    let mut worst = 0f32;
+    while !cpu.done() {
+        let (a, b) = (cpu.step(&views).unwrap(), wgpu.step(&views).unwrap());
+        worst = worst.max((a.loss - b.loss).abs() / a.loss);
+    }
+    let moved = cpu.params.means.iter().zip(&start.means).filter(|(m, p)| (glam::Vec3::from_array(**m) - glam::Vec3::from_array(**p)).length() > 1e-5).count();
+    let gap =
+        cpu.params.means.iter().zip(&wgpu.params.means).map(|(a, b)| (glam::Vec3::from_array(*a) - glam::Vec3::from_array(*b)).length()).fold(0f32, f32::max);
+    let (sa, sb) = (cpu.evaluate(&views).unwrap(), wgpu.evaluate(&views).unwrap());
+    eprintln!(
+        "40 steps: loss differs by at most {worst:.2e} (relative); {moved} means moved; mean positions differ by {gap:.2e}; held-out PSNR {:.3} vs {:.3}",
+        sa.mean_psnr, sb.mean_psnr
+    );
+    assert!(moved > points.len() / 4, "the fit moved the Gaussians ({moved})");
+    assert!(worst < 1e-3, "loss differs by {worst}");
+    assert!(gap < 1e-3, "positions differ by {gap}");
+    assert!((sa.mean_psnr - sb.mean_psnr).abs() < 0.05, "PSNR {} vs {}", sa.mean_psnr, sb.mean_psnr);
 }

@@ -10,22 +10,6 @@ use anygs2mesh::render::{RenderSettings, render};
 use glam::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
 
-fn golden_camera() -> Camera {
-    Camera::from_cam_to_world("golden".into(), 123, 82, [61.5, 61.5, 61.5, 41.0], Mat3::IDENTITY, Vec3::new(0.123, 0.456, -8.0))
-}
-
-fn params_from(t: &std::collections::HashMap<String, common::Tensor>) -> GaussianParams<f32> {
-    let n = t["means"].shape[0];
-    let v3 = |k: &str, i: usize| -> [f32; 3] { t[k].data[3 * i..3 * i + 3].try_into().unwrap() };
-    GaussianParams {
-        means: (0..n).map(|i| v3("means", i)).collect(),
-        log_scales: (0..n).map(|i| v3("scales", i)).collect(),
-        quats: (0..n).map(|i| t["quats"].data[4 * i..4 * i + 4].try_into().unwrap()).collect(),
-        opacity_logits: t["opacities"].data.clone(),
-        sh: t["coeffs"].data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
-    }
-}
-
 /// Largest absolute difference, and the largest reference magnitude (to show the check
 /// is not trivially satisfied by zeros).
 fn compare(name: &str, ours: &[f32], reference: &[f32], atol: f32) {
@@ -39,11 +23,11 @@ fn compare(name: &str, ours: &[f32], reference: &[f32], atol: f32) {
 
 fn check_golden(case: &str) {
     let t = common::read_safetensors(&common::data_dir().join("golden/grads").join(format!("{case}_grads.safetensors")));
-    let params = params_from(&t);
+    let params = common::golden_params(&t);
     let n = params.len();
     // The reference comes from an early gsplat: constant view direction, three-sigma tiles.
     let settings = GradSettings { render: RenderSettings::default(), sh_degree: 3, view_dir: ViewDirGradient::Detached, extent: SplatExtent::ThreeSigmaTiles };
-    let cam = golden_camera();
+    let cam = common::golden_camera();
     let fwd = grad::forward(&params, &cam, &settings);
     assert_eq!(fwd.splats.len(), n, "{case}: every Gaussian is visible");
     // Forward: the image gsplat rendered.

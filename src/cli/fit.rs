@@ -5,6 +5,7 @@ use anygs2mesh::camera::{Camera, load_cameras, write_cameras_json};
 use anygs2mesh::fit::dataset::{FitView, load_views};
 use anygs2mesh::fit::{self, FitConfig, Fitter, StepReport, init};
 use anygs2mesh::fusion::{read_mesh, write_mesh};
+use anygs2mesh::gpu::ComputeDevice;
 use anygs2mesh::render::grad::GaussianParams;
 use anygs2mesh::render::write_npy_f32;
 use anygs2mesh::scene::{LoadOptions, load_scene, write_inria_ply};
@@ -42,6 +43,12 @@ pub struct TrainOptions {
     /// Random initial points when there is neither --init nor COLMAP points3D.
     #[arg(long, default_value_t = 20_000)]
     pub init_points: usize,
+    /// Where the render's compositing and its backward run (the per-pixel work of a step):
+    /// `wgpu` on the wgpu adapter (`WGPU_ADAPTER_NAME` picks one; Mesa's lavapipe on a
+    /// machine without a GPU), gradients equal to the CPU's up to float rounding;
+    /// projection, loss and optimiser stay on the CPU. A checkpoint resumes on either.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: ComputeDevice,
     /// Save a checkpoint every N iterations (and on Ctrl-C); a rerun resumes from it.
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: u32,
@@ -213,6 +220,10 @@ impl LivePublisher {
 fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &TrainOptions, out: &Path) -> Result<()> {
     let config = fit_config(t)?;
     let mut fitter = Fitter::new(config, views, init)?;
+    fitter.set_device(t.device)?;
+    if t.device == ComputeDevice::Wgpu {
+        eprintln!("device: wgpu on {}", anygs2mesh::gpu::GpuContext::shared()?.describe());
+    }
     let ck = checkpoint_path(out);
     if ck.is_file() {
         fitter.load_checkpoint(&ck, views.len()).with_context(|| format!("resuming from {}", ck.display()))?;
@@ -300,11 +311,11 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
     bar.finish_and_clear();
     let done_its = (fitter.iteration - start_it).max(1) as f64;
     let train_s = start.elapsed().as_secs_f64();
-    let pruned = fitter.prune_to_max(views);
+    let pruned = fitter.prune_to_max(views)?;
     if pruned > 0 {
         eprintln!("importance pruning removed {pruned} Gaussians (kept {})", fitter.params.len());
     }
-    let scores = fitter.evaluate(views);
+    let scores = fitter.evaluate(views)?;
     let scene = fitter.scene();
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -321,6 +332,7 @@ fn train(views: &[FitView], init: GaussianParams<f32>, init_desc: &str, t: &Trai
         "seconds_per_iteration": {"forward": times[0] / done_its, "loss": times[1] / done_its, "backward": times[2] / done_its, "optimiser_density": times[3] / done_its},
         "config": fitter.config,
         "init": init_desc,
+        "device": match t.device { ComputeDevice::Cpu => "cpu", ComputeDevice::Wgpu => "wgpu" },
     });
     anygs2mesh::error::write_atomic(&report_path(out), serde_json::to_string_pretty(&report)?.as_bytes())?;
     if let Some(l) = live.as_mut() {

@@ -153,6 +153,8 @@ pub struct Fitter {
     /// Indices of the training views (the rest are held out).
     pub train: Vec<usize>,
     pub test: Vec<usize>,
+    /// Where the per-pixel compositing and its backward run (`None`: the CPU).
+    raster: Option<crate::gpu::GpuTileRaster>,
 }
 
 /// Splits view indices into train and held-out test views.
@@ -191,7 +193,45 @@ impl Fitter {
             extent: radius * 1.1,
             train,
             test,
+            raster: None,
         })
+    }
+
+    /// Runs the render's compositing and its backward on `device` from now on (projection,
+    /// binning, the loss and the optimiser stay on the CPU). `Wgpu` fails when no adapter
+    /// opens or the shaders do not compile; the GPU's gradients equal the CPU's up to float
+    /// rounding, so a checkpoint resumes on either device.
+    pub fn set_device(&mut self, device: crate::gpu::ComputeDevice) -> Result<()> {
+        self.raster = match device {
+            crate::gpu::ComputeDevice::Cpu => None,
+            crate::gpu::ComputeDevice::Wgpu => {
+                let ctx = crate::gpu::GpuContext::shared()?;
+                tracing::info!("fitting on the GPU: {}", ctx.describe());
+                Some(crate::gpu::GpuTileRaster::new(ctx)?)
+            }
+        };
+        Ok(())
+    }
+
+    /// The device the compositing runs on.
+    pub fn device(&self) -> crate::gpu::ComputeDevice {
+        if self.raster.is_some() { crate::gpu::ComputeDevice::Wgpu } else { crate::gpu::ComputeDevice::Cpu }
+    }
+
+    /// The differentiable forward render on the fitter's device.
+    fn render(&self, camera: &crate::camera::Camera, settings: &GradSettings) -> Result<grad::Forward<f32>> {
+        match &self.raster {
+            None => Ok(grad::forward(&self.params, camera, settings)),
+            Some(r) => grad::forward_with(&self.params, camera, settings, r),
+        }
+    }
+
+    /// The backward of [`Fitter::render`] on the fitter's device.
+    fn render_backward(&self, fwd: &grad::Forward<f32>, v_rgb: &[f32]) -> Result<grad::Gradients<f32>> {
+        match &self.raster {
+            None => Ok(grad::backward(&self.params, fwd, v_rgb, None)),
+            Some(r) => grad::backward_with(&self.params, fwd, v_rgb, None, r),
+        }
     }
 
     /// SH degree in use at the current iteration.
@@ -248,7 +288,7 @@ impl Fitter {
         let sh_degree = self.sh_degree();
         let settings = self.settings(sh_degree);
         let t0 = Instant::now();
-        let fwd = grad::forward(&self.params, &view.camera, &settings);
+        let fwd = self.render(&view.camera, &settings)?;
         let t1 = Instant::now();
         let loss = loss::photometric_loss(&fwd.rgb, &view.image, w as usize, h as usize, self.config.lambda_dssim);
         if !loss.total.is_finite() {
@@ -256,7 +296,7 @@ impl Fitter {
         }
         let psnr = loss::psnr(&fwd.rgb, &view.image);
         let t2 = Instant::now();
-        let g = grad::backward(&self.params, &fwd, &loss.grad, None);
+        let g = self.render_backward(&fwd, &loss.grad)?;
         drop(fwd);
         let t3 = Instant::now();
         let sch = self.schedule;
@@ -302,39 +342,39 @@ impl Fitter {
 
     /// Each Gaussian's total blend weight over the training views (how much of the
     /// images it makes): the importance used to prune to a target count.
-    pub fn importance(&self, views: &[FitView]) -> Vec<f32> {
+    pub fn importance(&self, views: &[FitView]) -> Result<Vec<f32>> {
         let settings = self.settings(self.sh_degree());
         let mut total = vec![0f32; self.params.len()];
         for &i in &self.train {
             let v = &views[i];
-            let fwd = grad::forward(&self.params, &v.camera, &settings);
+            let fwd = self.render(&v.camera, &settings)?;
             let zero = vec![0f32; fwd.rgb.len()];
-            let g = grad::backward(&self.params, &fwd, &zero, None);
+            let g = self.render_backward(&fwd, &zero)?;
             for (t, w) in total.iter_mut().zip(&g.weight) {
                 *t += w;
             }
         }
-        total
+        Ok(total)
     }
 
     /// Prunes to `max_gaussians` by importance, if over it. Returns how many were removed.
-    pub fn prune_to_max(&mut self, views: &[FitView]) -> usize {
-        match self.config.max_gaussians {
+    pub fn prune_to_max(&mut self, views: &[FitView]) -> Result<usize> {
+        Ok(match self.config.max_gaussians {
             Some(m) if self.params.len() > m => {
-                let imp = self.importance(views);
+                let imp = self.importance(views)?;
                 density::prune_to_count(&mut self.params, &mut self.adam, &imp, m)
             }
             _ => 0,
-        }
+        })
     }
 
     /// PSNR and SSIM of the held-out views.
-    pub fn evaluate(&self, views: &[FitView]) -> TestScores {
+    pub fn evaluate(&self, views: &[FitView]) -> Result<TestScores> {
         let settings = self.settings(self.sh_degree());
         let mut s = TestScores::default();
         for &i in &self.test {
             let v = &views[i];
-            let fwd = grad::forward(&self.params, &v.camera, &settings);
+            let fwd = self.render(&v.camera, &settings)?;
             let rgb: Vec<f32> = fwd.rgb.iter().map(|x| x.clamp(0.0, 1.0)).collect();
             s.views.push(v.camera.name.clone());
             s.psnr.push(loss::psnr(&rgb, &v.image));
@@ -343,7 +383,7 @@ impl Fitter {
         let n = s.psnr.len().max(1) as f32;
         s.mean_psnr = s.psnr.iter().sum::<f32>() / n;
         s.mean_ssim = s.ssim.iter().sum::<f32>() / n;
-        s
+        Ok(s)
     }
 
     /// The current Gaussians as a scene (SH up to the degree in use).

@@ -18,17 +18,21 @@
 //! - [`GpuMesher`]: marching cubes over the dirty blocks, reading the GPU's voxel pool;
 //!   only triangles come back, in the CPU mesher's order, and the incremental mesh
 //!   (per-block meshes, welding, deltas) stays on the CPU.
+//! - [`GpuTileRaster`]: the differentiable render's compositing and its backward for
+//!   `fit` (projection, binning and the per-Gaussian sums stay on the CPU).
 //!
 //! Both give the CPU's results up to float rounding; `tests/gpu.rs` checks it on every
 //! machine (the test command installs lavapipe).
 
 mod context;
+mod grad;
 mod integrate;
 mod mesh;
 mod rasterize;
 mod stages;
 
 pub use context::{GpuContext, adapters};
+pub use grad::GpuTileRaster;
 pub use integrate::{GpuIntegrator, ReadBack};
 pub use mesh::GpuMesher;
 pub use rasterize::{GpuRasterizer, GpuRenderTimings, GpuScene};

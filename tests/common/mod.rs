@@ -61,3 +61,21 @@ pub fn micro_config() -> anygs2mesh::model::ModelConfig {
     c.shdr.fusion_channels = vec![8, 8];
     c
 }
+
+/// The camera of brush's gradient reference cases (`golden/grads`): 123x82, at z = -8.
+pub fn golden_camera() -> anygs2mesh::camera::Camera {
+    anygs2mesh::camera::Camera::from_cam_to_world("golden".into(), 123, 82, [61.5, 61.5, 61.5, 41.0], glam::Mat3::IDENTITY, glam::Vec3::new(0.123, 0.456, -8.0))
+}
+
+/// The raw Gaussians of a gradient reference case.
+pub fn golden_params(t: &HashMap<String, Tensor>) -> anygs2mesh::render::grad::GaussianParams<f32> {
+    let n = t["means"].shape[0];
+    let v3 = |k: &str, i: usize| -> [f32; 3] { t[k].data[3 * i..3 * i + 3].try_into().unwrap() };
+    anygs2mesh::render::grad::GaussianParams {
+        means: (0..n).map(|i| v3("means", i)).collect(),
+        log_scales: (0..n).map(|i| v3("scales", i)).collect(),
+        quats: (0..n).map(|i| t["quats"].data[4 * i..4 * i + 4].try_into().unwrap()).collect(),
+        opacity_logits: t["opacities"].data.clone(),
+        sh: t["coeffs"].data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+    }
+}

@@ -21,9 +21,11 @@ mod project;
 mod raster;
 
 pub use project::Projected;
+pub use raster::{Composited, Grad2d, TileBins};
 
 use crate::camera::Camera;
-use crate::render::RenderSettings;
+use crate::error::{Error, Result};
+use crate::render::{RenderSettings, TILE};
 use crate::scene::{GaussianScene, sh};
 use rayon::prelude::*;
 
@@ -283,6 +285,21 @@ impl<F> Forward<F> {
     pub fn intersections(&self) -> usize {
         self.bins.items.len()
     }
+
+    /// The tile lists composited.
+    pub fn bins(&self) -> &TileBins {
+        &self.bins
+    }
+
+    /// Per pixel (`H x W`): the transmittance after the last contributor.
+    pub fn final_transmittance(&self) -> &[F] {
+        &self.final_t
+    }
+
+    /// Per pixel (`H x W`): one past the tile-list position of its last contributor.
+    pub fn last_contributor(&self) -> &[u32] {
+        &self.last
+    }
 }
 
 /// Gradients of a scalar loss with respect to the parameters, plus per-Gaussian screen
@@ -301,25 +318,101 @@ pub struct Gradients<F> {
     pub radius: Vec<F>,
 }
 
+/// The per-pixel half of the differentiable render, which another device may run:
+/// compositing the binned splats and its backward (one [`Grad2d`] per intersection).
+/// Projection, binning, the per-Gaussian sums and the projection's backward stay on the
+/// CPU ([`forward_with`], [`backward_with`]). An implementation gives the CPU's results up
+/// to float rounding (the GPU's: `crate::gpu::GpuTileRaster`).
+pub trait TileRaster {
+    /// Composites `splats` (binned by `bins`) into a `width x height` image.
+    fn composite(&self, splats: &[Projected<f32>], bins: &TileBins, width: u32, height: u32, s: &RenderSettings) -> Result<Composited<f32>>;
+
+    /// The backward of [`TileRaster::composite`] from its `final_t` and `last`: `v_rgb` is
+    /// dL/d(rgb) (`H x W x 3`), `v_alpha` dL/d(alpha) (`H x W`) if the loss reads alpha.
+    #[allow(clippy::too_many_arguments)]
+    fn composite_backward(
+        &self,
+        splats: &[Projected<f32>],
+        bins: &TileBins,
+        final_t: &[f32],
+        last: &[u32],
+        width: u32,
+        height: u32,
+        s: &RenderSettings,
+        v_rgb: &[f32],
+        v_alpha: Option<&[f32]>,
+    ) -> Result<Vec<Grad2d<f32>>>;
+}
+
 /// Renders RGB and alpha of `params` from `cam`.
 pub fn forward<F: Real>(params: &GaussianParams<F>, cam: &Camera, settings: &GradSettings) -> Forward<F> {
     let camera = CameraF::new(cam);
     let splats = project::project_all(params, &camera, settings);
-    let (rgb, alpha, bins, final_t, last) = raster::rasterize(&splats, &camera, &settings.render);
-    Forward { width: cam.width, height: cam.height, rgb, alpha, splats, bins, final_t, last, camera, settings: *settings }
+    let bins = raster::bin(&splats, cam.width.div_ceil(TILE), cam.height.div_ceil(TILE));
+    let c = raster::composite(&splats, &bins, &camera, &settings.render);
+    Forward { width: cam.width, height: cam.height, rgb: c.rgb, alpha: c.alpha, splats, bins, final_t: c.final_t, last: c.last, camera, settings: *settings }
 }
 
-/// The backward pass: `v_rgb` is dL/d(rgb) (`H x W x 3`), `v_alpha` dL/d(alpha) (`H x W`)
-/// if the loss reads alpha.
-pub fn backward<F: Real>(params: &GaussianParams<F>, fwd: &Forward<F>, v_rgb: &[F], v_alpha: Option<&[F]>) -> Gradients<F> {
+/// [`forward`] with the compositing on `raster` (a GPU); projection and binning on the CPU.
+pub fn forward_with(params: &GaussianParams<f32>, cam: &Camera, settings: &GradSettings, raster: &dyn TileRaster) -> Result<Forward<f32>> {
+    let camera = CameraF::new(cam);
+    let splats = project::project_all(params, &camera, settings);
+    let bins = raster::bin(&splats, cam.width.div_ceil(TILE), cam.height.div_ceil(TILE));
+    let c = raster.composite(&splats, &bins, cam.width, cam.height, &settings.render)?;
+    let npx = (cam.width * cam.height) as usize;
+    if c.rgb.len() != 3 * npx || c.alpha.len() != npx || c.final_t.len() != npx || c.last.len() != npx {
+        return Err(Error::Gpu(format!("the compositing of '{}' returned planes of the wrong size", cam.name)));
+    }
+    Ok(Forward {
+        width: cam.width,
+        height: cam.height,
+        rgb: c.rgb,
+        alpha: c.alpha,
+        splats,
+        bins,
+        final_t: c.final_t,
+        last: c.last,
+        camera,
+        settings: *settings,
+    })
+}
+
+fn check_upstream<F>(fwd: &Forward<F>, v_rgb: &[F], v_alpha: Option<&[F]>) {
     let npx = (fwd.width * fwd.height) as usize;
     assert_eq!(v_rgb.len(), npx * 3, "v_rgb must be H x W x 3");
     if let Some(a) = v_alpha {
         assert_eq!(a.len(), npx, "v_alpha must be H x W");
     }
+}
+
+/// The backward pass: `v_rgb` is dL/d(rgb) (`H x W x 3`), `v_alpha` dL/d(alpha) (`H x W`)
+/// if the loss reads alpha.
+pub fn backward<F: Real>(params: &GaussianParams<F>, fwd: &Forward<F>, v_rgb: &[F], v_alpha: Option<&[F]>) -> Gradients<F> {
+    check_upstream(fwd, v_rgb, v_alpha);
     let slots = raster::rasterize_backward(&fwd.splats, &fwd.bins, &fwd.final_t, &fwd.last, &fwd.camera, &fwd.settings.render, v_rgb, v_alpha);
-    // Per-splat sums in list order (deterministic whatever the thread count).
-    let mut g2 = vec![raster::Grad2d::<F>::default(); fwd.splats.len()];
+    gradients_from_slots(params, fwd, &slots)
+}
+
+/// [`backward`] with the compositing's backward on `raster` (any forward, CPU or not).
+pub fn backward_with(
+    params: &GaussianParams<f32>,
+    fwd: &Forward<f32>,
+    v_rgb: &[f32],
+    v_alpha: Option<&[f32]>,
+    raster: &dyn TileRaster,
+) -> Result<Gradients<f32>> {
+    check_upstream(fwd, v_rgb, v_alpha);
+    let slots = raster.composite_backward(&fwd.splats, &fwd.bins, &fwd.final_t, &fwd.last, fwd.width, fwd.height, &fwd.settings.render, v_rgb, v_alpha)?;
+    if slots.len() != fwd.bins.items.len() {
+        return Err(Error::Gpu(format!("the compositing's backward returned {} slots for {} intersections", slots.len(), fwd.bins.items.len())));
+    }
+    Ok(gradients_from_slots(params, fwd, &slots))
+}
+
+/// Sums the per-intersection slots per splat (in list order: deterministic whatever the
+/// thread count) and back-propagates through the projection.
+fn gradients_from_slots<F: Real>(params: &GaussianParams<F>, fwd: &Forward<F>, slots: &[Grad2d<F>]) -> Gradients<F> {
+    let mut g2 = vec![Grad2d::<F>::default(); fwd.splats.len()];
     for (slot, &s) in slots.iter().zip(&fwd.bins.items) {
         g2[s as usize].add(slot);
     }

@@ -10,15 +10,18 @@ use rayon::prelude::*;
 
 const PX: usize = (TILE * TILE) as usize;
 
-/// Per-tile lists (front to back) and the tile-grid width.
-pub(super) struct TileBins {
+/// Per-tile lists of splats, front to back, in CSR form.
+#[derive(Debug, Clone)]
+pub struct TileBins {
+    /// Tile `t` (row-major, `tiles_x` per row) is `items[offsets[t]..offsets[t + 1]]`.
     pub offsets: Vec<u32>,
+    /// Positions in the projected-splat list, one per Gaussian-tile intersection.
     pub items: Vec<u32>,
     pub tiles_x: u32,
 }
 
 /// The product rasterizer's binning: same depth order (z rounded to f32, then index).
-fn bin<F: Real>(splats: &[Projected<F>], tiles_x: u32, tiles_y: u32) -> TileBins {
+pub(super) fn bin<F: Real>(splats: &[Projected<F>], tiles_x: u32, tiles_y: u32) -> TileBins {
     use crate::render::rasterize::{bin_by_depth, depth_key};
     let b = bin_by_depth(splats.len(), tiles_x, tiles_y, |i| depth_key(splats[i].z.f64() as f32, splats[i].index), |i| splats[i].tiles);
     TileBins { offsets: b.offsets, items: b.items, tiles_x }
@@ -80,15 +83,21 @@ fn for_each_pixel<F: Real>(sp: &Projected<F>, x0: u32, y0: u32, x1: u32, y1: u32
     }
 }
 
-type Rasterized<F> = (Vec<F>, Vec<F>, TileBins, Vec<F>, Vec<u32>);
+/// What compositing gives: RGB (+ background, `H x W x 3`), alpha (`H x W`), and what the
+/// backward needs per pixel: the final transmittance and one past the tile-list position
+/// of the last contributor (0: none).
+#[derive(Debug, Clone, Default)]
+pub struct Composited<F> {
+    pub rgb: Vec<F>,
+    pub alpha: Vec<F>,
+    pub final_t: Vec<F>,
+    pub last: Vec<u32>,
+}
 
-/// Composites RGB (+ background) and alpha; also returns the bins, the final
-/// transmittance and the last contributor per pixel.
-pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &RenderSettings) -> Rasterized<F> {
+/// Composites RGB (+ background) and alpha of the binned splats.
+pub(super) fn composite<F: Real>(splats: &[Projected<F>], bins: &TileBins, cam: &CameraF<F>, s: &RenderSettings) -> Composited<F> {
     let (w, h) = (cam.width, cam.height);
-    let tiles_x = w.div_ceil(TILE);
-    let tiles_y = h.div_ceil(TILE);
-    let bins = bin(splats, tiles_x, tiles_y);
+    let tiles_x = bins.tiles_x;
     let npx = (w * h) as usize;
     let mut rgb = vec![F::zero(); npx * 3];
     let mut alpha = vec![F::zero(); npx];
@@ -162,12 +171,12 @@ pub(super) fn rasterize<F: Real>(splats: &[Projected<F>], cam: &CameraF<F>, s: &
             }
         },
     );
-    (rgb, alpha, bins, final_t, last)
+    Composited { rgb, alpha, final_t, last }
 }
 
 /// Gradients of one splat's screen quantities (per intersection, then summed).
-#[derive(Debug, Clone, Copy, Default)]
-pub(crate) struct Grad2d<F> {
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Grad2d<F> {
     pub mean: [F; 2],
     pub conic: [F; 3],
     pub color: [F; 3],
@@ -177,11 +186,12 @@ pub(crate) struct Grad2d<F> {
 }
 
 impl<F: Real> Grad2d<F> {
-    fn zero() -> Self {
+    pub fn zero() -> Self {
         let z = F::zero();
         Grad2d { mean: [z; 2], conic: [z; 3], color: [z; 3], opacity: z, weight: z }
     }
 
+    /// Adds `o` component-wise.
     pub fn add(&mut self, o: &Self) {
         for a in 0..2 {
             self.mean[a] = self.mean[a] + o.mean[a];
@@ -195,7 +205,7 @@ impl<F: Real> Grad2d<F> {
     }
 }
 
-/// The backward of [`rasterize`]: one [`Grad2d`] per intersection (slot of `bins.items`).
+/// The backward of [`composite`]: one [`Grad2d`] per intersection (slot of `bins.items`).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn rasterize_backward<F: Real>(
     splats: &[Projected<F>],
