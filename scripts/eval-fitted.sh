@@ -27,10 +27,14 @@ runs=(median expected consistent)
 # MODEL_ROWS=rules runs only the four fuse rules (no ablations), MODEL_ROWS=prior only the
 # two that fuse the prior (the `--depth model` default and it without the check): quicker
 # looks at new weights.
-if [ "$WEIGHTS" != none ]; then
+# ROWS="fuse:conf:check[:agreement] ..." runs exactly those model rows (full network),
+# e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02".
+if [ "$WEIGHTS" != none ] && [ -n "${ROWS:-}" ]; then
+  for r in $ROWS; do runs+=("model:$WEIGHTS:full:$r"); done
+elif [ "$WEIGHTS" != none ]; then
   rows_kind=${MODEL_ROWS:-all}
   runs+=("model:$WEIGHTS:full:prior:0.5:consistent" "model:$WEIGHTS:full:prior:0.5:none")
-  [ "$rows_kind" = prior ] || runs+=("model:$WEIGHTS:full:refined:0.5:none" "model:$WEIGHTS:full:refined:0.5:consistent")
+  [ "$rows_kind" = prior ] || runs+=("model:$WEIGHTS:full:refined:0.5:none" "model:$WEIGHTS:full:refined:0.5:consistent" "model:$WEIGHTS:full:refined-on-prior:0.5:consistent")
   [ "$rows_kind" != all ] || runs+=("model:$WEIGHTS:without3d:prior:0.5:none" "model:$WEIGHTS:without-shdr:refined:0.5:none")
 fi
 [ -n "$INIT" ] && runs+=("model:$INIT:full:prior:0.5:none")
@@ -41,11 +45,12 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    IFS=: read -r depth w abl fuse conf check <<< "$run"
+    IFS=: read -r depth w abl fuse conf check agree <<< "$run"
     if [ "$depth" = model ]; then
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
       [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
       extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf" --model-check "$check")
+      [ -z "${agree:-}" ] || { label+=", agreement $agree"; key+="-agree$agree"; extra+=(--model-agreement "$agree"); }
     else
       label=$depth; key=$depth; extra=(--depth "$depth")
     fi

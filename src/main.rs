@@ -412,6 +412,9 @@ struct FusionArgs {
     /// consistent` checks the median; chosen on the validation scenes).
     #[arg(long, value_enum, default_value = "consistent")]
     model_check: anygs2mesh::model::ModelCheck,
+    /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0.
+    #[arg(long, default_value_t = anygs2mesh::model::AGREEMENT, value_parser = parse_unit)]
+    model_agreement: f32,
     /// Where the rasterizer, the TSDF integration, marching cubes and the network run. `wgpu`: WGSL
     /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
     /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
@@ -613,7 +616,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
-    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence, check: f.model_check };
+    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence, check: f.model_check, agreement: f.model_agreement };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
     cfg.device = f.device;
     let r = render_settings(f.gaussian_depth);

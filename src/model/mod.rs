@@ -107,8 +107,21 @@ pub enum FusedDepth {
     /// On the validation scene its `D*` was worse than the prior it started from (README).
     #[default]
     Prior,
-    /// The network's refined `D*`.
+    /// The network's refined `D*`, anywhere (it may fill the prior's holes).
     Refined,
+    /// The network's refined `D*` only where the prior has a depth: the network moves the
+    /// surface but fills no hole.
+    RefinedOnPrior,
+    /// The prior `D0` where `D*` agrees with it within [`FuseRule::agreement`] (relative):
+    /// a pixel the network would move far is dropped as suspect.
+    PriorWhereAgreeing,
+}
+
+/// Default relative tolerance of [`FusedDepth::PriorWhereAgreeing`].
+pub const AGREEMENT: f32 = 0.02;
+
+fn default_agreement() -> f32 {
+    AGREEMENT
 }
 
 /// A multi-view check applied to the network's output before fusion.
@@ -131,6 +144,9 @@ pub struct FuseRule {
     /// A multi-view check of the kept pixels (weights files of older builds lack it).
     #[serde(default)]
     pub check: ModelCheck,
+    /// [`FusedDepth::PriorWhereAgreeing`]: `|D* - D0| <= agreement * D0` keeps a pixel.
+    #[serde(default = "default_agreement")]
+    pub agreement: f32,
 }
 
 impl Default for FuseRule {
@@ -141,7 +157,7 @@ impl Default for FuseRule {
     /// 0.00940 over what the cameras saw); a threshold of 0.3 keeps every pixel, i.e. is
     /// no filter at all (README, "The network on fitted 3DGS").
     fn default() -> Self {
-        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::Consistent }
+        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::Consistent, agreement: AGREEMENT }
     }
 }
 
@@ -154,6 +170,18 @@ pub fn fusion_depth(depth: &[f32], confidence: &[f32]) -> Vec<f32> {
 /// [`fusion_depth`] with the threshold `min_confidence`.
 pub fn fusion_depth_at(depth: &[f32], confidence: &[f32], min_confidence: f32) -> Vec<f32> {
     depth.iter().zip(confidence).map(|(&d, &c)| if c >= min_confidence && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
+}
+
+/// The depth [`FuseRule::depth`] picks from the prior `D0` and the network's `D*` (both
+/// `H x W`, metric z-depth, 0 = none), before the confidence threshold.
+pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>) -> Vec<f32> {
+    let has = |p: f32| p > 0.0 && p.is_finite();
+    match rule.depth {
+        FusedDepth::Prior => prior,
+        FusedDepth::Refined => refined,
+        FusedDepth::RefinedOnPrior => refined.into_iter().zip(&prior).map(|(r, &p)| if has(p) { r } else { 0.0 }).collect(),
+        FusedDepth::PriorWhereAgreeing => prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect(),
+    }
 }
 
 /// The network inside a reconstruction session.
@@ -209,15 +237,32 @@ impl DepthModel {
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        let fused = match self.fuse.depth {
-            FusedDepth::Prior => depth,
-            FusedDepth::Refined => util::to_vec(pred.depth),
-        };
+        let fused = chosen_depth(&self.fuse, depth, util::to_vec(pred.depth));
         Ok(fusion_depth_at(&fused, &util::to_vec(pred.confidence), self.fuse.min_confidence))
     }
 
     /// KV-cache memory, per layer.
     pub fn kv_stats(&self) -> KvCacheStats {
         self.state.cache.stats()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_fuse_rule_picks_its_depth() {
+        // Pixel 0: both agree; 1: D* moved 10 %; 2: a hole in the prior that D* fills.
+        let prior = vec![2.0, 2.0, 0.0];
+        let refined = vec![2.01, 2.2, 1.5];
+        let rule = |depth| FuseRule { depth, ..Default::default() };
+        assert_eq!(chosen_depth(&rule(FusedDepth::Prior), prior.clone(), refined.clone()), prior);
+        assert_eq!(chosen_depth(&rule(FusedDepth::Refined), prior.clone(), refined.clone()), refined);
+        assert_eq!(chosen_depth(&rule(FusedDepth::RefinedOnPrior), prior.clone(), refined.clone()), vec![2.01, 2.2, 0.0]);
+        // 2 % agreement keeps pixel 0 (0.5 % apart), drops pixel 1 (10 %) and the hole.
+        assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone()), vec![2.0, 0.0, 0.0]);
+        let loose = FuseRule { depth: FusedDepth::PriorWhereAgreeing, agreement: 0.2, ..Default::default() };
+        assert_eq!(chosen_depth(&loose, prior, refined), vec![2.0, 2.0, 0.0]);
     }
 }
