@@ -180,7 +180,9 @@ pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>) -> Vec<
         FusedDepth::Prior => prior,
         FusedDepth::Refined => refined,
         FusedDepth::RefinedOnPrior => refined.into_iter().zip(&prior).map(|(r, &p)| if has(p) { r } else { 0.0 }).collect(),
-        FusedDepth::PriorWhereAgreeing => prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect(),
+        FusedDepth::PriorWhereAgreeing => {
+            prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
+        }
     }
 }
 

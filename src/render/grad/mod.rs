@@ -13,6 +13,11 @@
 //! list, and the per-Gaussian sums are taken in list order afterwards, so the gradients
 //! are bit-identical for any thread count.
 //!
+//! Devices: the per-pixel half (compositing and its backward) may run elsewhere through
+//! [`TileRaster`] ([`forward_with`] / [`backward_with`]; the GPU's is
+//! `crate::gpu::GpuTileRaster`); projection, binning and the per-Gaussian sums always run
+//! here, so both devices share the tile lists and the projection's backward.
+//!
 //! Conventions as in [`crate::render`]: OpenCV camera, world-to-camera pose, pixel centres
 //! at `(u + 0.5, v + 0.5)`, images `H x W x 3` row-major.
 
