@@ -220,6 +220,24 @@ impl GpuContext {
         self.device.create_bind_group(&wgpu::BindGroupDescriptor { label: None, layout: &pipeline.get_bind_group_layout(0), entries: &entries })
     }
 
+    /// Records into `enc` one compute pass of `groups` workgroups of `pipeline`
+    /// ([`grid`] layout), with `buffers` bound at bindings 0, 1, ... of group 0.
+    pub(super) fn record(&self, enc: &mut wgpu::CommandEncoder, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], groups: u32) {
+        let bind = self.bind(pipeline, buffers);
+        let mut pass = enc.begin_compute_pass(&Default::default());
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, &bind, &[]);
+        let (gx, gy) = grid(groups.max(1));
+        pass.dispatch_workgroups(gx, gy, 1);
+    }
+
+    /// [`GpuContext::record`] in a command buffer of its own, submitted.
+    pub(super) fn submit_pass(&self, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], groups: u32) {
+        let mut enc = self.device.create_command_encoder(&Default::default());
+        self.record(&mut enc, pipeline, buffers, groups);
+        self.queue.submit([enc.finish()]);
+    }
+
     /// Reads `size` bytes from the start of `buffer` back to the CPU (submits a copy and
     /// waits for it).
     pub(super) fn read(&self, buffer: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {

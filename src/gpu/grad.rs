@@ -11,7 +11,7 @@
 //! GPU's gradients are deterministic on a device and equal the CPU's up to float rounding
 //! (`tests/gpu.rs`).
 
-use super::context::{GpuContext, grid};
+use super::context::GpuContext;
 use crate::error::{Error, Result};
 use crate::render::grad::{Composited, Grad2d, Projected, TileBins, TileRaster};
 use crate::render::{RenderSettings, TILE};
@@ -95,20 +95,6 @@ impl GpuTileRaster {
         }
         Ok(())
     }
-
-    fn run(&self, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], tiles: u32) {
-        let ctx = &self.ctx;
-        let bind = ctx.bind(pipeline, buffers);
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            pass.set_pipeline(pipeline);
-            pass.set_bind_group(0, &bind, &[]);
-            let (gx, gy) = grid(tiles);
-            pass.dispatch_workgroups(gx, gy, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
-    }
 }
 
 impl TileRaster for GpuTileRaster {
@@ -125,7 +111,7 @@ impl TileRaster for GpuTileRaster {
             let pix = ctx.storage("grad pixels", npx as u64 * 16);
             let last = ctx.storage("grad last", npx as u64 * 4);
             let dummy = ctx.storage("dummy", 4);
-            self.run(&self.forward, &[&set, &sp, &items, &offsets, &pix, &last, &dummy, &dummy], tiles);
+            ctx.submit_pass(&self.forward, &[&set, &sp, &items, &offsets, &pix, &last, &dummy, &dummy], tiles);
             let planes: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&pix, npx as u64 * 16)?);
             let last: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&last, npx as u64 * 4)?);
             let final_t = planes[3 * npx..].to_vec();
@@ -175,7 +161,7 @@ impl TileRaster for GpuTileRaster {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             enc.clear_buffer(&slots, 0, None);
             ctx.queue.submit([enc.finish()]);
-            self.run(&self.backward, &[&set, &sp, &items, &offsets, &pix, &last_buf, &upstream, &slots], tiles);
+            ctx.submit_pass(&self.backward, &[&set, &sp, &items, &offsets, &pix, &last_buf, &upstream, &slots], tiles);
             let flat: Vec<f32> = bytemuck::pod_collect_to_vec(&ctx.read(&slots, bytes)?);
             Ok(flat
                 .chunks_exact(SLOT)

@@ -14,7 +14,7 @@
 //! one page; with several, the blocks a dispatch needs are first copied (on the device)
 //! into one scratch buffer.
 
-use super::context::{GpuContext, grid};
+use super::context::GpuContext;
 use super::integrate::{BLOCK_BYTES, GpuIntegrator};
 use crate::error::{Error, Result};
 use crate::fusion::{BLOCK, BlockKey, BlockMesh, EDGES, EdgeKey, MeshSettings, Tsdf, case_triangles};
@@ -192,16 +192,7 @@ impl GpuMesher {
         let params_buf = ctx.uniform_with("mc params", bytemuck::cast_slice(params));
         let mut all: Vec<&wgpu::Buffer> = vec![&params_buf];
         all.extend_from_slice(buffers);
-        let bind = ctx.bind(pipeline, &all);
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = enc.begin_compute_pass(&Default::default());
-            pass.set_pipeline(pipeline);
-            pass.set_bind_group(0, &bind, &[]);
-            let (gx, gy) = grid(groups);
-            pass.dispatch_workgroups(gx, gy, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
+        ctx.submit_pass(pipeline, &all, groups);
     }
 }
 

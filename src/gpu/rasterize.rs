@@ -289,12 +289,7 @@ impl GpuRasterizer {
     }
 
     fn dispatch(&self, enc: &mut wgpu::CommandEncoder, pipeline: &wgpu::ComputePipeline, buffers: &[&wgpu::Buffer], groups: u32) {
-        let bind = self.ctx.bind(pipeline, buffers);
-        let mut pass = enc.begin_compute_pass(&Default::default());
-        pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, &bind, &[]);
-        let (gx, gy) = grid(groups.max(1));
-        pass.dispatch_workgroups(gx, gy, 1);
+        self.ctx.record(enc, pipeline, buffers, groups);
     }
 
     /// Exclusive prefix sum of `data[..n]` in place (recursive over 256-wide blocks).
