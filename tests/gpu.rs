@@ -475,17 +475,6 @@ fn compare_exact(a: &Tsdf, b: &Tsdf, view: usize) {
 
 // ---- The differentiable render's compositing and its backward (fit --device wgpu) ----
 
-/// Largest absolute difference of two gradient arrays, and the largest magnitude of the
-/// CPU's (so a check against zeros cannot pass).
-fn grad_gap(name: &str, gpu: &[f32], cpu: &[f32], rel: f32) {
-    assert_eq!(gpu.len(), cpu.len(), "{name}: length");
-    let worst = gpu.iter().zip(cpu).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-    let scale = cpu.iter().map(|v| v.abs()).fold(0f32, f32::max);
-    eprintln!("{name}: max |gpu - cpu| {worst:.3e}, max |cpu| {scale:.3e}");
-    assert!(scale > 0.0, "{name}: the CPU's gradient is all zeros");
-    assert!(worst.is_finite() && worst <= rel * scale, "{name}: {worst:e} > {rel:e} x {scale:e}");
-}
-
 fn all_grads(g: &anygs2mesh::render::grad::Gradients<f32>) -> Vec<(&'static str, Vec<f32>)> {
     let flat2 = |v: &[[f32; 2]]| v.iter().flatten().copied().collect::<Vec<_>>();
     let flat3 = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<_>>();
@@ -549,7 +538,7 @@ fn differentiable_compositing_and_its_backward_on_the_gpu_equal_the_cpu() {
         let a = grad::backward(&params, &cpu, &v_rgb, alpha);
         let b = grad::backward_with(&params, &cpu, &v_rgb, alpha, &raster).unwrap();
         for ((name, x), (_, y)) in all_grads(&b).into_iter().zip(all_grads(&a)) {
-            grad_gap(&format!("{name} (alpha gradient: {})", alpha.is_some()), &x, &y, 2e-4);
+            common::assert_close(&format!("{name} (alpha gradient: {})", alpha.is_some()), &x, &y, common::Tolerance::OfScale(2e-4));
         }
         // Deterministic on the device.
         let again = grad::backward_with(&params, &cpu, &v_rgb, alpha, &raster).unwrap();
@@ -573,9 +562,7 @@ fn gpu_gradients_match_gsplat_on_the_reference_cases() {
         let npx = 82 * 123;
         let img = &t["out_img"].data;
         let ours: Vec<f32> = (0..npx).flat_map(|p| [fwd.rgb[3 * p], fwd.rgb[3 * p + 1], fwd.rgb[3 * p + 2], fwd.alpha[p]]).collect();
-        let worst = ours.iter().zip(img).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-        eprintln!("{case} out_img: max diff {worst:.2e}");
-        assert!(worst < 1e-5, "{case}: image differs by {worst}");
+        common::assert_close(&format!("{case} out_img"), &ours, img, common::Tolerance::Abs(1e-5));
         let v = &t["v_out_img"].data;
         let v_rgb: Vec<f32> = (0..npx).flat_map(|p| [v[4 * p], v[4 * p + 1], v[4 * p + 2]]).collect();
         let v_alpha: Vec<f32> = (0..npx).map(|p| v[4 * p + 3]).collect();
@@ -591,11 +578,7 @@ fn gpu_gradients_match_gsplat_on_the_reference_cases() {
             ("v_opacities", g.params.opacity_logits.clone(), "v_opacities", 1e-5),
             ("v_coeffs", flat(&g.params.sh), "v_coeffs", 1e-5),
         ] {
-            let r = &t[key].data;
-            let worst = ours.iter().zip(r).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-            let scale = r.iter().map(|v| v.abs()).fold(0f32, f32::max);
-            eprintln!("{case} {name}: max diff {worst:.2e} (max |ref| {scale:.2e})");
-            assert!(ours.len() == r.len() && scale > 0.0 && worst <= atol, "{case} {name}: {worst:e} > {atol:e}");
+            common::assert_close(&format!("{case} {name}"), &ours, &t[key].data, common::Tolerance::Abs(atol));
         }
     }
 }

@@ -10,15 +10,8 @@ use anygs2mesh::render::{RenderSettings, render};
 use glam::{Mat3, Vec3};
 use rand::{Rng, SeedableRng};
 
-/// Largest absolute difference, and the largest reference magnitude (to show the check
-/// is not trivially satisfied by zeros).
 fn compare(name: &str, ours: &[f32], reference: &[f32], atol: f32) {
-    assert_eq!(ours.len(), reference.len(), "{name}: length");
-    let worst = ours.iter().zip(reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
-    let scale = reference.iter().map(|v| v.abs()).fold(0f32, f32::max);
-    eprintln!("{name}: max |diff| {worst:.3e}, max |ref| {scale:.3e}");
-    assert!(scale > 0.0, "{name}: the reference is all zeros");
-    assert!(worst <= atol, "{name}: max abs difference {worst:e} > {atol:e}");
+    common::assert_close(name, ours, reference, common::Tolerance::Abs(atol));
 }
 
 fn check_golden(case: &str) {

@@ -79,3 +79,26 @@ pub fn golden_params(t: &HashMap<String, Tensor>) -> anygs2mesh::render::grad::G
         sh: t["coeffs"].data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
     }
 }
+
+/// How far `ours` may be from `reference`: an absolute bound, or a fraction of the
+/// reference's largest magnitude.
+#[derive(Clone, Copy)]
+pub enum Tolerance {
+    Abs(f32),
+    OfScale(f32),
+}
+
+/// Asserts `ours` equals `reference` within `tol` (largest absolute difference), and that
+/// the reference is not all zeros (so the check cannot pass trivially). Prints both.
+pub fn assert_close(name: &str, ours: &[f32], reference: &[f32], tol: Tolerance) {
+    assert_eq!(ours.len(), reference.len(), "{name}: length");
+    let worst = ours.iter().zip(reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+    let scale = reference.iter().map(|v| v.abs()).fold(0f32, f32::max);
+    eprintln!("{name}: max |diff| {worst:.3e}, max |ref| {scale:.3e}");
+    assert!(scale > 0.0, "{name}: the reference is all zeros");
+    let bound = match tol {
+        Tolerance::Abs(a) => a,
+        Tolerance::OfScale(r) => r * scale,
+    };
+    assert!(worst.is_finite() && worst <= bound, "{name}: max abs difference {worst:e} > {bound:e}");
+}
