@@ -57,10 +57,28 @@ fn inputs(p: &[Priors]) -> Vec<ViewInput<'_>> {
     p.iter().map(|p| ViewInput { camera: &p.cam, rgb: &p.out.rgb, depth: &p.depth, mask: &p.out.mask }).collect()
 }
 
+/// The backend's RNG is one per process and the tests run in parallel: every draw from it
+/// (initialising a network, `Tensor::random`) goes through this lock, so a seeded draw gives
+/// the same weights on every run whatever the other tests do meanwhile.
+fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A network of `config` on `device`, initialised under [`rng_lock`] (seeded when `seed` is given).
+fn new_net(config: ModelConfig, device: Device, seed: Option<u64>) -> Network {
+    let _g = rng_lock();
+    if let Some(seed) = seed {
+        device.seed(seed);
+    }
+    Network::new(config, device).unwrap()
+}
+
 /// The init keeps the depth logit near 0 (`D2D` starts at the prior) and the residual
 /// branches at LayerScale 0.01: make the depth head large and the causal blocks' attention
 /// residuals full strength, so the past views' tokens visibly drive `D*`.
 fn responsive(net: &mut Network) {
+    let _g = rng_lock();
     let w = net.net.depth_head.scratch.output_conv2b.weight.val();
     w.device().seed(7);
     net.net.depth_head.scratch.output_conv2b.weight = Param::from_tensor(Tensor::random(w.shape(), burn::tensor::Distribution::Normal(0.0, 2.0), &w.device()));
@@ -78,7 +96,7 @@ fn max_rel_diff(a: &[f32], b: &[f32]) -> f32 {
 #[test]
 fn streaming_equals_batched_block_causal_pass_with_mixed_resolutions() {
     let s = scene();
-    let mut net = Network::new(micro(), Device::flex()).unwrap();
+    let mut net = new_net(micro(), Device::flex(), None);
     responsive(&mut net);
     let ctx = net.encode_scene(&s, 0).unwrap();
     // three resolutions, none a multiple of the patch size
@@ -114,7 +132,7 @@ fn kv_cache_reports_per_layer_bytes_and_keeps_its_budget() {
     let tokens = c.tokens_per_view(56, 42);
     let per_view = tokens as u64 * c.kv_bytes_per_token();
     c.kv = KvCacheConfig { budget_bytes: 2 * per_view + per_view / 2, policy: KvPolicy::SlidingWindow { anchor_views: 1 } };
-    let net = Network::new(c.clone(), Device::flex()).unwrap();
+    let net = new_net(c.clone(), Device::flex(), None);
     let ctx = net.encode_scene(&s, 0).unwrap();
     let p = priors(&s, &cameras(&s, &[(56, 42); 4]));
     let views = inputs(&p);
@@ -187,7 +205,7 @@ impl ModuleVisitor for GradCheck<'_> {
 fn gradients_reach_every_trainable_parameter() {
     let s = scene();
     let dev = Device::flex().autodiff();
-    let net = Network::new(micro(), dev).unwrap();
+    let net = new_net(micro(), dev, None);
     let ctx = net.encode_scene(&s, 1).unwrap();
     let p = priors(&s, &cameras(&s, &[(42, 42), (56, 42)]));
     let views = inputs(&p);
@@ -210,7 +228,7 @@ fn weights_round_trip_with_their_config() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("w.safetensors");
     let s = scene();
-    let net = Network::new(micro(), Device::flex()).unwrap();
+    let net = new_net(micro(), Device::flex(), None);
     weights::save(&net, &path).unwrap();
     let back = weights::load(&path, Device::flex()).unwrap();
     assert_eq!(back.config, net.config);
@@ -310,7 +328,7 @@ fn safetensors_keys(path: &std::path::Path) -> Vec<(String, Vec<usize>)> {
 #[test]
 fn imports_vggt_and_dinov2_checkpoints_by_their_key_names() {
     let dir = tempfile::tempdir().unwrap();
-    let src = Network::new(micro(), Device::flex()).unwrap();
+    let src = new_net(micro(), Device::flex(), None);
     let vggt = dir.path().join("vggt.safetensors");
     write_pytorch_checkpoint(&src, &vggt, Checkpoint::Vggt, false);
     let keys = safetensors_keys(&vggt);
@@ -324,7 +342,7 @@ fn imports_vggt_and_dinov2_checkpoints_by_their_key_names() {
     assert!(has("depth_head.scratch.refinenet1.resConfUnit1.conv1.weight").is_some());
     assert!(has("depth_head.scratch.output_conv2.2.weight").is_some());
 
-    let mut dst = Network::new(micro(), Device::flex()).unwrap();
+    let mut dst = new_net(micro(), Device::flex(), None);
     let r = weights::import(&mut dst, &vggt, Checkpoint::Vggt).unwrap();
     assert_eq!(r.applied, keys.len(), "unused {:?}", r.unused);
     assert!(r.unused.is_empty());
@@ -335,7 +353,7 @@ fn imports_vggt_and_dinov2_checkpoints_by_their_key_names() {
     let dino = dir.path().join("dino.safetensors");
     write_pytorch_checkpoint(&src, &dino, Checkpoint::Dinov2, false);
     assert!(safetensors_keys(&dino).iter().any(|(k, _)| k == "blocks.0.attn.qkv.weight"));
-    let mut dst2 = Network::new(micro(), Device::flex()).unwrap();
+    let mut dst2 = new_net(micro(), Device::flex(), None);
     let r = weights::import(&mut dst2, &dino, Checkpoint::Dinov2).unwrap();
     assert!(r.applied > 10);
     assert_eq!(to_vec(src.net.spge.rgb.blocks[0].mlp.fc1.weight.val()), to_vec(dst2.net.spge.rgb.blocks[0].mlp.fc1.weight.val()));
@@ -344,17 +362,17 @@ fn imports_vggt_and_dinov2_checkpoints_by_their_key_names() {
     let mut wide = micro();
     wide.dim = 48;
     wide.heads = 3;
-    let other = Network::new(wide, Device::flex()).unwrap();
+    let other = new_net(wide, Device::flex(), None);
     let bad = dir.path().join("wide.safetensors");
     write_pytorch_checkpoint(&other, &bad, Checkpoint::Vggt, false);
-    let e = weights::import(&mut Network::new(micro(), Device::flex()).unwrap(), &bad, Checkpoint::Vggt).unwrap_err().to_string();
+    let e = weights::import(&mut new_net(micro(), Device::flex(), None), &bad, Checkpoint::Vggt).unwrap_err().to_string();
     assert!(e.contains("frame_blocks") && e.contains("48"), "{e}");
 }
 
 #[test]
 fn bad_view_inputs_are_errors() {
     let s = scene();
-    let net = Network::new(micro(), Device::flex()).unwrap();
+    let net = new_net(micro(), Device::flex(), None);
     let ctx = net.encode_scene(&s, 0).unwrap();
     let p = priors(&s, &cameras(&s, &[(42, 42)]));
     let mut v = inputs(&p)[0];
@@ -390,20 +408,16 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
     micro_session_checked(dir, s, cams, anygs2mesh::model::ModelCheck::None)
 }
 
-/// [`micro_session`] with a multi-view check of the network's output.
+/// [`micro_session`] with a multi-view check of the network's output. The sessions of one
+/// test share one weights file in `dir` (written by the first), seeded, so they run the same
+/// network on every run.
 fn micro_session_checked(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera], check: anygs2mesh::model::ModelCheck) -> anygs2mesh::stream::Reconstructor {
-    // The backend's RNG is global: seed and initialise under a lock, so the network (and
-    // the size of the past views' influence) is the same on every run.
-    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let net = {
-        let _g = INIT.lock().unwrap_or_else(|e| e.into_inner());
-        Device::flex().seed(11);
-        let mut net = Network::new(micro(), Device::flex()).unwrap();
-        responsive(&mut net);
-        net
-    };
     let path = dir.join("micro.safetensors");
-    weights::save(&net, &path).unwrap();
+    if !path.exists() {
+        let mut net = new_net(micro(), Device::flex(), Some(11));
+        responsive(&mut net);
+        weights::save(&net, &path).unwrap();
+    }
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
     cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
         weights: path,
@@ -474,7 +488,7 @@ fn the_consistent_check_filters_the_network_output_against_the_previous_views_ou
 
 #[test]
 fn format_1_weights_are_refused_by_name_and_upgrade_for_training() {
-    let net = Network::new(micro(), Device::flex()).unwrap();
+    let net = new_net(micro(), Device::flex(), None);
     let dir = tempfile::tempdir().unwrap();
     let p2 = dir.path().join("v2.safetensors");
     weights::save(&net, &p2).unwrap();

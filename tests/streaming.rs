@@ -9,9 +9,15 @@ use anygs2mesh::stream::pipeline::{self, PipelineConfig, PipelineReport, Sink};
 use anygs2mesh::stream::{Input, Reconstructor, SessionConfig, ViewFrame};
 use anygs2mesh::transport::ipc::{self, FrameHeader, TrainerPublisher};
 use anygs2mesh::transport::mcap_io::{Recorder, replay};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::AtomicBool;
+
+/// The checkout under test, as cargo sets it when it runs the test (the compiled-in `env!`
+/// value can name an old checkout: cargo does not rebuild an unchanged test that moved).
+fn repo_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+}
 
 fn scene() -> GaussianScene {
     anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 12_000, ..Default::default() })
@@ -319,7 +325,7 @@ fn rrd_decodes_with_the_rerun_python_sdk_and_carries_the_blueprint() {
         run_views(&s, cams(&s, 5), &mut sinks)
     };
     let regions = regions.into_inner().unwrap().len();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/read_rrd.py");
+    let script = repo_dir().join("tests/py/read_rrd.py");
     let o = Command::new(&python).arg(script).arg(&rrd).output().unwrap();
     assert!(
         o.status.success(),
@@ -533,12 +539,12 @@ fn python_trainer_example_streams_into_serve() {
     // A mesh client beside the trainer: it rebuilds the mesh from the updates.
     let rebuilt = d.join("rebuilt.ply");
     let subscriber = Command::new(&python)
-        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/mesh_subscriber.py"))
+        .arg(repo_dir().join("examples/mesh_subscriber.py"))
         .args(["--service", &name, "--out", rebuilt.to_str().unwrap(), "--timeout", "60"])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/trainer_publisher.py");
+    let example = repo_dir().join("examples/trainer_publisher.py");
     let py = Command::new(&python)
         .arg(example)
         .args(["--service", &name, "--scene", sample.join("scene.ply").to_str().unwrap(), "--cameras", sample.join("cameras.json").to_str().unwrap()])
@@ -667,7 +673,7 @@ fn ctrl_c_stops_serve_writes_the_mesh_and_exits_130() {
 
 #[test]
 fn proto_files_in_schemas_match_the_embedded_descriptors() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("schemas");
+    let root = repo_dir().join("schemas");
     for file in anygs2mesh::transport::proto::schema::all() {
         let text = std::fs::read_to_string(root.join(file.path)).unwrap_or_else(|e| panic!("schemas/{}: {e}", file.path));
         assert!(text.contains(&format!("package {};", file.package)), "{}", file.path);
@@ -687,8 +693,8 @@ fn proto_files_in_schemas_match_the_embedded_descriptors() {
 #[test]
 fn recordings_decode_with_the_standard_python_mcap_tools() {
     let python = std::env::var("ANYGS2MESH_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py/read_mcap.py");
-    let rec = Path::new(env!("CARGO_MANIFEST_DIR")).join("recordings/sample.mcap");
+    let script = repo_dir().join("tests/py/read_mcap.py");
+    let rec = repo_dir().join("recordings/sample.mcap");
     let o = Command::new(&python).arg(&script).arg(&rec).output().expect("python runs");
     assert!(
         o.status.success(),

@@ -92,8 +92,20 @@ mod gpu {
 }
 
 /// The weights shipped with the repository (issue 5), the default for `--depth model`.
+///
+/// Looked up in the checkout that runs the program: `CARGO_MANIFEST_DIR` as cargo sets it
+/// at run time (`cargo run`, `cargo test`), else the checkout the binary was built from.
+/// The run-time value comes first because cargo does not rebuild a crate whose checkout
+/// moved with unchanged sources, so the compiled-in path can name a folder that is gone.
 pub fn default_weights() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("models").join("tiny.safetensors")
+    let rel = Path::new("models").join("tiny.safetensors");
+    if let Some(dir) = std::env::var_os("CARGO_MANIFEST_DIR") {
+        let p = Path::new(&dir).join(&rel);
+        if p.is_file() {
+            return p;
+        }
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
 }
 
 /// Pixels whose confidence is below this are not fused: the decision boundary the

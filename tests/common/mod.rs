@@ -4,10 +4,17 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+/// The checkout under test: `CARGO_MANIFEST_DIR` as cargo sets it when it runs a test (the
+/// compiled-in `env!` value can name an old checkout: cargo does not rebuild a test whose
+/// checkout moved with unchanged sources).
+pub fn repo_dir() -> PathBuf {
+    std::env::var_os("CARGO_MANIFEST_DIR").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+}
+
 /// `../shared/data` next to the project. The real test material is required: tests that
 /// need it fail loudly when it is missing rather than passing without checking anything.
 pub fn data_dir() -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
+    let d = repo_dir().join("../shared/data");
     assert!(d.is_dir(), "test data not found at {} (the project expects ../shared/data)", d.display());
     d
 }
