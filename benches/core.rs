@@ -13,7 +13,8 @@ use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use std::time::Duration;
 
 fn scene() -> GaussianScene {
-    let p = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())).join("../shared/data/splats/stanford_bunny_100k.ply");
+    let p = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../shared/data/splats/stanford_bunny_100k.ply");
     match load_scene(&p, LoadOptions::default()) {
         Ok((s, _)) => s,
         Err(_) => anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 100_000, ..Default::default() }),

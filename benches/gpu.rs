@@ -19,7 +19,8 @@ use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
 use std::time::Instant;
 
 fn scene() -> (GaussianScene, &'static str) {
-    let bunny = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())).join("../shared/data/splats/stanford_bunny_100k.ply");
+    let bunny = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../shared/data/splats/stanford_bunny_100k.ply");
     match load_scene(&bunny, LoadOptions::default()) {
         Ok((s, _)) => (s, "stanford_bunny_100k"),
         Err(_) => (anygs2mesh::synth::sample_scene().splats(&Default::default()), "sample (40k)"),

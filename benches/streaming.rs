@@ -177,7 +177,8 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
 fn main() {
     // `cargo test --benches` runs bench targets with --test-ish flags: keep that quick.
     let quick = std::env::args().any(|a| a == "--test") || !std::env::args().any(|a| a == "--bench");
-    let p = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())).join("../shared/data/splats/stanford_bunny_100k.ply");
+    let p = std::path::PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()))
+        .join("../shared/data/splats/stanford_bunny_100k.ply");
     let scene = match load_scene(&p, LoadOptions::default()) {
         Ok((s, _)) => s,
         Err(_) => anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 100_000, ..Default::default() }),

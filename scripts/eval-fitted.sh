@@ -27,8 +27,9 @@ runs=(median expected consistent)
 # MODEL_ROWS=rules runs only the four fuse rules (no ablations), MODEL_ROWS=prior only the
 # two that fuse the prior (the `--depth model` default and it without the check): quicker
 # looks at new weights.
-# ROWS="fuse:conf:check[:agreement] ..." runs exactly those model rows (full network),
-# e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02".
+# ROWS="fuse:conf:check[:agreement[:weight]] ..." runs exactly those model rows (full
+# network), e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02
+# prior:0.5:consistent::confidence" (weight: --model-weight, uniform when empty).
 if [ "$WEIGHTS" != none ] && [ -n "${ROWS:-}" ]; then
   for r in $ROWS; do runs+=("model:$WEIGHTS:full:$r"); done
 elif [ "$WEIGHTS" != none ]; then
@@ -45,12 +46,13 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    IFS=: read -r depth w abl fuse conf check agree <<< "$run"
+    IFS=: read -r depth w abl fuse conf check agree weight <<< "$run"
     if [ "$depth" = model ]; then
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
       [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
       extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf" --model-check "$check")
       [ -z "${agree:-}" ] || { label+=", agreement $agree"; key+="-agree$agree"; extra+=(--model-agreement "$agree"); }
+      [ -z "${weight:-}" ] || [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; extra+=(--model-weight "$weight"); }
     else
       label=$depth; key=$depth; extra=(--depth "$depth")
     fi

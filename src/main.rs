@@ -50,7 +50,7 @@ enum Command {
         #[arg(long, default_value = "recordings/sample.mcap")]
         recording: PathBuf,
         /// Which depth to fuse (as `mesh --depth`).
-        #[arg(long, value_enum, default_value = "consistent")]
+        #[arg(long, value_enum, default_value = "model")]
         depth: DepthArg,
         /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
         #[arg(long)]
@@ -341,7 +341,8 @@ enum DepthArg {
     Median,
     /// The Gaussians' expected (alpha-blended) depth.
     Expected,
-    /// The AnyGS2Mesh network's refined depth (see --weights).
+    /// The AnyGS2Mesh network (see --weights, --model-*): by default the median depth,
+    /// each pixel weighted by the network's confidence, where the previous views' output agrees.
     Model,
     /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %).
     Consistent,
@@ -391,8 +392,9 @@ struct FusionArgs {
     /// What happens outside the region of interest.
     #[arg(long, value_enum, default_value = "coarse")]
     background: BackgroundArg,
-    /// Which depth to fuse: a rendered prior, or the network's refined depth.
-    #[arg(long, value_enum, default_value = "consistent")]
+    /// Which depth to fuse: the network's (default; it needs the Gaussian scene, which
+    /// `serve` gets from the trainer's `N/scene`), or a rendered prior without the network.
+    #[arg(long, value_enum, default_value = "model")]
     depth: DepthArg,
     /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
     #[arg(long)]
@@ -404,8 +406,9 @@ struct FusionArgs {
     /// network as a learned filter) or its refined D*.
     #[arg(long, value_enum, default_value = "prior")]
     model_fuse: anygs2mesh::model::FusedDepth,
-    /// `--depth model`: pixels with a lower confidence are not fused (0..1).
-    #[arg(long, default_value_t = 0.5, value_parser = parse_unit)]
+    /// `--depth model`: pixels with a lower confidence are not fused (0..1; the default
+    /// 0.3 cuts nothing, the confidence weighs instead: `--model-weight`).
+    #[arg(long, default_value_t = 0.3, value_parser = parse_unit)]
     min_confidence: f32,
     /// `--depth model`: a multi-view check of the pixels the network keeps (`consistent`:
     /// they must also agree with the previous views' network output, as `--depth
@@ -415,6 +418,10 @@ struct FusionArgs {
     /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0.
     #[arg(long, default_value_t = anygs2mesh::model::AGREEMENT, value_parser = parse_unit)]
     model_agreement: f32,
+    /// `--depth model`: how much a kept pixel counts in the TSDF's running average
+    /// (`uniform`: 1; `confidence`: its confidence / 0.5, so 1 at the decision boundary, 2 when sure).
+    #[arg(long, value_enum, default_value = "confidence")]
+    model_weight: anygs2mesh::model::FuseWeight,
     /// Where the rasterizer, the TSDF integration, marching cubes and the network run. `wgpu`: WGSL
     /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
     /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
@@ -616,7 +623,13 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
     };
-    let fuse = anygs2mesh::model::FuseRule { depth: f.model_fuse, min_confidence: f.min_confidence, check: f.model_check, agreement: f.model_agreement };
+    let fuse = anygs2mesh::model::FuseRule {
+        depth: f.model_fuse,
+        min_confidence: f.min_confidence,
+        check: f.model_check,
+        agreement: f.model_agreement,
+        weight: f.model_weight,
+    };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
     cfg.device = f.device;
     let r = render_settings(f.gaussian_depth);
@@ -847,11 +860,24 @@ fn depth_mode(
         DepthArg::Consistent => DepthMode::Consistent(Default::default()),
         DepthArg::Model => DepthMode::Model(anygs2mesh::depth::ModelSpec {
             weights: weights.map(Path::to_path_buf).unwrap_or_else(anygs2mesh::model::default_weights),
-            device,
+            device: network_device(device),
             ablation,
             fuse,
         }),
     }
+}
+
+/// The device the network runs on for `--device`: wgpu when this build has burn's wgpu
+/// backend (`--features gpu`), else the CPU, said once on stderr (rendering and fusion
+/// still run on wgpu; the network gives the same depth on either).
+fn network_device(asked: anygs2mesh::model::ModelDevice) -> anygs2mesh::model::ModelDevice {
+    use anygs2mesh::model::ModelDevice;
+    if asked == ModelDevice::Wgpu && !ModelDevice::Wgpu.compiled_in() {
+        static NOTE: std::sync::Once = std::sync::Once::new();
+        NOTE.call_once(|| eprintln!("note: the network runs on the CPU: this build has no wgpu backend for it (build with --features gpu)"));
+        return ModelDevice::Cpu;
+    }
+    asked
 }
 
 /// A number in `[0, 1]`.

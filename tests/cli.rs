@@ -141,7 +141,14 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     assert!(m.triangles.len() > 1000, "{} triangles", m.triangles.len());
     // without --weights: the shipped models/tiny.safetensors
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "model", "-o", &s(&mesh)]);
-    assert!(anygs2mesh::fusion::read_mesh(&mesh).unwrap().triangles.len() > 500);
+    let shipped = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
+    assert!(shipped.triangles.len() > 500);
+    // the network is the default: no --depth gives the same mesh, `consistent` another
+    let (dflt, cons) = (d.join("default.ply"), d.join("consistent.ply"));
+    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "-o", &s(&dflt)]);
+    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "consistent", "-o", &s(&cons)]);
+    assert_eq!(anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles, shipped.triangles);
+    assert_ne!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, shipped.triangles);
     // a missing or foreign weight file is a clear error before any view
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &s(&d.join("none.safetensors")), "-o", &s(&mesh)]);
     assert!(!o.status.success());

@@ -161,12 +161,25 @@ fn rasterizer_matches_the_cpu_on_a_real_capture_and_gsplat_with_sh_degree_3() {
 /// Integrates `views` into a CPU and a GPU volume, view by view; compares reports and
 /// voxels after each, and the meshes at the end.
 fn integrate_both(cfg: TsdfConfig, cams: &[Camera], depths: &[Vec<f32>], colors: &[Vec<f32>], mid: impl Fn(&mut Tsdf, &mut Tsdf, usize)) -> (Tsdf, Tsdf) {
+    integrate_both_weighted(cfg, cams, depths, None, colors, mid)
+}
+
+/// [`integrate_both`] with per-pixel integration weights (one map per view).
+fn integrate_both_weighted(
+    cfg: TsdfConfig,
+    cams: &[Camera],
+    depths: &[Vec<f32>],
+    weights: Option<&[Vec<f32>]>,
+    colors: &[Vec<f32>],
+    mid: impl Fn(&mut Tsdf, &mut Tsdf, usize),
+) -> (Tsdf, Tsdf) {
     let mut integrator = GpuIntegrator::new(gpu()).unwrap();
     let (mut cpu, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
     for (i, cam) in cams.iter().enumerate() {
         mid(&mut cpu, &mut gpu_t, i);
-        let a = cpu.integrate(cam, &depths[i], Some(&colors[i])).unwrap();
-        let b = integrator.integrate(&mut gpu_t, cam, &depths[i], Some(&colors[i])).unwrap();
+        let w = weights.map(|w| w[i].as_slice());
+        let a = cpu.integrate_weighted(cam, &depths[i], w, Some(&colors[i])).unwrap();
+        let b = integrator.integrate_weighted(&mut gpu_t, cam, &depths[i], w, Some(&colors[i])).unwrap();
         assert_eq!((a.blocks_touched, a.blocks_allocated), (b.blocks_touched, b.blocks_allocated), "view {i}");
         let rel = (a.voxels_updated as f64 - b.voxels_updated as f64).abs() / a.voxels_updated.max(1) as f64;
         assert!(a.voxels_updated > 1000 && rel < 1e-4, "view {i}: voxel updates {} vs {}", a.voxels_updated, b.voxels_updated);
@@ -235,6 +248,24 @@ fn tsdf_integration_matches_the_cpu_voxel_for_voxel_and_meshes_alike() {
     let far = va.iter().zip(&vb).filter(|(p, q)| (Vec3::from(**p) - Vec3::from(**q)).length() > 0.01 * cfg.voxel_size).count();
     eprintln!("{far} of {} vertices differ by more than 1 % of a voxel", va.len());
     assert!((far as f64) < 1e-3 * va.len() as f64, "{far} of {} GPU vertices are off the CPU's", va.len());
+}
+
+#[test]
+fn weighted_tsdf_integration_matches_the_cpu() {
+    // Per-pixel weights as the network's confidence gives them (0 where a pixel is cut,
+    // fractions, up to 2), on views whose depth is also 0 at some weight-0 pixels only.
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, depths, colors) = views(&scene, 4);
+    let weights: Vec<Vec<f32>> =
+        depths.iter().enumerate().map(|(k, d)| (0..d.len()).map(|i| [0.0, 0.4, 1.0, 1.3, 2.0][(i * 3 + i / 160 + k) % 5]).collect()).collect();
+    let mut cfg = TsdfConfig::for_extent(4.0, 10.0);
+    cfg.max_weight = 5.0;
+    let (cpu, _) = integrate_both_weighted(cfg, &cams, &depths, Some(&weights), &colors, |_, _, _| {});
+    // The weights took effect: the volume differs from the unweighted one.
+    let (plain, _) = integrate_both(cfg, &cams, &depths, &colors, |_, _, _| {});
+    let k = cpu.block_keys()[cpu.block_keys().len() / 2];
+    let (a, b) = (cpu.block(k).unwrap(), plain.block(k).unwrap());
+    assert!((0..512).any(|i| a.weight[i] != b.weight[i]), "the weights changed nothing in block {k}");
 }
 
 #[test]
@@ -324,7 +355,11 @@ fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
     assert_eq!((png.width(), png.height()), (96, 64));
     let (cpu, wgpu) = (d.join("cpu.ply"), d.join("wgpu.ply"));
     for (device, out) in [("cpu", &cpu), ("wgpu", &wgpu)] {
-        run(&["mesh", scene.to_str().unwrap(), "--orbit", "8", "--resolution", "128x128", "--device", device, "-o", out.to_str().unwrap()]);
+        let err = run(&["mesh", scene.to_str().unwrap(), "--orbit", "8", "--resolution", "128x128", "--device", device, "-o", out.to_str().unwrap()]);
+        // The default depth is the network's: without burn's wgpu backend it runs on the
+        // CPU, said once, and rendering and fusion still run on wgpu.
+        let note = err.matches("the network runs on the CPU").count();
+        assert_eq!(note, usize::from(device == "wgpu" && !cfg!(feature = "gpu")), "{err}");
     }
     let (a, b) = (anygs2mesh::fusion::read_mesh(&cpu).unwrap(), anygs2mesh::fusion::read_mesh(&wgpu).unwrap());
     // An adapter that is not there: a clear error naming the ones that are, no output.

@@ -207,7 +207,9 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     assert!(!mesh.triangles.is_empty());
     // The command writes that mesh and still fails with the reason.
     let out = dir.path().join("t.ply");
-    let o = Command::new(bin()).args(["replay", t.to_str().unwrap(), "-o", out.to_str().unwrap()]).output().unwrap();
+    // (`--depth consistent`: the library session's default, which `run_replay` used; the
+    // command's default is the network.)
+    let o = Command::new(bin()).args(["replay", t.to_str().unwrap(), "--depth", "consistent", "-o", out.to_str().unwrap()]).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("stopped early"), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(read_mesh(&out).unwrap().triangles.len(), mesh.triangles.len());

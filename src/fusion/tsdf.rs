@@ -241,6 +241,17 @@ impl Tsdf {
     /// Fails without changing the volume if the depth or colour size is wrong or the
     /// block budget would be exceeded.
     pub fn integrate(&mut self, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        self.integrate_weighted(camera, depth, None, color)
+    }
+
+    /// [`Tsdf::integrate`] with a per-pixel integration weight (`H x W`, finite, `>= 0`;
+    /// `None`: 1 everywhere). A voxel's sample from pixel `p` counts `weight[p]` times in
+    /// its running average: `W' = min(W + w_p, max_weight)`, `D' = D + (d - D) w_p / W'`
+    /// (the colour likewise); weight 0 leaves the voxel as it is. Pixels of weight 0 should
+    /// carry depth 0 too, so they allocate no block. Weight 1 everywhere gives exactly what
+    /// [`Tsdf::integrate`] gives, bit for bit.
+    pub fn integrate_weighted(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
+        check_weights(camera, depth, weight)?;
         let view = self.prepare_view(camera, depth, color)?;
         let cfg = self.config;
         // Disjoint mutable access to the touched blocks.
@@ -250,7 +261,7 @@ impl Tsdf {
         }
         let keys = &self.keys;
         let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
-        let ctx = ProjectCtx::new(camera, depth, color, &cfg);
+        let ctx = ProjectCtx::new(camera, depth, weight, color, &cfg);
         let results: Vec<(BlockKey, usize, u8)> = work
             .into_par_iter()
             .map(|(key, block)| {
@@ -547,17 +558,34 @@ impl RecentKeys {
     }
 }
 
+/// Checks a per-pixel integration weight map against its depth map: one value per pixel,
+/// each finite and `>= 0`; the error names the camera and the first bad pixel.
+pub fn check_weights(camera: &Camera, depth: &[f32], weight: Option<&[f32]>) -> Result<()> {
+    let Some(wt) = weight else { return Ok(()) };
+    if wt.len() != depth.len() {
+        return Err(Error::Config(format!("weight map has {} pixels, camera '{}' depth map has {}", wt.len(), camera.name, depth.len())));
+    }
+    if let Some(i) = wt.iter().position(|w| !(w.is_finite() && *w >= 0.0)) {
+        let x = i % camera.width.max(1) as usize;
+        let y = i / camera.width.max(1) as usize;
+        return Err(Error::Config(format!("weight map of camera '{}' has {} at pixel ({x}, {y}); weights must be finite and >= 0", camera.name, wt[i])));
+    }
+    Ok(())
+}
+
 /// Per-view constants for voxel projection.
 struct ProjectCtx<'a> {
     cam: &'a Camera,
     depth: &'a [f32],
+    /// Per-pixel integration weight (`None`: 1).
+    weight: Option<&'a [f32]>,
     color: Option<&'a [f32]>,
     cfg: &'a TsdfConfig,
 }
 
 impl<'a> ProjectCtx<'a> {
-    fn new(cam: &'a Camera, depth: &'a [f32], color: Option<&'a [f32]>, cfg: &'a TsdfConfig) -> Self {
-        ProjectCtx { cam, depth, color, cfg }
+    fn new(cam: &'a Camera, depth: &'a [f32], weight: Option<&'a [f32]>, color: Option<&'a [f32]>, cfg: &'a TsdfConfig) -> Self {
+        ProjectCtx { cam, depth, weight, color, cfg }
     }
 
     /// Bilinear depth for a row of voxels, branch free (all four loads are made for every
@@ -656,10 +684,16 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 vv[lx] = v;
                 rl[lx] = (1.0 + xn * xn + yn * yn).sqrt() * inv_scale[lx];
             }
-            // Pass 1b: fetch the depths (a gather, scalar).
+            // Pass 1b: fetch the depths and the pixels' weights (gathers, scalar).
             let mut dn = [0f32; ROW];
             for lx in 0..ROW {
                 dn[lx] = ctx.depth[(pix[lx] as usize).min(last)];
+            }
+            let mut wp = [1f32; ROW];
+            if let Some(wt) = ctx.weight {
+                for lx in 0..ROW {
+                    wp[lx] = wt[(pix[lx] as usize).min(last)];
+                }
             }
             // Pass 1c, branch free: which voxels get an update. A voxel farther behind the
             // nearest pixel's surface than `trunc` plus what bilinear can move it
@@ -668,7 +702,7 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
             for lx in 0..ROW {
                 let d = dn[lx];
                 let sdf_near = (d - pz[lx]) * rl[lx];
-                let ok = inside[lx] & (d > near) & (d <= far) & (sdf_near >= -trunc - trunc * rl[lx]);
+                let ok = inside[lx] & (d > near) & (d <= far) & (wp[lx] > 0.0) & (sdf_near >= -trunc - trunc * rl[lx]);
                 todo |= (ok as u32) << lx;
                 band |= ((ok & (sdf_near - trunc * rl[lx] < trunc)) as u32) << lx;
             }
@@ -699,14 +733,14 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 in_band[lx] = s < trunc;
             }
             // Pass 2b, branch free over the row's contiguous voxels: the running average
-            // with the new sample's share 1 / (w0 + 1) (saturating).
+            // with the new sample's share w_p / (w0 + w_p) (saturating).
             let i0 = VoxelBlock::index(0, ly, lz);
             let (sdf_row, weight_row) = (&mut block.sdf[i0..i0 + ROW], &mut block.weight[i0..i0 + ROW]);
             let mut row_mask = 0u32;
             for lx in 0..ROW {
                 let w0 = weight_row[lx];
-                let w1 = (w0 + 1.0).min(cfg.max_weight);
-                let a = 1.0 / w1;
+                let w1 = (w0 + wp[lx]).min(cfg.max_weight);
+                let a = wp[lx] / w1;
                 let s0 = sdf_row[lx];
                 let s1 = s0 + (sv[lx] - s0) * a;
                 sdf_row[lx] = if upd[lx] { s1 } else { s0 };
@@ -726,8 +760,8 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                         continue;
                     }
                     let i = i0 + lx;
-                    let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
-                    let ca = 1.0 / cw;
+                    let cw = (block.color_weight[i] + wp[lx]).min(cfg.max_weight);
+                    let ca = wp[lx] / cw;
                     let px = pix[lx] as usize * 3;
                     for ch in 0..3 {
                         block.color[i][ch] += (col[px + ch] - block.color[i][ch]) * ca;
@@ -766,7 +800,7 @@ mod tests {
 
     /// The per-voxel update written plainly (one voxel at a time, the definitions of
     /// `integrate_block`'s doc): the row-vectorised version must give exactly this.
-    fn reference_update(cam: &Camera, depth: &[f32], color: Option<&[f32]>, cfg: &TsdfConfig, key: BlockKey, block: &mut VoxelBlock) {
+    fn reference_update(cam: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>, cfg: &TsdfConfig, key: BlockKey, block: &mut VoxelBlock) {
         let (w, h) = (cam.width as i32, cam.height as i32);
         let valid = |d: f32| d > cfg.depth_min && d <= cfg.depth_max;
         let trunc = cfg.truncation;
@@ -788,7 +822,8 @@ mod tests {
             }
             let px = (fv as i32 * w + fu as i32) as usize;
             let d_near = depth[px];
-            if !valid(d_near) {
+            let wp = weight.map_or(1.0, |w| w[px]);
+            if !valid(d_near) || wp <= 0.0 {
                 continue;
             }
             let ray_len = (1.0 + xn * xn + yn * yn).sqrt();
@@ -820,15 +855,15 @@ mod tests {
                 }
                 sdf.min(trunc)
             };
-            let w1 = (block.weight[i] + 1.0).min(cfg.max_weight);
-            block.sdf[i] += (s - block.sdf[i]) * (1.0 / w1);
+            let w1 = (block.weight[i] + wp).min(cfg.max_weight);
+            block.sdf[i] += (s - block.sdf[i]) * (wp / w1);
             block.weight[i] = w1;
             if s < trunc
                 && let Some(col) = color
             {
-                let cw = (block.color_weight[i] + 1.0).min(cfg.max_weight);
+                let cw = (block.color_weight[i] + wp).min(cfg.max_weight);
                 for ch in 0..3 {
-                    block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * (1.0 / cw);
+                    block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * (wp / cw);
                 }
                 block.color_weight[i] = cw;
             }
@@ -862,7 +897,14 @@ mod tests {
                 (cam, depth, rgb)
             })
             .collect();
-        for sampling in [DepthSampling::Bilinear, DepthSampling::Nearest] {
+        // Per-pixel weights: 0 on some pixels (with depth), fractions and values above 1.
+        let weights: Vec<f32> = (0..(w * h) as usize).map(|i| [0.0, 0.3, 1.0, 1.7, 0.05][(i * 7 + i / 13) % 5]).collect();
+        for (sampling, weight) in [
+            (DepthSampling::Bilinear, None),
+            (DepthSampling::Nearest, None),
+            (DepthSampling::Bilinear, Some(weights.as_slice())),
+            (DepthSampling::Nearest, Some(weights.as_slice())),
+        ] {
             let cfg = TsdfConfig {
                 voxel_size: 0.013,
                 truncation: 0.04,
@@ -877,11 +919,11 @@ mod tests {
             let mut plain = Tsdf::new(cfg).unwrap();
             for (k, (cam, depth, rgb)) in views.iter().enumerate() {
                 let colour = (k != 1).then_some(rgb.as_slice());
-                let rep = fast.integrate(cam, depth, colour).unwrap();
+                let rep = fast.integrate_weighted(cam, depth, weight, colour).unwrap();
                 let view = plain.prepare_view(cam, depth, colour).unwrap();
                 for &slot in &view.slots {
                     let key = plain.keys[slot as usize];
-                    reference_update(cam, depth, colour, &cfg, key, &mut plain.blocks[slot as usize]);
+                    reference_update(cam, depth, weight, colour, &cfg, key, &mut plain.blocks[slot as usize]);
                 }
                 assert!(rep.voxels_updated > 1000, "{sampling:?} view {k}: {} voxels", rep.voxels_updated);
                 assert_eq!(fast.keys, plain.keys);
@@ -893,8 +935,13 @@ mod tests {
                             && (0..3).all(|ch| a.color[i][ch].to_bits() == b.color[i][ch].to_bits());
                         assert!(
                             same,
-                            "{sampling:?} view {k}: block {} voxel {i} differs: {} / {} vs {} / {}",
-                            fast.keys[slot], a.sdf[i], a.weight[i], b.sdf[i], b.weight[i]
+                            "{sampling:?} weighted {} view {k}: block {} voxel {i} differs: {} / {} vs {} / {}",
+                            weight.is_some(),
+                            fast.keys[slot],
+                            a.sdf[i],
+                            a.weight[i],
+                            b.sdf[i],
+                            b.weight[i]
                         );
                     }
                 }
@@ -948,5 +995,69 @@ mod tests {
         let mut t = Tsdf::new(TsdfConfig::for_extent(1.0, 5.0)).unwrap();
         assert!(t.integrate(&cam(), &[1.0; 10], None).is_err());
         assert!(t.integrate(&cam(), &vec![1.0; 32 * 32], Some(&[0.0; 5])).is_err());
+    }
+
+    #[test]
+    fn a_pixel_weight_of_two_counts_like_the_view_integrated_twice() {
+        // Two different views first (so the voxels hold a running average), then view B
+        // once with weight 2 on the left half, 0 on the right: the left equals B
+        // integrated twice (up to rounding), the right is untouched.
+        let cfg = TsdfConfig { max_weight: 100.0, ..small(1 << 16, GridSpace::Uniform) };
+        let a: Vec<f32> = (0..32 * 32).map(|i| 2.0 + 0.01 * (i % 32) as f32).collect();
+        let b: Vec<f32> = (0..32 * 32).map(|i| 2.05 + 0.004 * (i / 32) as f32).collect();
+        let wt: Vec<f32> = (0..32 * 32).map(|i| if i % 32 < 16 { 2.0 } else { 0.0 }).collect();
+        let base = |t: &mut Tsdf| {
+            t.integrate(&cam(), &a, None).unwrap();
+            t.integrate(&cam(), &a, None).unwrap();
+        };
+        let (mut twice, mut weighted, mut before) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+        base(&mut twice);
+        base(&mut weighted);
+        base(&mut before);
+        twice.integrate(&cam(), &b, None).unwrap();
+        twice.integrate(&cam(), &b, None).unwrap();
+        weighted.integrate_weighted(&cam(), &b, Some(&wt), None).unwrap();
+        let (mut left, mut right) = (0, 0);
+        for (slot, key) in weighted.keys.iter().enumerate() {
+            let empty = VoxelBlock::new();
+            let wb = &weighted.blocks[slot];
+            let pb = before.index.get(key).map_or(&*empty, |&s| &*before.blocks[s as usize]);
+            let tb = &twice.blocks[twice.index[key] as usize];
+            for i in 0..BLOCK_VOXELS {
+                let g = *key * BLOCK + IVec3::new(i as i32 % BLOCK, (i as i32 / BLOCK) % BLOCK, i as i32 / (BLOCK * BLOCK));
+                let p = cam().to_camera(g.as_vec3() * cfg.voxel_size);
+                let u = cam().fx * p.x / p.z + cam().cx;
+                if wb.weight[i] == pb.weight[i] {
+                    assert_eq!(wb.sdf[i].to_bits(), pb.sdf[i].to_bits(), "voxel {g} moved without weight");
+                    right += (u >= 17.0) as usize;
+                } else {
+                    assert!(u < 16.0 + 1e-3, "voxel {g} (u {u}) updated from a weight-0 pixel");
+                    assert_eq!(wb.weight[i], tb.weight[i], "voxel {g}");
+                    assert!((wb.sdf[i] - tb.sdf[i]).abs() <= 1e-6, "voxel {g}: {} vs twice {}", wb.sdf[i], tb.sdf[i]);
+                    left += 1;
+                }
+            }
+        }
+        assert!(left > 500 && right > 500, "{left} weighted, {right} untouched voxels");
+        // weights of 1 are the unweighted integration, bit for bit
+        let (mut ones, mut plain) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
+        ones.integrate_weighted(&cam(), &b, Some(&vec![1.0; 32 * 32]), None).unwrap();
+        plain.integrate(&cam(), &b, None).unwrap();
+        assert!(ones.blocks.iter().zip(&plain.blocks).all(|(x, y)| x.sdf.iter().zip(&y.sdf).all(|(p, q)| p.to_bits() == q.to_bits())));
+    }
+
+    #[test]
+    fn bad_weight_maps_are_errors_that_name_the_pixel_and_change_nothing() {
+        let mut t = Tsdf::new(small(1 << 16, GridSpace::Uniform)).unwrap();
+        let d = vec![2.0f32; 32 * 32];
+        let e = t.integrate_weighted(&cam(), &d, Some(&[1.0; 7]), None).unwrap_err().to_string();
+        assert!(e.contains("7 pixels") && e.contains("'t'"), "{e}");
+        let mut wt = vec![1.0f32; 32 * 32];
+        wt[3 * 32 + 5] = f32::NAN;
+        let e = t.integrate_weighted(&cam(), &d, Some(&wt), None).unwrap_err().to_string();
+        assert!(e.contains("(5, 3)") && e.contains("NaN"), "{e}");
+        wt[3 * 32 + 5] = -1.0;
+        assert!(t.integrate_weighted(&cam(), &d, Some(&wt), None).is_err());
+        assert_eq!(t.block_count(), 0);
     }
 }

@@ -120,6 +120,20 @@ impl GpuIntegrator {
     /// (`H x W x 3`) into `tsdf`, as [`Tsdf::integrate`] does on the CPU (same checks, same
     /// report, the same voxels up to float rounding).
     pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
+        self.integrate_weighted(tsdf, camera, depth, None, color)
+    }
+
+    /// [`GpuIntegrator::integrate`] with a per-pixel integration weight, as
+    /// [`Tsdf::integrate_weighted`] does on the CPU.
+    pub fn integrate_weighted(
+        &mut self,
+        tsdf: &mut Tsdf,
+        camera: &Camera,
+        depth: &[f32],
+        weight: Option<&[f32]>,
+        color: Option<&[f32]>,
+    ) -> Result<IntegrationReport> {
+        crate::fusion::check_weights(camera, depth, weight)?;
         let in_sync = self.synced == Some(tsdf.generation()) && self.mirrored <= tsdf.block_count();
         let view = tsdf.prepare_view(camera, depth, color)?;
         // From here on the pool no longer matches until the write-back below completes.
@@ -129,7 +143,7 @@ impl GpuIntegrator {
             vec![]
         } else {
             let ctx = self.ctx.clone();
-            match ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, color, &view.touched, &view.slots)) {
+            match ctx.scoped(&format!("integrating '{}'", camera.name), || self.run(tsdf, camera, depth, weight, color, &view.touched, &view.slots)) {
                 Ok(r) => r,
                 Err(e) => {
                     // Earlier views' blocks still pending come back first (if the device
@@ -251,6 +265,7 @@ impl GpuIntegrator {
         tsdf: &mut Tsdf,
         cam: &Camera,
         depth: &[f32],
+        weight: Option<&[f32]>,
         color: Option<&[f32]>,
         touched: &[BlockKey],
         slots: &[u32],
@@ -259,6 +274,7 @@ impl GpuIntegrator {
         let cfg = *tsdf.config();
         let depth_buf = ctx.storage_with("depth", bytemuck::cast_slice(depth));
         let color_buf = ctx.storage_with("colour", color.map(bytemuck::cast_slice).unwrap_or(&[]));
+        let weight_buf = ctx.storage_with("pixel weight", weight.map(bytemuck::cast_slice).unwrap_or(&[]));
         // Work items grouped by page; each dispatch at most as many blocks as one 256 MiB
         // staging buffer of changed blocks holds.
         let per_dispatch = ((ctx.max_binding().min(256 << 20) / BLOCK_BYTES) as usize).max(1);
@@ -277,11 +293,11 @@ impl GpuIntegrator {
                         [k.x, k.y, k.z, (slots[i] as usize - page * self.slots_per_page) as i32]
                     })
                     .collect();
-                let uniform = view_uniform(cam, &cfg, color.is_some(), work.len() as u32);
+                let uniform = view_uniform(cam, &cfg, color.is_some(), weight.is_some(), work.len() as u32);
                 let view_buf = ctx.uniform_with("view", bytemuck::cast_slice(&uniform));
                 let work_buf = ctx.storage_with("work", bytemuck::cast_slice(&work));
                 let result_buf = ctx.storage("result", 8 * work.len() as u64);
-                let bind = ctx.bind(&self.pipeline, &[&view_buf, &depth_buf, &color_buf, &work_buf, &self.pages[page], &result_buf]);
+                let bind = ctx.bind(&self.pipeline, &[&view_buf, &depth_buf, &color_buf, &work_buf, &self.pages[page], &result_buf, &weight_buf]);
                 let mut enc = ctx.device.create_command_encoder(&Default::default());
                 {
                     let mut pass = enc.begin_compute_pass(&Default::default());
@@ -348,13 +364,13 @@ fn write_block(b: &mut VoxelBlock, data: &[f32]) {
 }
 
 /// The `View` uniform of `integrate.wgsl`: 10 vec4s.
-fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, items: u32) -> Vec<u32> {
+fn view_uniform(cam: &Camera, cfg: &crate::fusion::TsdfConfig, has_color: bool, has_weight: bool, items: u32) -> Vec<u32> {
     let f = |v: f32| v.to_bits();
     let (space, centre, radius) = match cfg.space {
         GridSpace::Contracted { centre, radius } => (1u32, centre, radius),
         _ => (0, glam::Vec3::ZERO, 1.0),
     };
-    let flags = has_color as u32 | (((cfg.sampling == DepthSampling::Bilinear) as u32) << 1);
+    let flags = has_color as u32 | (((cfg.sampling == DepthSampling::Bilinear) as u32) << 1) | ((has_weight as u32) << 2);
     let mut u = super::context::camera_words(cam, 0).to_vec();
     u.extend([
         cam.width,

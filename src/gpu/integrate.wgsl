@@ -8,7 +8,7 @@ struct View {
     col2: vec4<f32>,
     trans: vec4<f32>,    // world-to-camera translation
     intr: vec4<f32>,     // fx, fy, cx, cy (pixels)
-    size: vec4<u32>,     // width, height, flags (1: colour, 2: bilinear), space (0 identity, 1 contracted)
+    size: vec4<u32>,     // width, height, flags (1: colour, 2: bilinear, 4: pixel weights), space (0 identity, 1 contracted)
     band: vec4<f32>,     // voxel size, truncation, max weight, depth_min
     band2: vec4<f32>,    // depth_max, contracted radius, -, -
     centre: vec4<f32>,   // contracted centre
@@ -25,6 +25,7 @@ const N_MAX: f32 = 1.9999;
 @group(0) @binding(3) var<storage, read> work: array<vec4<i32>>;   // block key xyz, slot in this page
 @group(0) @binding(4) var<storage, read_write> pool: array<f32>;
 @group(0) @binding(5) var<storage, read_write> result: array<u32>;  // per item: voxels updated, neighbour mask
+@group(0) @binding(6) var<storage, read> pixel_weight: array<f32>;   // H x W (flag 4), else unused
 
 var<workgroup> wg_count: atomic<u32>;
 var<workgroup> wg_mask: atomic<u32>;
@@ -115,6 +116,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let h = view.size.y;
     let has_color = (view.size.z & 1u) != 0u;
     let use_bilinear = (view.size.z & 2u) != 0u;
+    let has_weight = (view.size.z & 4u) != 0u;
     let ly = i32(t % 8u);
     let lz = i32(t / 8u);
     let lo = vec3<f32>(base) * vs;
@@ -160,8 +162,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         if (inside) {
             let pix = u32(fv) * w + u32(fu);
             let d_near = depth[pix];
+            var wp = 1.0;
+            if (has_weight) {
+                wp = pixel_weight[pix];
+            }
             let ray_len = sqrt(1.0 + xn * xn + yn * yn) * inv_scale;
-            if (valid(d_near)) {
+            if (valid(d_near) && wp > 0.0) {
                 let sdf_near = (d_near - p.z) * ray_len;
                 var keep = sdf_near >= -trunc - trunc * ray_len;
                 var s = trunc;
@@ -175,12 +181,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                     s = min(sd, trunc);
                 }
                 if (keep) {
-                    let w1 = min(wt + 1.0, max_weight);
-                    let a = 1.0 / w1;
+                    let w1 = min(wt + wp, max_weight);
+                    let a = wp / w1;
                     sdf = sdf + (s - sdf) * a;
                     if (s < trunc && has_color) {
-                        cw = min(cw + 1.0, max_weight);
-                        let ca = 1.0 / cw;
+                        cw = min(cw + wp, max_weight);
+                        let ca = wp / cw;
                         let c = vec3<f32>(color[3u * pix], color[3u * pix + 1u], color[3u * pix + 2u]);
                         col = col + (c - col) * ca;
                     }

@@ -57,6 +57,14 @@ pub enum ModelDevice {
 }
 
 impl ModelDevice {
+    /// Whether this build can run the network on the device (wgpu needs `--features gpu`).
+    pub const fn compiled_in(self) -> bool {
+        match self {
+            ModelDevice::Cpu => true,
+            ModelDevice::Wgpu => cfg!(feature = "gpu"),
+        }
+    }
+
     pub fn device(self) -> Result<Device, ModelError> {
         match self {
             ModelDevice::Cpu => Ok(Device::flex()),
@@ -147,6 +155,18 @@ pub enum ModelCheck {
     Consistent,
 }
 
+/// How much each fused pixel counts in the TSDF's running average.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum FuseWeight {
+    /// Every kept pixel counts 1 (the confidence only cuts).
+    #[default]
+    Uniform,
+    /// A kept pixel counts `C / 0.5` (confidence over the trained decision boundary
+    /// [`KEEP_CONFIDENCE`]): 1 at the boundary, up to 2 where the network is sure; with a
+    /// `min_confidence` below 0.5 the pixels under the boundary count less than 1.
+    Confidence,
+}
+
 /// How the network's output becomes the depth that is fused.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FuseRule {
@@ -159,17 +179,21 @@ pub struct FuseRule {
     /// [`FusedDepth::PriorWhereAgreeing`]: `|D* - D0| <= agreement * D0` keeps a pixel.
     #[serde(default = "default_agreement")]
     pub agreement: f32,
+    /// How much each kept pixel counts in fusion.
+    #[serde(default)]
+    pub weight: FuseWeight,
 }
 
 impl Default for FuseRule {
-    /// The prior depth where the confidence reaches the trained boundary 0.5 and the
-    /// previous views' output agrees ([`ModelCheck::Consistent`]). Chosen on the two
-    /// validation scenes (woody, teapot): mean Chamfer 0.01021 against 0.01030 without
-    /// the check and 0.01091 / 0.01105 fusing `D*` without / with it (0.00858 against
-    /// 0.00940 over what the cameras saw); a threshold of 0.3 keeps every pixel, i.e. is
-    /// no filter at all (README, "The network on fitted 3DGS").
+    /// The prior depth, each pixel weighted by its confidence ([`FuseWeight::Confidence`],
+    /// no cut: at 0.3 the network keeps every pixel), where the previous views' output
+    /// agrees ([`ModelCheck::Consistent`]). Chosen on the two validation scenes (woody,
+    /// teapot): mean Chamfer 0.00958 against 0.00970 with the cut at 0.5 and weights,
+    /// 0.00988 for the cut at 0.5 with uniform weights (the rule before), 0.01122 with
+    /// weights but no check, and 0.00966 for `--depth consistent` (README, "The network on
+    /// fitted 3DGS").
     fn default() -> Self {
-        FuseRule { depth: FusedDepth::Prior, min_confidence: KEEP_CONFIDENCE, check: ModelCheck::Consistent, agreement: AGREEMENT }
+        FuseRule { depth: FusedDepth::Prior, min_confidence: 0.3, check: ModelCheck::Consistent, agreement: AGREEMENT, weight: FuseWeight::Confidence }
     }
 }
 
@@ -196,6 +220,25 @@ pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>) -> Vec<
             prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
         }
     }
+}
+
+/// The per-pixel fusion weights of [`FuseWeight`] for the fused depth `depth` (`H x W`, 0 =
+/// not fused) and the confidence `C` it was kept by: `None` for uniform weights, else
+/// `C / KEEP_CONFIDENCE` where a depth is fused and 0 elsewhere.
+pub fn fusion_weights(weight: FuseWeight, depth: &[f32], confidence: &[f32]) -> Option<Vec<f32>> {
+    match weight {
+        FuseWeight::Uniform => None,
+        FuseWeight::Confidence => Some(depth.iter().zip(confidence).map(|(&d, &c)| if d > 0.0 { c.clamp(0.0, 1.0) / KEEP_CONFIDENCE } else { 0.0 }).collect()),
+    }
+}
+
+/// One view's depth for fusion as the network chose it.
+#[derive(Debug, Clone)]
+pub struct FusedView {
+    /// `H x W` metric z-depth, 0 where nothing is fused.
+    pub depth: Vec<f32>,
+    /// `H x W` integration weights (`None`: 1 per fused pixel), see [`fusion_weights`].
+    pub weight: Option<Vec<f32>>,
 }
 
 /// The network inside a reconstruction session.
@@ -239,8 +282,9 @@ impl DepthModel {
     /// The depth to fuse for one view from its rendered priors (median depth as `D0`),
     /// `H x W` row-major metric z-depth: `D0` or `D*` ([`Self::fuse`]), 0 where the network
     /// rejects the pixel (confidence below the rule's threshold) or the value is not a
-    /// positive finite depth. The view joins the KV cache and the agreement history.
-    pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>, ModelError> {
+    /// positive finite depth, with the rule's per-pixel fusion weights. The view joins the
+    /// KV cache and the agreement history.
+    pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<FusedView, ModelError> {
         let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
         if (priors.width, priors.height) != (camera.width, camera.height) {
             return Err(ModelError::Input(format!(
@@ -252,7 +296,10 @@ impl DepthModel {
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
         let fused = chosen_depth(&self.fuse, depth, util::to_vec(pred.depth));
-        Ok(fusion_depth_at(&fused, &util::to_vec(pred.confidence), self.fuse.min_confidence))
+        let confidence = util::to_vec(pred.confidence);
+        let depth = fusion_depth_at(&fused, &confidence, self.fuse.min_confidence);
+        let weight = fusion_weights(self.fuse.weight, &depth, &confidence);
+        Ok(FusedView { depth, weight })
     }
 
     /// KV-cache memory, per layer.
@@ -278,5 +325,13 @@ mod tests {
         assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone()), vec![2.0, 0.0, 0.0]);
         let loose = FuseRule { depth: FusedDepth::PriorWhereAgreeing, agreement: 0.2, ..Default::default() };
         assert_eq!(chosen_depth(&loose, prior, refined), vec![2.0, 2.0, 0.0]);
+    }
+
+    #[test]
+    fn confidence_weights_count_the_kept_pixels_by_their_confidence() {
+        let depth = [2.0, 0.0, 1.5, 3.0];
+        let conf = [0.5, 0.9, 1.0, 0.25];
+        assert_eq!(fusion_weights(FuseWeight::Uniform, &depth, &conf), None);
+        assert_eq!(fusion_weights(FuseWeight::Confidence, &depth, &conf), Some(vec![1.0, 0.0, 2.0, 0.5]));
     }
 }

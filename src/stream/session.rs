@@ -417,25 +417,28 @@ impl Reconstructor {
             self.grow_region(&frame.camera, &priors);
         }
         let t1 = Instant::now();
-        let depth = match (&self.config.depth, self.consistency.as_mut()) {
+        // The depth to fuse and, from the network, per-pixel weights (`None`: 1 each).
+        let (depth, weight) = match (&self.config.depth, self.consistency.as_mut()) {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median()) {
-                (crate::render::DepthChoice::Median, Some(alt)) => filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt),
-                _ => filter.filter(&frame.camera, &priors.masked_depth(spec.choice)),
+                (crate::render::DepthChoice::Median, Some(alt)) => (filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt), None),
+                _ => (filter.filter(&frame.camera, &priors.masked_depth(spec.choice)), None),
             },
             _ => match self.config.depth.select_prior(&priors) {
-                Some(d) => d,
+                Some(d) => (d, None),
                 None => {
-                    let d = self.model_depth(frame.sequence, &frame.camera, &priors)?;
-                    match self.consistency.as_mut() {
-                        Some(filter) => filter.filter(&frame.camera, &d),
-                        None => d,
-                    }
+                    let v = self.model_depth(frame.sequence, &frame.camera, &priors)?;
+                    // (A pixel the check drops gets depth 0: its weight no longer matters.)
+                    let d = match self.consistency.as_mut() {
+                        Some(filter) => filter.filter(&frame.camera, &v.depth),
+                        None => v.depth,
+                    };
+                    (d, v.weight)
                 }
             },
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();
-        let ir = self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, Some(&priors.rgb))?;
+        let ir = self.integrator.integrate_weighted(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?;
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
@@ -527,13 +530,13 @@ impl Reconstructor {
 
     /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
     /// changed. Errors leave the TSDF untouched.
-    fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<Vec<f32>> {
+    fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
             let scene = self
                 .renderer
                 .scene()
-                .ok_or_else(|| Error::View { sequence, message: "--depth model needs the Gaussian scene (its 3-D tokens), none has been set".into() })?;
+                .ok_or_else(|| Error::View { sequence, message: "--depth model (the default) needs the Gaussian scene (its 3-D tokens) and none has been set: publish or record the scene, or pass --depth consistent".into() })?;
             model.set_scene(scene).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
             self.model_scene_stale = false;
         }
