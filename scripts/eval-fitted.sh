@@ -29,9 +29,15 @@ runs=(median expected consistent)
 # looks at new weights.
 # ROWS="fuse:conf:check[:agreement[:weight]] ..." runs exactly those model rows (full
 # network), e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02
-# prior:0.5:consistent::confidence" (weight: --model-weight, uniform when empty).
+# prior:0.5:consistent::confidence" (weight: --model-weight, uniform when empty). A row
+# "ABLATION/fuse:..." runs the network with that part off (without3d, without-shdr).
 if [ "$WEIGHTS" != none ] && [ -n "${ROWS:-}" ]; then
-  for r in $ROWS; do runs+=("model:$WEIGHTS:full:$r"); done
+  for r in $ROWS; do
+    case $r in
+      */*) runs+=("model:$WEIGHTS:${r%%/*}:${r#*/}") ;;
+      *) runs+=("model:$WEIGHTS:full:$r") ;;
+    esac
+  done
 elif [ "$WEIGHTS" != none ]; then
   rows_kind=${MODEL_ROWS:-all}
   runs+=("model:$WEIGHTS:full:prior:0.5:consistent" "model:$WEIGHTS:full:prior:0.5:none")
@@ -52,7 +58,9 @@ for d in "$OUT"/"$SPLIT"/*/; do
       [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
       extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf" --model-check "$check")
       [ -z "${agree:-}" ] || { label+=", agreement $agree"; key+="-agree$agree"; extra+=(--model-agreement "$agree"); }
-      [ -z "${weight:-}" ] || [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; extra+=(--model-weight "$weight"); }
+      weight=${weight:-uniform}
+      extra+=(--model-weight "$weight")
+      [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; }
     else
       label=$depth; key=$depth; extra=(--depth "$depth")
     fi

@@ -50,7 +50,7 @@ enum Command {
         #[arg(long, default_value = "recordings/sample.mcap")]
         recording: PathBuf,
         /// Which depth to fuse (as `mesh --depth`).
-        #[arg(long, value_enum, default_value = "model")]
+        #[arg(long, value_enum, default_value = "consistent")]
         depth: DepthArg,
         /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
         #[arg(long)]
@@ -392,9 +392,10 @@ struct FusionArgs {
     /// What happens outside the region of interest.
     #[arg(long, value_enum, default_value = "coarse")]
     background: BackgroundArg,
-    /// Which depth to fuse: the network's (default; it needs the Gaussian scene, which
-    /// `serve` gets from the trainer's `N/scene`), or a rendered prior without the network.
-    #[arg(long, value_enum, default_value = "model")]
+    /// Which depth to fuse: a rendered prior (`consistent`, the default: the median depth
+    /// where the previous views agree), or the network's (`model`: it needs the Gaussian
+    /// scene, which `serve` gets from the trainer's `N/scene`).
+    #[arg(long, value_enum, default_value = "consistent")]
     depth: DepthArg,
     /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
     #[arg(long)]

@@ -143,12 +143,13 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "model", "-o", &s(&mesh)]);
     let shipped = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
     assert!(shipped.triangles.len() > 500);
-    // the network is the default: no --depth gives the same mesh, `consistent` another
+    // the default is `consistent`, not the network: no --depth gives its mesh, not the network's
     let (dflt, cons) = (d.join("default.ply"), d.join("consistent.ply"));
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "-o", &s(&dflt)]);
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "consistent", "-o", &s(&cons)]);
-    assert_eq!(anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles, shipped.triangles);
-    assert_ne!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, shipped.triangles);
+    let default_mesh = anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles;
+    assert_eq!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
+    assert_ne!(default_mesh, shipped.triangles);
     // a missing or foreign weight file is a clear error before any view
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &s(&d.join("none.safetensors")), "-o", &s(&mesh)]);
     assert!(!o.status.success());

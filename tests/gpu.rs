@@ -355,9 +355,22 @@ fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
     assert_eq!((png.width(), png.height()), (96, 64));
     let (cpu, wgpu) = (d.join("cpu.ply"), d.join("wgpu.ply"));
     for (device, out) in [("cpu", &cpu), ("wgpu", &wgpu)] {
-        let err = run(&["mesh", scene.to_str().unwrap(), "--orbit", "8", "--resolution", "128x128", "--device", device, "-o", out.to_str().unwrap()]);
-        // The default depth is the network's: without burn's wgpu backend it runs on the
-        // CPU, said once, and rendering and fusion still run on wgpu.
+        let err = run(&[
+            "mesh",
+            scene.to_str().unwrap(),
+            "--orbit",
+            "8",
+            "--resolution",
+            "128x128",
+            "--depth",
+            "model",
+            "--device",
+            device,
+            "-o",
+            out.to_str().unwrap(),
+        ]);
+        // The network: without burn's wgpu backend it runs on the CPU, said once, and
+        // rendering and fusion still run on wgpu.
         let note = err.matches("the network runs on the CPU").count();
         assert_eq!(note, usize::from(device == "wgpu" && !cfg!(feature = "gpu")), "{err}");
     }

@@ -412,6 +412,13 @@ fn micro_session(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera]) -> a
 /// test share one weights file in `dir` (written by the first), seeded, so they run the same
 /// network on every run.
 fn micro_session_checked(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera], check: anygs2mesh::model::ModelCheck) -> anygs2mesh::stream::Reconstructor {
+    // D* itself is fused, so the past views' influence on it shows in the fused depth
+    // (the default fuses the prior where the network keeps a pixel).
+    micro_session_rule(dir, s, cams, anygs2mesh::model::FuseRule { depth: anygs2mesh::model::FusedDepth::Refined, check, ..Default::default() })
+}
+
+/// [`micro_session`] with the fuse rule `fuse`.
+fn micro_session_rule(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera], fuse: anygs2mesh::model::FuseRule) -> anygs2mesh::stream::Reconstructor {
     let path = dir.join("micro.safetensors");
     if !path.exists() {
         let mut net = new_net(micro(), Device::flex(), Some(11));
@@ -419,14 +426,8 @@ fn micro_session_checked(dir: &std::path::Path, s: &GaussianScene, cams: &[Camer
         weights::save(&net, &path).unwrap();
     }
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
-    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
-        weights: path,
-        device: Default::default(),
-        ablation: Default::default(),
-        // D* itself is fused, so the past views' influence on it shows in the fused depth
-        // (the default fuses the prior where the network keeps a pixel).
-        fuse: anygs2mesh::model::FuseRule { depth: anygs2mesh::model::FusedDepth::Refined, check, ..Default::default() },
-    });
+    cfg.depth =
+        anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: path, device: Default::default(), ablation: Default::default(), fuse });
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
     r
@@ -459,6 +460,40 @@ fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_view
     // from 1e-3 to over 1e-2; seeded it is 9.6e-4. The network-level test above asserts
     // 1e-3 and 100x the measured streaming gap on D* itself.)
     assert!(gap > 5e-4, "earlier views changed D* by only {gap}");
+}
+
+#[test]
+fn through_a_reconstructor_the_confidence_weighs_the_fused_pixels() {
+    // The default rule (prior depth, confidence weights, no cut) and the same rule with
+    // uniform weights fuse the same depth; only the voxels' weights differ, and with
+    // uniform weights every voxel weight is a whole number of views.
+    use anygs2mesh::model::{FuseRule, FuseWeight};
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    let mut weighted = micro_session_rule(dir.path(), &s, &cams, FuseRule::default());
+    let mut uniform = micro_session_rule(dir.path(), &s, &cams, FuseRule { weight: FuseWeight::Uniform, ..FuseRule::default() });
+    for i in 0..3 {
+        weighted.push_view(frame(i)).unwrap();
+        uniform.push_view(frame(i)).unwrap();
+        assert_eq!(weighted.last_fused_depth(), uniform.last_fused_depth(), "view {i}: the weights changed the fused depth");
+    }
+    let (a, b) = (weighted.tsdf().unwrap(), uniform.tsdf().unwrap());
+    assert_eq!(a.block_keys(), b.block_keys());
+    let (mut fractional, mut differ, mut seen) = (0, 0, 0);
+    for k in a.block_keys() {
+        let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
+        for i in 0..512 {
+            if y.weight[i] > 0.0 {
+                seen += 1;
+                assert_eq!(y.weight[i].fract(), 0.0, "uniform weight {} in block {k}", y.weight[i]);
+                fractional += (x.weight[i].fract() != 0.0) as usize;
+                differ += (x.weight[i] != y.weight[i]) as usize;
+            }
+        }
+    }
+    assert!(seen > 1000 && differ * 2 > seen && fractional * 2 > seen, "{differ} / {fractional} of {seen} voxels weighted differently / fractionally");
 }
 
 #[test]

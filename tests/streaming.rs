@@ -207,8 +207,7 @@ fn damaged_recordings_keep_the_views_before_the_damage() {
     assert!(!mesh.triangles.is_empty());
     // The command writes that mesh and still fails with the reason.
     let out = dir.path().join("t.ply");
-    // (`--depth consistent`: the library session's default, which `run_replay` used; the
-    // command's default is the network.)
+    // (`--depth consistent`, as `run_replay`'s session: the same depth on both sides.)
     let o = Command::new(bin()).args(["replay", t.to_str().unwrap(), "--depth", "consistent", "-o", out.to_str().unwrap()]).output().unwrap();
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("stopped early"), "{}", String::from_utf8_lossy(&o.stderr));

@@ -533,10 +533,12 @@ impl Reconstructor {
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
-            let scene = self
-                .renderer
-                .scene()
-                .ok_or_else(|| Error::View { sequence, message: "--depth model (the default) needs the Gaussian scene (its 3-D tokens) and none has been set: publish or record the scene, or pass --depth consistent".into() })?;
+            let scene = self.renderer.scene().ok_or_else(|| Error::View {
+                sequence,
+                message:
+                    "--depth model needs the Gaussian scene (its 3-D tokens) and none has been set: publish or record the scene, or use --depth consistent"
+                        .into(),
+            })?;
             model.set_scene(scene).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
             self.model_scene_stale = false;
         }
