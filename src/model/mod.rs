@@ -191,7 +191,9 @@ impl Default for FuseRule {
     /// teapot): mean Chamfer 0.00958 against 0.00970 with the cut at 0.5 and weights,
     /// 0.00988 for the cut at 0.5 with uniform weights (the rule before), 0.01122 with
     /// weights but no check, and 0.00966 for `--depth consistent` (README, "The network on
-    /// fitted 3DGS").
+    /// fitted 3DGS"). Its gain over `consistent` on the evaluation scenes is the weight's
+    /// scale (about 2 per view against the mesh's weight threshold), not the confidence:
+    /// without SHDR, and `consistent --min-weight 1.5`, it is the same.
     fn default() -> Self {
         FuseRule { depth: FusedDepth::Prior, min_confidence: 0.3, check: ModelCheck::Consistent, agreement: AGREEMENT, weight: FuseWeight::Confidence }
     }
