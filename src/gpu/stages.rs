@@ -88,20 +88,9 @@ impl VolumeIntegrator {
         })
     }
 
-    /// Integrates one view (see [`Tsdf::integrate`]: same checks, same report).
-    pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], color: Option<&[f32]>) -> Result<IntegrationReport> {
-        self.integrate_weighted(tsdf, camera, depth, None, color)
-    }
-
-    /// Integrates one view with per-pixel weights (see [`Tsdf::integrate_weighted`]).
-    pub fn integrate_weighted(
-        &mut self,
-        tsdf: &mut Tsdf,
-        camera: &Camera,
-        depth: &[f32],
-        weight: Option<&[f32]>,
-        color: Option<&[f32]>,
-    ) -> Result<IntegrationReport> {
+    /// Integrates one view with optional per-pixel weights (see [`Tsdf::integrate_weighted`]:
+    /// same checks, same report; `None` is [`Tsdf::integrate`]).
+    pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
         match self {
             VolumeIntegrator::Cpu => tsdf.integrate_weighted(camera, depth, weight, color),
             VolumeIntegrator::Wgpu(g) => g.0.integrate_weighted(tsdf, camera, depth, weight, color),

@@ -438,7 +438,7 @@ impl Reconstructor {
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();
-        let ir = self.integrator.integrate_weighted(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?;
+        let ir = self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?;
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
