@@ -6,9 +6,12 @@
 //!    640x480, one view in flight, publishing deltas (the product) side by side with
 //!    welding and encoding the whole mesh after every view (what was published before
 //!    deltas): the ratio is the point.
+//!    Inside one session (extent/480) the same runs are read view by view: latency and the
+//!    time outside the stages against the mesh so far, in thirds and as a slope.
 //! 2. Throughput and latency with all views queued at 640x480 and 1600x1200.
 //!
-//! Run: `cargo bench --bench streaming`. Scene: bunny 100k from `../shared/data` when
+//! Run: `cargo bench --bench streaming` (`STREAM_BENCH_DIVS=480` sweeps only the listed
+//! extent divisors). Scene: bunny 100k from `../shared/data` when
 //! present, else the generated sample at 100k Gaussians; 24 orbit views.
 
 use anygs2mesh::camera::{OrbitSpec, orbit_cameras};
@@ -37,6 +40,8 @@ struct Timed {
     publisher: MeshPublisher,
     latencies: Vec<f64>,
     stages: Vec<[f64; 4]>,
+    /// The mesh's triangle count after each view, in step order.
+    triangles_per_view: Vec<usize>,
     triangles: usize,
     sent_regions: usize,
 }
@@ -64,6 +69,7 @@ impl Sink for Timed {
         let t = &s.report.timings;
         self.stages.push([t.priors_ms, t.depth_ms, t.fusion_ms, t.meshing_ms]);
         self.triangles = s.report.mesh_triangles;
+        self.triangles_per_view.push(s.report.mesh_triangles);
         let _ = self.done.send(s.report.sequence);
         Ok(())
     }
@@ -84,6 +90,9 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 struct Run {
+    /// Per view, in step order: (mesh triangles after it, latency ms, time outside the
+    /// four stages ms: publishing plus hand-offs).
+    per_view: Vec<(usize, f64, f64)>,
     views: usize,
     secs: f64,
     median: f64,
@@ -116,6 +125,7 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
         publisher: MeshPublisher::new(&name).unwrap(),
         latencies: vec![],
         stages: vec![],
+        triangles_per_view: vec![],
         triangles: 0,
         sent_regions: 0,
     };
@@ -163,7 +173,9 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
     let med = median(&mut lat);
     let p90 = lat[(lat.len() * 9 / 10).min(lat.len() - 1)];
     let col = |k: usize| median(&mut timed.stages.iter().map(|s| s[k]).collect::<Vec<_>>());
+    let per_view = (0..views).map(|i| (timed.triangles_per_view[i], timed.latencies[i], timed.latencies[i] - timed.stages[i].iter().sum::<f64>())).collect();
     Run {
+        per_view,
         views,
         secs,
         median: med,
@@ -172,6 +184,42 @@ fn run(scene: &GaussianScene, cams: Vec<anygs2mesh::camera::Camera>, voxel_div: 
         triangles: timed.triangles,
         regions_per_view: timed.sent_regions as f64 / views.max(1) as f64,
     }
+}
+
+/// Least-squares slope of `y` against `x`.
+fn slope(pts: &[(f64, f64)]) -> f64 {
+    let n = pts.len() as f64;
+    let (mx, my) = (pts.iter().map(|p| p.0).sum::<f64>() / n, pts.iter().map(|p| p.1).sum::<f64>() / n);
+    let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    let sxx: f64 = pts.iter().map(|p| (p.0 - mx) * (p.0 - mx)).sum();
+    if sxx > 0.0 { sxy / sxx } else { 0.0 }
+}
+
+/// Latency against the mesh's size inside one session at one voxel size: the mesh grows
+/// from nothing while the per-view work (a view's voxels) stays about the same, so this
+/// separates what follows the mesh from what follows the view. Views in thirds, and the
+/// slope of the time outside the four stages (publishing, hand-offs) in ms per million
+/// triangles of the mesh so far.
+fn within_session(div: f32, deltas: &Run, whole: &Run) {
+    println!();
+    println!("Inside the extent/{div} session (views in thirds; \"outside stages\" = latency minus render, depth, fusion and meshing):");
+    println!();
+    println!("| views | mesh triangles (median) | deltas: latency / outside stages (ms, median) | whole mesh: latency / outside stages (ms, median) |");
+    println!("|---|---|---|---|");
+    let n = deltas.per_view.len().min(whole.per_view.len());
+    for t in 0..3 {
+        let (i0, i1) = (t * n / 3, ((t + 1) * n / 3).max(t * n / 3 + 1).min(n));
+        let col = |r: &Run, k: usize| median(&mut r.per_view[i0..i1].iter().map(|v| if k == 0 { v.1 } else { v.2 }).collect::<Vec<_>>());
+        let tris = median(&mut deltas.per_view[i0..i1].iter().map(|v| v.0 as f64).collect::<Vec<_>>());
+        println!("| {}-{} | {:.0}k | {:.0} / {:.0} | {:.0} / {:.0} |", i0 + 1, i1, tris / 1e3, col(deltas, 0), col(deltas, 1), col(whole, 0), col(whole, 1));
+    }
+    let per_mtri = |r: &Run| slope(&r.per_view[..n].iter().map(|v| (v.0 as f64 / 1e6, v.2)).collect::<Vec<_>>());
+    println!();
+    println!(
+        "Time outside the stages against the mesh so far: deltas {:.1} ms per million triangles, whole mesh {:.1} ms per million triangles.",
+        per_mtri(deltas),
+        per_mtri(whole)
+    );
 }
 
 fn main() {
@@ -187,14 +235,21 @@ fn main() {
     let views = if quick { 3 } else { 24 };
     let cams = |w: u32, h: u32| orbit_cameras(lo, hi, &OrbitSpec { count: views, width: w, height: h, ..Default::default() });
     let (w, h) = if quick { (160, 120) } else { (640, 480) };
-    let divs: &[f32] = if quick { &[128.0] } else { &[256.0, 480.0, 512.0, 640.0, 768.0] };
+    let divs: Vec<f32> = match std::env::var("STREAM_BENCH_DIVS") {
+        Ok(v) => v.split(',').map(|d| d.trim().parse().expect("STREAM_BENCH_DIVS: comma-separated extent divisors")).collect(),
+        Err(_) if quick => vec![128.0],
+        Err(_) => vec![256.0, 480.0, 512.0, 640.0, 768.0],
+    };
+    // The session at the size (or the finest swept) is also read view by view.
+    let within = if divs.contains(&480.0) { 480.0 } else { divs.iter().copied().fold(0.0, f32::max) };
+    let mut within_runs = None;
     println!("Latency against mesh size, {w}x{h}, one view in flight, {views} views:");
     println!();
     println!(
         "| voxel | final triangles | publish | latency median (ms) | p90 (ms) | regions sent / view | render | fusion | meshing (ms, median) | whole / deltas (median latency) |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
-    for &d in divs {
+    for &d in &divs {
         let a = run(&scene, cams(w, h), d, Publish::Deltas, Feed::OneInFlight);
         let b = run(&scene, cams(w, h), d, Publish::WholeMesh, Feed::OneInFlight);
         for (r, label) in [(&a, "deltas"), (&b, "whole mesh")] {
@@ -210,6 +265,12 @@ fn main() {
                 if label == "deltas" { format!("{:.2}x", b.median / a.median) } else { String::new() }
             );
         }
+        if d == within {
+            within_runs = Some((a, b));
+        }
+    }
+    if let Some((a, b)) = within_runs {
+        within_session(within, &a, &b);
     }
     println!();
     println!(
