@@ -207,7 +207,7 @@ fn compare_voxels(a: &Tsdf, b: &Tsdf, view: usize) {
             }
             sdf_max = sdf_max.max((x.sdf[i] - y.sdf[i]).abs() / trunc);
             for c in 0..3 {
-                color_max = color_max.max((x.color[i][c] - y.color[i][c]).abs());
+                color_max = color_max.max((x.rgbw[i][c] - y.rgbw[i][c]).abs());
             }
         }
     }
@@ -517,7 +517,7 @@ fn compare_exact(a: &Tsdf, b: &Tsdf, view: usize) {
     assert_eq!(a.block_keys(), b.block_keys(), "view {view}: allocated blocks");
     for k in a.block_keys() {
         let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
-        assert!(x.sdf == y.sdf && x.weight == y.weight && x.color == y.color && x.color_weight == y.color_weight, "view {view}: block {k} differs");
+        assert!(x.sdf == y.sdf && x.weight == y.weight && x.rgbw == y.rgbw, "view {view}: block {k} differs");
     }
 }
 

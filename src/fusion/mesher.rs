@@ -210,7 +210,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     // Colour of the voxel at padded coordinates (x, y, z).
     let color_at = |x: i32, y: i32, z: i32| -> [f32; 3] {
         let d = ((x >= BLOCK) as usize) | (((y >= BLOCK) as usize) << 1) | (((z >= BLOCK) as usize) << 2);
-        nb[d].map(|b| b.color[VoxelBlock::index(x % BLOCK, y % BLOCK, z % BLOCK)]).unwrap_or([0.0; 3])
+        nb[d].map(|b| b.color(VoxelBlock::index(x % BLOCK, y % BLOCK, z % BLOCK))).unwrap_or([0.0; 3])
     };
     let vs = tsdf.config().voxel_size;
     let space = tsdf.config().space;

@@ -31,7 +31,7 @@ struct Voxel {
 fn voxel(t: &Tsdf, g: IVec3) -> Option<Voxel> {
     let (key, i) = Tsdf::split(g);
     let b = t.block(key)?;
-    (b.weight[i] > 0.0).then(|| Voxel { sdf: b.sdf[i], weight: b.weight[i], color: b.color[i], color_weight: b.color_weight[i] })
+    (b.weight[i] > 0.0).then(|| Voxel { sdf: b.sdf[i], weight: b.weight[i], color: b.color(i), color_weight: b.color_weight(i) })
 }
 
 /// The field of `t` at grid position `q` (grid units, voxel `g` at `g * voxel_size`):
@@ -123,8 +123,8 @@ impl Tsdf {
                     let sdf = (v.sdf * old_space.scale_at(q_old) / space.scale_at(q_new)).clamp(-trunc, trunc);
                     b.sdf[i] = sdf;
                     b.weight[i] = v.weight;
-                    b.color[i] = v.color;
-                    b.color_weight[i] = v.color_weight;
+                    let [cr, cg, cb] = v.color;
+                    b.rgbw[i] = [cr, cg, cb, v.color_weight];
                     any = true;
                 }
                 any.then_some((k, b))

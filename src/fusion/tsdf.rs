@@ -124,9 +124,10 @@ impl TsdfConfig {
 pub struct VoxelBlock {
     pub sdf: [f32; BLOCK_VOXELS],
     pub weight: [f32; BLOCK_VOXELS],
-    pub color: [[f32; 3]; BLOCK_VOXELS],
-    /// Observations that updated the colour (those within the truncation band).
-    pub color_weight: [f32; BLOCK_VOXELS],
+    /// Colour (linear RGB in `[0, 1]`) and its weight (the observations that updated the
+    /// colour: those within the truncation band), `[r, g, b, weight]` per voxel: packed so
+    /// that a voxel's colour update reads and writes one cache line, not two.
+    pub rgbw: [[f32; 4]; BLOCK_VOXELS],
 }
 
 impl VoxelBlock {
@@ -134,7 +135,20 @@ impl VoxelBlock {
     pub const BYTES: usize = std::mem::size_of::<VoxelBlock>();
 
     pub(super) fn new() -> Box<Self> {
-        Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], color: [[0.0; 3]; BLOCK_VOXELS], color_weight: [0.0; BLOCK_VOXELS] })
+        Box::new(VoxelBlock { sdf: [0.0; BLOCK_VOXELS], weight: [0.0; BLOCK_VOXELS], rgbw: [[0.0; 4]; BLOCK_VOXELS] })
+    }
+
+    /// The colour of voxel `i` (linear RGB in `[0, 1]`).
+    #[inline]
+    pub fn color(&self, i: usize) -> [f32; 3] {
+        let [r, g, b, _] = self.rgbw[i];
+        [r, g, b]
+    }
+
+    /// The colour weight of voxel `i`.
+    #[inline]
+    pub fn color_weight(&self, i: usize) -> f32 {
+        self.rgbw[i][3]
     }
 
     /// Local index of local coordinates.
@@ -463,8 +477,7 @@ impl Tsdf {
                                     let i = VoxelBlock::index(x, y, z);
                                     b.sdf[i] = d;
                                     b.weight[i] = weight;
-                                    b.color[i] = [0.5; 3];
-                                    b.color_weight[i] = weight;
+                                    b.rgbw[i] = [0.5, 0.5, 0.5, weight];
                                     any = true;
                                 }
                             }
@@ -759,14 +772,14 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                     if !in_band[lx] {
                         continue;
                     }
-                    let i = i0 + lx;
-                    let cw = (block.color_weight[i] + wp[lx]).min(cfg.max_weight);
+                    let v = &mut block.rgbw[i0 + lx];
+                    let cw = (v[3] + wp[lx]).min(cfg.max_weight);
                     let ca = wp[lx] / cw;
                     let px = pix[lx] as usize * 3;
                     for ch in 0..3 {
-                        block.color[i][ch] += (col[px + ch] - block.color[i][ch]) * ca;
+                        v[ch] += (col[px + ch] - v[ch]) * ca;
                     }
-                    block.color_weight[i] = cw;
+                    v[3] = cw;
                 }
             }
             updated += row_mask.count_ones() as usize;
@@ -861,11 +874,11 @@ mod tests {
             if s < trunc
                 && let Some(col) = color
             {
-                let cw = (block.color_weight[i] + wp).min(cfg.max_weight);
+                let cw = (block.rgbw[i][3] + wp).min(cfg.max_weight);
                 for ch in 0..3 {
-                    block.color[i][ch] += (col[px * 3 + ch] - block.color[i][ch]) * (wp / cw);
+                    block.rgbw[i][ch] += (col[px * 3 + ch] - block.rgbw[i][ch]) * (wp / cw);
                 }
-                block.color_weight[i] = cw;
+                block.rgbw[i][3] = cw;
             }
         }
     }
@@ -931,8 +944,7 @@ mod tests {
                     for i in 0..BLOCK_VOXELS {
                         let same = a.sdf[i].to_bits() == b.sdf[i].to_bits()
                             && a.weight[i].to_bits() == b.weight[i].to_bits()
-                            && a.color_weight[i].to_bits() == b.color_weight[i].to_bits()
-                            && (0..3).all(|ch| a.color[i][ch].to_bits() == b.color[i][ch].to_bits());
+                            && (0..4).all(|ch| a.rgbw[i][ch].to_bits() == b.rgbw[i][ch].to_bits());
                         assert!(
                             same,
                             "{sampling:?} weighted {} view {k}: block {} voxel {i} differs: {} / {} vs {} / {}",

@@ -15,7 +15,8 @@ use crate::error::{Error, Result};
 use crate::fusion::{BlockKey, DepthSampling, GridSpace, IntegrationReport, Tsdf, VoxelBlock};
 use std::sync::Arc;
 
-/// Floats per block in the pool: sdf, weight, colour (3), colour weight, 512 each.
+/// Floats per block in the pool: sdf 512, weight 512, then `[r, g, b, colour weight]` for
+/// each of the 512 voxels: the CPU [`VoxelBlock`]'s layout, field for field.
 const FLOATS: usize = 3072;
 pub(super) const BLOCK_BYTES: u64 = (FLOATS * 4) as u64;
 
@@ -251,8 +252,7 @@ impl GpuIntegrator {
                 let (_, b) = tsdf.block_in_slot(slot as u32);
                 data.extend_from_slice(&b.sdf);
                 data.extend_from_slice(&b.weight);
-                data.extend_from_slice(bytemuck::cast_slice(&b.color));
-                data.extend_from_slice(&b.color_weight);
+                data.extend_from_slice(bytemuck::cast_slice(&b.rgbw));
             }
             self.ctx.queue.write_buffer(buffer, 0, bytemuck::cast_slice(&data));
         }
@@ -359,8 +359,7 @@ impl GpuIntegrator {
 fn write_block(b: &mut VoxelBlock, data: &[f32]) {
     b.sdf.copy_from_slice(&data[..512]);
     b.weight.copy_from_slice(&data[512..1024]);
-    bytemuck::cast_slice_mut::<[f32; 3], f32>(&mut b.color).copy_from_slice(&data[1024..2560]);
-    b.color_weight.copy_from_slice(&data[2560..3072]);
+    bytemuck::cast_slice_mut::<[f32; 4], f32>(&mut b.rgbw).copy_from_slice(&data[1024..3072]);
 }
 
 /// The `View` uniform of `integrate.wgsl`: 10 vec4s.

@@ -16,7 +16,7 @@ struct View {
 }
 
 const VOXELS: u32 = 512u;
-const FLOATS: u32 = 3072u;   // sdf 512, weight 512, colour 3 x 512, colour weight 512
+const FLOATS: u32 = 3072u;   // sdf 512, weight 512, then r, g, b, colour weight per voxel (512 x 4)
 const N_MAX: f32 = 1.9999;
 
 @group(0) @binding(0) var<uniform> view: View;
@@ -147,8 +147,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         var sdf = pool[block_at + i];
         var wt = pool[block_at + VOXELS + i];
-        var col = vec3<f32>(pool[block_at + 2u * VOXELS + 3u * i], pool[block_at + 2u * VOXELS + 3u * i + 1u], pool[block_at + 2u * VOXELS + 3u * i + 2u]);
-        var cw = pool[block_at + 5u * VOXELS + i];
+        let rgbw = block_at + 2u * VOXELS + 4u * i;
+        var col = vec3<f32>(pool[rgbw], pool[rgbw + 1u], pool[rgbw + 2u]);
+        var cw = pool[rgbw + 3u];
         let front = p.z > 1e-6;
         let inv_z = 1.0 / max(p.z, 1e-6);
         let xn = p.x * inv_z;
@@ -198,10 +199,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         if (changed) {
             pool[block_at + i] = sdf;
             pool[block_at + VOXELS + i] = wt;
-            pool[block_at + 2u * VOXELS + 3u * i] = col.x;
-            pool[block_at + 2u * VOXELS + 3u * i + 1u] = col.y;
-            pool[block_at + 2u * VOXELS + 3u * i + 2u] = col.z;
-            pool[block_at + 5u * VOXELS + i] = cw;
+            pool[rgbw] = col.x;
+            pool[rgbw + 1u] = col.y;
+            pool[rgbw + 2u] = col.z;
+            pool[rgbw + 3u] = cw;
             count += 1u;
             let m = select(0u, 1u, lx == 0) | select(0u, 2u, ly == 0) | select(0u, 4u, lz == 0);
             for (var d = 1u; d < 8u; d++) {

@@ -22,7 +22,7 @@ struct Params {
 // Per item 3 vec4s: block key xyz (w unused), then the slots in `pool` of the block and
 // its seven positive neighbours by offset bits x | 2y | 4z (-1: absent).
 @group(0) @binding(1) var<storage, read_write> work: array<vec4<i32>>;
-// Blocks of 3072 floats: sdf 512, weight 512, colour 3 x 512, colour weight 512.
+// Blocks of 3072 floats: sdf 512, weight 512, then r, g, b, colour weight per voxel (512 x 4).
 @group(0) @binding(2) var<storage, read_write> pool: array<f32>;
 @group(0) @binding(3) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(4) var<storage, read_write> offsets: array<u32>;
@@ -188,7 +188,7 @@ fn color_at(item: u32, x: u32, y: u32, z: u32) -> vec3<f32> {
         return vec3<f32>(0.0);
     }
     let v = (x % 8u) + 8u * ((y % 8u) + 8u * (z % 8u));
-    let b = u32(slot) * FLOATS + 1024u + 3u * v;
+    let b = u32(slot) * FLOATS + 1024u + 4u * v;
     return vec3<f32>(pool[b], pool[b + 1u], pool[b + 2u]);
 }
 
