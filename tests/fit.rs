@@ -98,6 +98,15 @@ fn a_resumed_fit_is_bit_identical_to_an_uninterrupted_one() {
 }
 
 #[test]
+fn a_split_that_holds_out_every_view_is_an_error() {
+    let views = small_views(4, 16, false);
+    let points = init::random_frustum_points(&views, 100, 5);
+    let config = FitConfig { iterations: 5, test_every: 1, ..Default::default() };
+    let err = Fitter::new(config, &views, init::gaussians_from_points(&points)).err().expect("no training view left");
+    assert!(err.to_string().contains("holds out all 4 views"), "{err}");
+}
+
+#[test]
 fn a_non_finite_loss_names_the_iteration() {
     let mut views = small_views(3, 24, false);
     let mut f = fitter(&views, 10);
@@ -232,6 +241,16 @@ fn fit_input_errors_are_clear() {
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&cams).unwrap()).unwrap();
     std::fs::write(&one, serde_json::to_string(&vec![v[0].clone()]).unwrap()).unwrap();
     fails_with(&["fit", imgs.to_str().unwrap(), "--cameras", one.to_str().unwrap(), "-o", out.to_str().unwrap()], "at least two views");
+    // Every view held out (was a division by zero in the view schedule).
+    let mut a = args(&imgs);
+    a.extend(["--test-every", "1"].map(String::from));
+    fails_with(&a.iter().map(String::as_str).collect::<Vec<_>>(), "--test-every 1 holds out every view");
+    // Two cameras with one name: two poses trained on one image.
+    let dup = dir.path().join("dup.json");
+    let mut v2 = v.clone();
+    v2[1]["img_name"] = v2[0]["img_name"].clone();
+    std::fs::write(&dup, serde_json::to_string(&v2).unwrap()).unwrap();
+    fails_with(&["fit", imgs.to_str().unwrap(), "--cameras", dup.to_str().unwrap(), "-o", out.to_str().unwrap()], "cameras 0 and 1 are both named 'view_0000'");
     assert!(!out.exists(), "no output on failure");
 }
 

@@ -129,6 +129,9 @@ fn fit_config(t: &TrainOptions) -> Result<FitConfig> {
     if t.max_gaussians == Some(0) {
         bail!("--max-gaussians must be at least 1");
     }
+    if t.test_every == 1 {
+        bail!("--test-every 1 holds out every view, leaving none to train on: use 0 (train on all) or at least 2");
+    }
     Ok(FitConfig {
         iterations: t.iterations,
         max_gaussians: t.max_gaussians,

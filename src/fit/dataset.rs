@@ -67,6 +67,13 @@ pub fn load_views(dir: &Path, cameras: &[Camera], background: [f32; 3]) -> Resul
     if cameras.len() < 2 {
         return Err(Error::input(dir, format!("fitting needs at least two views, the cameras give {}", cameras.len())));
     }
+    // Two cameras with one name would train two poses on one image.
+    let mut seen = std::collections::HashMap::new();
+    for (i, cam) in cameras.iter().enumerate() {
+        if let Some(j) = seen.insert(cam.name.as_str(), i) {
+            return Err(Error::input(dir, format!("cameras {j} and {i} are both named '{}': each view needs its own image", cam.name)));
+        }
+    }
     let mut views = Vec::with_capacity(cameras.len());
     for cam in cameras {
         let path = find_image(dir, &cam.name)

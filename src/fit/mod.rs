@@ -180,6 +180,9 @@ impl Fitter {
             return Err(Error::input("fit", "--iterations must be at least 1"));
         }
         let (train, test) = split_views(views.len(), config.test_every);
+        if train.is_empty() {
+            return Err(Error::input("fit", format!("--test-every {} holds out all {} views, leaving none to train on", config.test_every, views.len())));
+        }
         let train_views: Vec<FitView> = train.iter().map(|&i| views[i].clone()).collect();
         let (_, radius) = init::camera_focus(&train_views);
         let n = init.len();
