@@ -921,7 +921,35 @@ fn write_sample(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {}", error_chain(&e));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// The error and its causes, one per line (`Caused by: ...`), leaving out a cause whose
+/// text the message before it already holds: the crate's errors print their source (an
+/// I/O error after the path), and a repeated "No such file or directory" says nothing.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    let mut last = out.clone();
+    for cause in e.chain().skip(1) {
+        let text = cause.to_string();
+        if !last.contains(&text) {
+            out.push_str("\nCaused by: ");
+            out.push_str(&text);
+        }
+        last = text;
+    }
+    out
+}
+
+/// Parses the command line and runs the subcommand.
+fn run() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
