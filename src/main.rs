@@ -1173,6 +1173,9 @@ fn run_train(a: TrainArgs) -> Result<()> {
 }
 
 /// The `gen-scene` subcommand.
+/// The most Gaussians `gen-scene` splats onto a shape (about 2.5 GB of scene).
+const MAX_GEN_GAUSSIANS: usize = 10_000_000;
+
 fn run_gen_scene(seed: u64, index: u64, split: SplitArg, views: usize, resolution: String, gaussians: usize, out: PathBuf) -> Result<()> {
     use anygs2mesh::train::data;
     let split = match split {
@@ -1180,6 +1183,12 @@ fn run_gen_scene(seed: u64, index: u64, split: SplitArg, views: usize, resolutio
         SplitArg::Eval => data::Split::Eval,
     };
     let (w, h) = parse_resolution(&resolution)?;
+    if !(1..=MAX_GEN_GAUSSIANS).contains(&gaussians) {
+        bail!("--gaussians {gaussians}: expected 1..={MAX_GEN_GAUSSIANS}");
+    }
+    if !(1..=MAX_ORBIT).contains(&views) {
+        bail!("--views {views}: expected 1..={MAX_ORBIT} orbit cameras");
+    }
     let cfg = data::DataConfig { gaussians: (gaussians, gaussians), ..Default::default() };
     let mut rng = data::sample_rng(split, seed, index);
     let mesh = data::random_mesh(&mut rng, &cfg.meshes);

@@ -118,6 +118,18 @@ fn errors_are_clear_and_fail_the_command() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(!o.status.success() && err.contains(needle) && !err.contains("TsdfConfig"), "{args:?}: {err}");
     }
+    // Generated scenes: no empty scene, no silent single camera, no allocation abort.
+    let gen_out = dir.path().join("gen");
+    for (args, needle) in
+        [(vec!["--gaussians", "0"], "--gaussians 0"), (vec!["--gaussians", "1000000000"], "--gaussians 1000000000"), (vec!["--views", "0"], "--views 0")]
+    {
+        let mut a = vec!["gen-scene", "-o", gen_out.to_str().unwrap()];
+        a.extend(args.iter());
+        let o = run(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
+    }
+    assert!(!gen_out.exists(), "nothing written by a refused gen-scene");
 }
 
 #[test]

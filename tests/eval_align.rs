@@ -175,6 +175,7 @@ fn cli_rejects_meaningless_eval_settings() {
         (vec!["--threshold", "0"], "threshold 0"),
         (vec!["--thresholds", "0.01,-1"], "threshold -1"),
         (vec!["--samples", "0"], "--samples 0"),
+        (vec!["--samples", "100000000000"], "at most 50000000"),
         (vec!["--crop-to-gt", "-1"], "--crop-to-gt -1"),
         (vec!["--gt-transform", "nothere.json"], "nothere.json"),
         (vec!["--error-mesh", "/nonexistent-folder/e.ply"], "/nonexistent-folder"),

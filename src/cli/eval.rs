@@ -112,9 +112,15 @@ pub fn gt_error_path(out: &Path) -> PathBuf {
     out.with_file_name(format!("{stem}.gt.{ext}"))
 }
 
+/// The most surface samples `eval` draws per mesh (about 1.6 GB of points and distances).
+const MAX_SAMPLES: usize = 50_000_000;
+
 fn check_args(a: &EvalArgs) -> Result<Vec<f32>> {
     if a.samples == 0 {
         bail!("--samples 0: at least one sample per mesh is needed");
+    }
+    if a.samples > MAX_SAMPLES {
+        bail!("--samples {}: at most {MAX_SAMPLES} per mesh (each sample holds a point and its distance; 1M already measures Chamfer to 4 digits)", a.samples);
     }
     let mut thresholds = a.thresholds.clone();
     thresholds.push(a.threshold);
