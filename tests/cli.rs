@@ -111,6 +111,9 @@ fn errors_are_clear_and_fail_the_command() {
         (vec!["--voxel-size", "-0.01"], "--voxel-size -0.01"),
         (vec!["--voxel-size", "0.01", "--truncation", "0.001"], "--truncation 0.001"),
         (vec!["--gaussian-depth", "either", "--depth", "median"], "it needs --depth consistent"),
+        (vec!["--min-weight", "-1"], "--min-weight -1: must be a finite weight > 0"),
+        (vec!["--min-weight", "nan"], "--min-weight NaN"),
+        (vec!["--min-weight", "1000"], "above the voxel weight cap --max-weight 64"),
     ] {
         let mut a = vec!["mesh", scene.to_str().unwrap(), "--orbit", "2", "--resolution", "32x32", "-o", "/tmp/never-written.ply"];
         a.extend(args.iter());

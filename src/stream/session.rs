@@ -26,11 +26,24 @@ pub enum MinWeight {
 }
 
 impl MinWeight {
-    /// The threshold after `views` integrated views.
-    pub fn after(self, views: u64) -> f32 {
+    /// The threshold after `views` integrated views, for voxel weights capped at
+    /// `max_weight` (an automatic threshold never exceeds the cap).
+    pub fn after(self, views: u64, max_weight: f32) -> f32 {
         match self {
             MinWeight::Fixed(w) => w,
-            MinWeight::Auto => ((views / 8) as f32).clamp(1.0, 3.0),
+            MinWeight::Auto => ((views / 8) as f32).clamp(1.0, 3.0).min(max_weight),
+        }
+    }
+
+    /// Checks a fixed threshold against the voxel weight cap `max_weight`: finite, above
+    /// 0 (a voxel never observed has weight 0) and reachable (at most the cap).
+    pub fn validate(self, max_weight: f32) -> Result<()> {
+        match self {
+            MinWeight::Fixed(w) if !(w.is_finite() && w > 0.0) => Err(Error::Config(format!("--min-weight {w}: must be a finite weight > 0 (views)"))),
+            MinWeight::Fixed(w) if w > max_weight => {
+                Err(Error::Config(format!("--min-weight {w}: above the voxel weight cap --max-weight {max_weight}, no voxel could be meshed")))
+            }
+            _ => Ok(()),
         }
     }
 }
@@ -278,8 +291,9 @@ impl Reconstructor {
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         let tsdf = Tsdf::new(config.tsdf)?;
+        config.min_weight.validate(config.tsdf.max_weight)?;
         let first_half_side = region_cube(&config.tsdf.space).map_or(0.0, |(_, h)| h);
-        config.mesh.min_weight = config.min_weight.after(0);
+        config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight);
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
                 let mut m = crate::model::DepthModel::load(&spec.weights, spec.device)?;
@@ -340,7 +354,7 @@ impl Reconstructor {
         self.mesher = IncrementalMesher::new();
         self.remeshed = Remeshed::All;
         self.views = 0;
-        self.config.mesh.min_weight = self.config.min_weight.after(0);
+        self.config.mesh.min_weight = self.config.min_weight.after(0, self.config.tsdf.max_weight);
         self.last_depth.clear();
         if let Some(m) = self.model.as_mut() {
             m.reset_stream();
@@ -442,7 +456,7 @@ impl Reconstructor {
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
-        let w = self.config.min_weight.after(self.views);
+        let w = self.config.min_weight.after(self.views, self.config.tsdf.max_weight);
         if w != self.config.mesh.min_weight {
             // The threshold changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
@@ -573,4 +587,29 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
         t.max_blocks,
         (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64
     )
+}
+
+#[cfg(test)]
+mod min_weight_tests {
+    use super::MinWeight;
+
+    #[test]
+    fn the_automatic_threshold_grows_with_the_views_and_stays_under_the_cap() {
+        assert_eq!(MinWeight::Auto.after(0, 64.0), 1.0);
+        assert_eq!(MinWeight::Auto.after(16, 64.0), 2.0);
+        assert_eq!(MinWeight::Auto.after(400, 64.0), 3.0);
+        // With a cap of 2 a threshold of 3 could never be met: the mesh would vanish.
+        assert_eq!(MinWeight::Auto.after(400, 2.0), 2.0);
+        assert_eq!(MinWeight::Fixed(1.5).after(400, 2.0), 1.5);
+    }
+
+    #[test]
+    fn fixed_thresholds_must_be_reachable() {
+        assert!(MinWeight::Fixed(1.0).validate(64.0).is_ok());
+        assert!(MinWeight::Auto.validate(1.0).is_ok());
+        for (w, needle) in [(0.0, "> 0"), (-1.0, "> 0"), (f32::NAN, "> 0"), (65.0, "--max-weight 64")] {
+            let e = MinWeight::Fixed(w).validate(64.0).unwrap_err().to_string();
+            assert!(e.contains("--min-weight") && e.contains(needle), "{w}: {e}");
+        }
+    }
 }
