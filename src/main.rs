@@ -501,11 +501,16 @@ struct RenderArgs {
 }
 
 fn parse_resolution(s: &str) -> Result<(u32, u32)> {
-    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("--resolution '{s}': expected WxH, e.g. 640x480"))?;
-    let num = |t: &str| t.trim().parse::<u32>().with_context(|| format!("--resolution '{s}': '{}' is not a whole number of pixels", t.trim()));
+    parse_size("--resolution", s)
+}
+
+/// An image size `WxH` given to `flag`, each side 1..=16384 pixels.
+fn parse_size(flag: &str, s: &str) -> Result<(u32, u32)> {
+    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("{flag} '{s}': expected WxH, e.g. 640x480"))?;
+    let num = |t: &str| t.trim().parse::<u32>().with_context(|| format!("{flag} '{s}': '{}' is not a whole number of pixels", t.trim()));
     let (w, h) = (num(w)?, num(h)?);
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
-        bail!("--resolution '{s}': sizes must be 1..=16384");
+        bail!("{flag} '{s}': sizes must be 1..=16384");
     }
     Ok((w, h))
 }
@@ -1147,7 +1152,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;
     if let Some(c) = &a.crop {
-        let (w, h) = parse_resolution(c).with_context(|| "--crop")?;
+        let (w, h) = parse_size("--crop", c)?;
         cfg.crop = Some((w as usize, h as usize));
     }
     for d in &a.scenes {

@@ -193,3 +193,21 @@ fn training_shdr_on_a_cached_stream_moves_only_shdr_and_needs_a_frozen_trunk() {
         assert!(row[2].parse::<f32>().unwrap().is_finite());
     }
 }
+
+#[test]
+fn settings_that_train_nothing_are_refused_before_the_run_folder_is_made() {
+    let dir = tempfile::tempdir().unwrap();
+    let stop = AtomicBool::new(false);
+    for (change, needle) in [
+        (Box::new(|c: &mut TrainConfig| c.steps = 0) as Box<dyn Fn(&mut TrainConfig)>, "--steps 0"),
+        (Box::new(|c: &mut TrainConfig| c.lr = -1e-3), "--lr -0.001"),
+        (Box::new(|c: &mut TrainConfig| c.lr = f64::NAN), "--lr NaN"),
+    ] {
+        let mut c = cfg(1);
+        change(&mut c);
+        let out = dir.path().join("run");
+        let e = train(&c, &out, None, false, &stop).err().expect("refused").to_string();
+        assert!(e.contains(needle), "{e}");
+        assert!(!out.exists(), "{needle}: the run folder was made");
+    }
+}

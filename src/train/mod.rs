@@ -26,6 +26,27 @@ fn fail(message: impl Into<String>) -> Error {
     Error::Training(message.into())
 }
 
+/// Settings that would train nothing or train wrongly, refused before the run folder is
+/// touched.
+fn check_settings(cfg: &TrainConfig) -> Result<()> {
+    if cfg.steps == 0 {
+        return Err(fail("--steps 0 trains nothing: at least one step"));
+    }
+    if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
+        return Err(fail(format!("--lr {}: the learning rate must be finite and > 0", cfg.lr)));
+    }
+    if cfg.ablation == crate::model::Ablation::WithoutShdr {
+        return Err(fail("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d"));
+    }
+    if cfg.model.trained_without != cfg.ablation {
+        return Err(fail(format!(
+            "the model config's trained_without ({:?}) must equal the training ablation ({:?})",
+            cfg.model.trained_without, cfg.ablation
+        )));
+    }
+    Ok(())
+}
+
 /// Reads and parses the JSON file `path` (errors name it).
 fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
@@ -284,6 +305,7 @@ pub struct TrainSummary {
 
 /// Runs (or resumes) training into `out`; stops after `cfg.steps` or when `stop` is set.
 pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, stop: &std::sync::atomic::AtomicBool) -> Result<TrainSummary> {
+    check_settings(cfg)?;
     std::fs::create_dir_all(out.join("checkpoint")).map_err(|e| Error::io(out.join("checkpoint"), e))?;
     let cfg_path = out.join("train.json");
     if cfg_path.exists() {
@@ -297,15 +319,6 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let fitted: Vec<fitted::FittedScene> = cfg.scenes.iter().map(|d| fitted::FittedScene::load(d)).collect::<Result<_>>()?;
     if !fitted.is_empty() {
         tracing::info!("training on {} fitted scenes", fitted.len());
-    }
-    if cfg.ablation == crate::model::Ablation::WithoutShdr {
-        return Err(fail("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d"));
-    }
-    if cfg.model.trained_without != cfg.ablation {
-        return Err(fail(format!(
-            "the model config's trained_without ({:?}) must equal the training ablation ({:?})",
-            cfg.model.trained_without, cfg.ablation
-        )));
     }
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
