@@ -102,7 +102,7 @@ fn a_split_that_holds_out_every_view_is_an_error() {
     let views = small_views(4, 16, false);
     let points = init::random_frustum_points(&views, 100, 5);
     let config = FitConfig { iterations: 5, test_every: 1, ..Default::default() };
-    let err = Fitter::new(config, &views, init::gaussians_from_points(&points)).err().expect("no training view left");
+    let Err(err) = Fitter::new(config, &views, init::gaussians_from_points(&points)) else { panic!("no training view left, yet a fitter") };
     assert!(err.to_string().contains("holds out all 4 views"), "{err}");
 }
 

@@ -206,7 +206,8 @@ fn settings_that_train_nothing_are_refused_before_the_run_folder_is_made() {
         let mut c = cfg(1);
         change(&mut c);
         let out = dir.path().join("run");
-        let e = train(&c, &out, None, false, &stop).err().expect("refused").to_string();
+        let Err(e) = train(&c, &out, None, false, &stop) else { panic!("{needle}: trained") };
+        let e = e.to_string();
         assert!(e.contains(needle), "{e}");
         assert!(!out.exists(), "{needle}: the run folder was made");
     }
