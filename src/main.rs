@@ -251,7 +251,7 @@ struct ServeArgs {
     #[arg(long, default_value = "anygs2mesh")]
     service: String,
     /// End after this many seconds without a sample (default: run until the publisher ends the stream or Ctrl-C).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_seconds)]
     idle_timeout: Option<f64>,
     /// Do not publish the mesh (by default it goes out on NAME/mesh, NAME = --service).
     #[arg(long)]
@@ -286,13 +286,13 @@ struct PublishArgs {
     #[arg(long, default_value = "anygs2mesh")]
     service: String,
     /// Views per second (default: as fast as the subscriber takes them).
-    #[arg(long)]
+    #[arg(long, value_parser = parse_rate)]
     rate: Option<f64>,
     /// Send rendered RGB and depth with every view (a trainer's own renders) instead of cameras only.
     #[arg(long)]
     with_priors: bool,
     /// Seconds to wait for a subscriber before publishing.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = parse_seconds)]
     wait: f64,
 }
 
@@ -498,6 +498,28 @@ struct RenderArgs {
     /// Output folder.
     #[arg(short, long, default_value = "render")]
     out: PathBuf,
+}
+
+/// The longest wait or timeout a flag takes, seconds (a week: more is a typo).
+const MAX_SECONDS: f64 = 7.0 * 24.0 * 3600.0;
+
+/// A duration flag in seconds: finite, 0..=a week (a negative or NaN value panicked in
+/// `Duration::from_secs_f64`).
+fn parse_seconds(s: &str) -> std::result::Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("'{s}': {e}"))?;
+    if !(0.0..=MAX_SECONDS).contains(&v) {
+        return Err(format!("{v} s: expected 0..={MAX_SECONDS} seconds"));
+    }
+    Ok(v)
+}
+
+/// A rate flag in views per second: finite, above 0, at most a million.
+fn parse_rate(s: &str) -> std::result::Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|e| format!("'{s}': {e}"))?;
+    if !(v > 0.0 && v <= 1e6) {
+        return Err(format!("{v} views/s: expected a rate above 0 and at most 1000000"));
+    }
+    Ok(v)
 }
 
 fn parse_resolution(s: &str) -> Result<(u32, u32)> {
@@ -1085,11 +1107,30 @@ fn run_replay(a: ReplayArgs) -> Result<()> {
 
 /// The `publish` subcommand.
 fn run_publish(a: PublishArgs) -> Result<()> {
+    // The input is read and checked before waiting for a subscriber: a wrong path is
+    // reported at once, not after the wait.
+    let rendered = match &a.from {
+        Some(rec) => {
+            let mut magic = [0u8; 8];
+            std::io::Read::read_exact(&mut std::fs::File::open(rec).map_err(|e| anygs2mesh::Error::io(rec, e))?, &mut magic)
+                .map_err(|e| anygs2mesh::Error::io(rec, e))?;
+            if &magic != anygs2mesh::transport::mcap_read::MAGIC {
+                bail!("{}: not an MCAP file (it does not start with the MCAP magic)", rec.display());
+            }
+            None
+        }
+        None => {
+            let Some(path) = a.scene.clone() else { bail!("give a scene file or --from REC.mcap") };
+            let scene = load(&SceneArgs { scene: path, drop_invalid: a.drop_invalid })?;
+            let cams = cameras(&a.cameras, &scene)?;
+            Some((scene, cams))
+        }
+    };
     let p = TrainerPublisher::new(&a.service)?;
     if !p.waiting_for_subscriber(std::time::Duration::from_secs_f64(a.wait)) {
         bail!("no subscriber on '{}/views' after {} s: start `anygs2mesh serve --service {}` first", a.service, a.wait, a.service);
     }
-    let period = a.rate.map(|r| std::time::Duration::from_secs_f64(1.0 / r.max(1e-3)));
+    let period = a.rate.map(|r| std::time::Duration::from_secs_f64(1.0 / r));
     let pace = |t: Instant| {
         if let Some(d) = period {
             std::thread::sleep(d.saturating_sub(t.elapsed()));
@@ -1117,10 +1158,7 @@ fn run_publish(a: PublishArgs) -> Result<()> {
         if let Some(e) = err {
             return Err(e.into());
         }
-    } else {
-        let Some(path) = a.scene.clone() else { bail!("give a scene file or --from REC.mcap") };
-        let scene = load(&SceneArgs { scene: path, drop_invalid: a.drop_invalid })?;
-        let cams = cameras(&a.cameras, &scene)?;
+    } else if let Some((scene, cams)) = rendered {
         p.publish_scene(&scene, 0)?;
         let settings = anygs2mesh::render::RenderSettings::default();
         for (i, camera) in cams.into_iter().enumerate() {

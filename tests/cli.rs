@@ -133,6 +133,24 @@ fn errors_are_clear_and_fail_the_command() {
         assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
     }
     assert!(!gen_out.exists(), "nothing written by a refused gen-scene");
+    // Durations and rates of the live commands (a negative or NaN one panicked in
+    // `Duration::from_secs_f64`); a publisher's input is checked before it waits.
+    let not_mcap = sample.join("cameras.json");
+    for (args, needle) in [
+        (vec!["serve", "-o", "/tmp/never.ply", "--idle-timeout", "-1"], "-1 s: expected 0..=604800 seconds"),
+        (vec!["serve", "-o", "/tmp/never.ply", "--idle-timeout", "nan"], "NaN s"),
+        (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--wait", "1e30"], "expected 0..=604800 seconds"),
+        (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--rate", "-1"], "-1 views/s"),
+        (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--rate", "nan"], "NaN views/s"),
+        (vec!["publish", "--from", not_mcap.to_str().unwrap(), "--wait", "600"], "not an MCAP file"),
+        (vec!["publish", "/nonexistent/scene.ply", "--orbit", "2", "--wait", "600"], "/nonexistent/scene.ply"),
+    ] {
+        let t = std::time::Instant::now();
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(needle) && !err.contains("panicked"), "{args:?}: {err}");
+        assert!(t.elapsed().as_secs() < 60, "{args:?}: refused only after waiting");
+    }
 }
 
 #[test]
