@@ -190,6 +190,8 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &scene, "-o", &s(&mesh)]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("scene.ply"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = run(&["weights", "info", &s(d)]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("is a folder, not a weights file"), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
 #[test]

@@ -42,7 +42,11 @@ pub fn save(net: &Network, path: &Path) -> Result<(), ModelError> {
 pub fn read_metadata(path: &Path) -> Result<serde_json::Map<String, serde_json::Value>, ModelError> {
     use std::io::Read;
     let mut f = std::fs::File::open(path).map_err(|e| werr(path, format!("cannot open: {e}")))?;
-    let size = f.metadata().map_err(|e| werr(path, e.to_string()))?.len();
+    let meta = f.metadata().map_err(|e| werr(path, e.to_string()))?;
+    if meta.is_dir() {
+        return Err(werr(path, "is a folder, not a weights file"));
+    }
+    let size = meta.len();
     let mut len = [0u8; 8];
     f.read_exact(&mut len).map_err(|_| werr(path, format!("truncated: {size} bytes, a safetensors file starts with an 8-byte header length")))?;
     let n = u64::from_le_bytes(len);
