@@ -344,7 +344,8 @@ enum DepthArg {
     /// The AnyGS2Mesh network (see --weights, --model-*): by default the median depth,
     /// each pixel weighted by the network's confidence, where the previous views' output agrees.
     Model,
-    /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %).
+    /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %), or
+    /// where none of them could see it (see --consistency-unseen).
     Consistent,
 }
 
@@ -423,6 +424,12 @@ struct FusionArgs {
     /// (`uniform`: 1; `confidence`: its confidence / 0.5, so 1 at the decision boundary, 2 when sure).
     #[arg(long, value_enum, default_value = "confidence")]
     model_weight: anygs2mesh::model::FuseWeight,
+    /// `--depth consistent`: pixels no previous view could see (outside their images, or
+    /// more than 5 % behind the surface they saw) are kept (`keep`: surfaces seen for the
+    /// first time need no confirmation; chosen on the fitted training and validation
+    /// scenes, README) or dropped until later views confirm them (`drop`, the rule before).
+    #[arg(long, value_enum, default_value = "keep")]
+    consistency_unseen: anygs2mesh::depth::consistency::Unseen,
     /// Where the rasterizer, the TSDF integration, marching cubes and the network run. `wgpu`: WGSL
     /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
     /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
@@ -659,6 +666,9 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         weight: f.model_weight,
     };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
+    if let anygs2mesh::depth::DepthMode::Consistent(c) = &mut cfg.depth {
+        c.unseen = f.consistency_unseen;
+    }
     cfg.device = f.device;
     let r = render_settings(f.gaussian_depth);
     (cfg.render.depth, cfg.render.alt_depth) = (r.depth, r.alt_depth);

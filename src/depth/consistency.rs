@@ -6,10 +6,18 @@
 //! `(u, v)` with depth `z_j`; `j`'s own depth there, `D_j(u, v)` (nearest pixel), lifted back
 //! to 3-D and projected into the current view, lands within [`REPROJECTION_PX`] pixels of
 //! the starting pixel, and `|z_j - D_j(u, v)| <= DEPTH_TOLERANCE x z_j`.
+//!
+//! A pixel without enough agreeing views is dropped, unless [`Unseen::Keep`] and no
+//! previous view could have seen its point: in every previous view the point is outside
+//! the image, behind the camera, or more than [`UNSEEN_MARGIN`] (relative) behind the
+//! surface that view saw there (occluded). A view that saw nothing there, or a surface at
+//! or behind the point, had its chance (it looked through the point or at it); a point in
+//! front of every view's surface is a floater and still needs its confirmations.
 
 use crate::camera::Camera;
 use glam::Vec3;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
 /// Forward-backward reprojection error allowed, pixels.
@@ -23,6 +31,25 @@ pub const DEPTH_TOLERANCE: f32 = 0.01;
 /// (README, "Which Gaussian depth").
 pub const ALTERNATIVE_MARGIN: u16 = 2;
 
+/// How far (relative to its depth in that view) a point must lie behind a previous view's
+/// surface to count as hidden from that view under [`Unseen::Keep`]. Chosen on the fitted
+/// training and validation scenes (0.02 / 0.05 / 0.1: README, "The network on fitted
+/// 3DGS"); closer than this is the same surface's noise, not an occlusion.
+pub const UNSEEN_MARGIN: f32 = 0.05;
+
+/// What the check does with a pixel that lacks confirmations because no previous view
+/// could see its point (surface seen for the first time, an underside).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Unseen {
+    /// Dropped like any unconfirmed pixel (until later views confirm the surface).
+    Drop,
+    /// Kept: only pixels some previous view could have confirmed need confirmations
+    /// (the default of `--depth consistent`; the network's check drops them).
+    #[default]
+    Keep,
+}
+
 /// The recent views' cameras and depths, and the filter over them.
 #[derive(Debug, Clone)]
 pub struct ConsistencyFilter {
@@ -30,12 +57,21 @@ pub struct ConsistencyFilter {
     pub previous: usize,
     /// Agreeing views needed to keep a pixel (fewer while fewer views have been seen).
     pub min_agree: usize,
+    /// What happens to pixels no previous view could see.
+    pub unseen: Unseen,
     history: VecDeque<(Camera, Vec<f32>)>,
 }
 
 impl ConsistencyFilter {
+    /// The plain check (unseen pixels dropped; [`Self::with_unseen`] changes it).
     pub fn new(previous: usize, min_agree: usize) -> Self {
-        ConsistencyFilter { previous: previous.max(1), min_agree: min_agree.max(1), history: VecDeque::new() }
+        ConsistencyFilter { previous: previous.max(1), min_agree: min_agree.max(1), unseen: Unseen::Drop, history: VecDeque::new() }
+    }
+
+    /// The same filter with `unseen` pixels handled so.
+    pub fn with_unseen(mut self, unseen: Unseen) -> Self {
+        self.unseen = unseen;
+        self
     }
 
     /// Views held.
@@ -61,7 +97,8 @@ impl ConsistencyFilter {
             depth.to_vec()
         } else {
             let agree = self.agreement(cam, depth);
-            depth.iter().zip(&agree).map(|(&d, &a)| if (a as usize) < need { 0.0 } else { d }).collect()
+            let unseen = self.unseen_pixels(cam, depth);
+            depth.iter().zip(&agree).zip(&unseen).map(|((&d, &a), &u)| if (a as usize) < need && !u { 0.0 } else { d }).collect()
         };
         self.remember(cam, depth);
         out
@@ -80,12 +117,13 @@ impl ConsistencyFilter {
         }
         let need = self.min_agree.min(self.history.len());
         let (a0, a1) = (self.agreement(cam, primary), self.agreement(cam, alternative));
+        let unseen = self.unseen_pixels(cam, primary);
         let mut chosen = Vec::with_capacity(primary.len());
         let mut out = Vec::with_capacity(primary.len());
         for i in 0..primary.len() {
             let (d, a) = if a1[i] >= a0[i] + ALTERNATIVE_MARGIN { (alternative[i], a1[i]) } else { (primary[i], a0[i]) };
             chosen.push(d);
-            out.push(if (a as usize) < need { 0.0 } else { d });
+            out.push(if (a as usize) < need && !unseen[i] { 0.0 } else { d });
         }
         self.remember(cam, &chosen);
         out
@@ -111,6 +149,27 @@ impl ConsistencyFilter {
         out
     }
 
+    /// For every pixel of `depth` (`H x W`, camera z, 0 = invalid) of `cam`: whether it is
+    /// kept without confirmations under [`Self::unseen`] (always `false` with
+    /// [`Unseen::Drop`]; see the module doc for "could not be seen").
+    pub fn unseen_pixels(&self, cam: &Camera, depth: &[f32]) -> Vec<bool> {
+        let mut out = vec![false; depth.len()];
+        if self.unseen == Unseen::Drop {
+            return out;
+        }
+        let w = cam.width as usize;
+        let history = &self.history;
+        out.par_chunks_mut(w).zip(depth.par_chunks(w)).enumerate().for_each(|(y, (row, drow))| {
+            for (x, (u, &d)) in row.iter_mut().zip(drow).enumerate() {
+                if d > 0.0 {
+                    let p = cam.to_world(cam.ray_cam(x as f32 + 0.5, y as f32 + 0.5) * d);
+                    *u = history.iter().all(|(cj, dj)| hidden_from(p, cj, dj));
+                }
+            }
+        });
+        out
+    }
+
     /// Adds a view (its unfiltered depth) to the history, dropping the oldest beyond
     /// `previous`.
     pub fn remember(&mut self, cam: &Camera, depth: &[f32]) {
@@ -119,6 +178,22 @@ impl ConsistencyFilter {
             self.history.pop_front();
         }
     }
+}
+
+/// Whether view `cj` with depth `dj` could not have seen world point `p`: behind its
+/// camera, outside its image, or more than [`UNSEEN_MARGIN`] behind its surface there.
+fn hidden_from(p: Vec3, cj: &Camera, dj: &[f32]) -> bool {
+    let q = cj.to_camera(p);
+    if q.z <= 1e-6 {
+        return true;
+    }
+    let u = cj.fx * q.x / q.z + cj.cx;
+    let v = cj.fy * q.y / q.z + cj.cy;
+    if !(u >= 0.0 && v >= 0.0 && u < cj.width as f32 && v < cj.height as f32) {
+        return true;
+    }
+    let dz = dj[v as usize * cj.width as usize + u as usize];
+    dz > 0.0 && dz < q.z * (1.0 - UNSEEN_MARGIN)
 }
 
 /// Whether view `cj` with depth `dj` confirms world point `p` seen at pixel `(u0, v0)` of `cam`.
@@ -221,5 +296,43 @@ mod tests {
         assert!((10..20).all(|y| (10..20).all(|x| out[y * 40 + x] == 0.0)), "the floater is dropped");
         assert!(out.iter().filter(|&&d| d > 0.0).count() > 900);
         assert_eq!(f.len(), 3);
+    }
+
+    #[test]
+    fn kept_unseen_pixels_are_those_hidden_behind_every_previous_surface() {
+        let cam = |x: f32| Camera::from_cam_to_world(format!("c{x}"), 40, 30, [40.0, 40.0, 20.0, 15.0], Mat3::IDENTITY, Vec3::new(x, 0.0, 0.0));
+        // Three patches in the third view: a floater at half the depth (in front of what
+        // the previous views saw), a surface 50 % behind the wall (hidden from them) and
+        // one 2 % behind it (within UNSEEN_MARGIN: the same surface's noise).
+        let patch = |d: &mut [f32], x0: usize, k: f32| {
+            for y in 10..20 {
+                for x in x0..x0 + 6 {
+                    d[y * 40 + x] *= k;
+                }
+            }
+        };
+        let c2 = cam(0.2);
+        let mut d2 = wall(&c2);
+        patch(&mut d2, 6, 0.5);
+        patch(&mut d2, 16, 1.5);
+        patch(&mut d2, 26, 1.02);
+        let run = |unseen: Unseen| {
+            let mut f = ConsistencyFilter::new(4, 2).with_unseen(unseen);
+            for c in [cam(0.0), cam(0.1)] {
+                f.filter(&c, &wall(&c));
+            }
+            f.filter(&c2, &d2)
+        };
+        let (keep, drop) = (run(Unseen::Keep), run(Unseen::Drop));
+        let all = |out: &[f32], x0: usize, kept: bool| (10..20).all(|y| (x0..x0 + 6).all(|x| (out[y * 40 + x] > 0.0) == kept));
+        assert!(all(&keep, 6, false) && all(&drop, 6, false), "the floater is dropped either way");
+        assert!(all(&keep, 16, true), "the hidden surface is kept under Keep");
+        assert!(all(&drop, 16, false), "and dropped under Drop");
+        assert!(all(&keep, 26, false) && all(&drop, 26, false), "a surface 2 % off is no occlusion: dropped");
+        // Every pixel Drop keeps, Keep keeps too; Keep adds the wall's strip at the right
+        // border, outside the previous views' images (seen for the first time).
+        assert!(drop.iter().zip(&keep).all(|(&d, &k)| d == 0.0 || k == d));
+        let extra: Vec<usize> = (0..keep.len()).filter(|&i| keep[i] > 0.0 && drop[i] == 0.0 && !(10..20).contains(&(i / 40))).collect();
+        assert!(!extra.is_empty() && extra.iter().all(|&i| i % 40 >= 36), "extra wall pixels only at the right border: {extra:?}");
     }
 }

@@ -17,8 +17,9 @@ pub enum DepthMode {
     /// The AnyGS2Mesh network (median depth as its prior `D0`): its confidence picks the
     /// pixels that are fused, [`ModelSpec::fuse`] which depth they carry.
     Model(ModelSpec),
-    /// A rendered depth kept only where previous views agree with it (multi-view
-    /// geometric consistency, [`consistency`]): the non-learned baseline.
+    /// A rendered depth kept only where previous views agree with it, or (by default)
+    /// where none of them could see it (multi-view geometric consistency,
+    /// [`consistency`]): the non-learned baseline.
     Consistent(ConsistencySpec),
 }
 
@@ -31,11 +32,14 @@ pub struct ConsistencySpec {
     pub previous: u32,
     /// Agreeing views needed.
     pub min_agree: u32,
+    /// Pixels no previous view could see: dropped (the default) or kept.
+    #[serde(default)]
+    pub unseen: consistency::Unseen,
 }
 
 impl Default for ConsistencySpec {
     fn default() -> Self {
-        ConsistencySpec { choice: DepthChoice::Median, previous: 8, min_agree: 2 }
+        ConsistencySpec { choice: DepthChoice::Median, previous: 8, min_agree: 2, unseen: consistency::Unseen::Keep }
     }
 }
 

@@ -150,7 +150,8 @@ pub enum ModelCheck {
     /// The confidence alone decides.
     None,
     /// The kept pixels must also agree with the previous views' network output, by the
-    /// test of `--depth consistent` (the previous 8 views, 2 agreeing).
+    /// test of `--depth consistent` (the previous 8 views, 2 agreeing; pixels no previous
+    /// view could see are dropped, as when this rule was chosen).
     #[default]
     Consistent,
 }

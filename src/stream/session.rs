@@ -311,10 +311,13 @@ impl Reconstructor {
         // output (`--model-check consistent`, with the default test).
         let consistency = match &config.depth {
             DepthMode::Consistent(c) => Some(*c),
-            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => Some(crate::depth::ConsistencySpec::default()),
+            // (The network's rule was chosen with unseen pixels dropped.)
+            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => {
+                Some(crate::depth::ConsistencySpec { unseen: crate::depth::consistency::Unseen::Drop, ..Default::default() })
+            }
             _ => None,
         }
-        .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize));
+        .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize).with_unseen(c.unseen));
         let renderer = crate::gpu::SceneRenderer::new(config.device)?;
         let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
