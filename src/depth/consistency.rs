@@ -180,34 +180,29 @@ impl ConsistencyFilter {
     }
 }
 
-/// Whether view `cj` with depth `dj` could not have seen world point `p`: behind its
-/// camera, outside its image, or more than [`UNSEEN_MARGIN`] behind its surface there.
-fn hidden_from(p: Vec3, cj: &Camera, dj: &[f32]) -> bool {
+/// Where world point `p` falls in view `cj`: its camera-frame position (z > 0) and the
+/// pixel `(x, y)` it lands in; `None` behind the camera or outside the image.
+fn pixel_in(p: Vec3, cj: &Camera) -> Option<(Vec3, usize, usize)> {
     let q = cj.to_camera(p);
     if q.z <= 1e-6 {
-        return true;
+        return None;
     }
     let u = cj.fx * q.x / q.z + cj.cx;
     let v = cj.fy * q.y / q.z + cj.cy;
-    if !(u >= 0.0 && v >= 0.0 && u < cj.width as f32 && v < cj.height as f32) {
-        return true;
-    }
-    let dz = dj[v as usize * cj.width as usize + u as usize];
+    (u >= 0.0 && v >= 0.0 && u < cj.width as f32 && v < cj.height as f32).then_some((q, u as usize, v as usize))
+}
+
+/// Whether view `cj` with depth `dj` could not have seen world point `p`: behind its
+/// camera, outside its image, or more than [`UNSEEN_MARGIN`] behind its surface there.
+fn hidden_from(p: Vec3, cj: &Camera, dj: &[f32]) -> bool {
+    let Some((q, ui, vi)) = pixel_in(p, cj) else { return true };
+    let dz = dj[vi * cj.width as usize + ui];
     dz > 0.0 && dz < q.z * (1.0 - UNSEEN_MARGIN)
 }
 
 /// Whether view `cj` with depth `dj` confirms world point `p` seen at pixel `(u0, v0)` of `cam`.
 fn agrees(cam: &Camera, u0: f32, v0: f32, p: Vec3, cj: &Camera, dj: &[f32]) -> bool {
-    let q = cj.to_camera(p);
-    if q.z <= 1e-6 {
-        return false;
-    }
-    let u = cj.fx * q.x / q.z + cj.cx;
-    let v = cj.fy * q.y / q.z + cj.cy;
-    if !(u >= 0.0 && v >= 0.0 && u < cj.width as f32 && v < cj.height as f32) {
-        return false;
-    }
-    let (ui, vi) = (u as usize, v as usize);
+    let Some((q, ui, vi)) = pixel_in(p, cj) else { return false };
     let dz = dj[vi * cj.width as usize + ui];
     if dz <= 0.0 || (dz - q.z).abs() > DEPTH_TOLERANCE * q.z {
         return false;
