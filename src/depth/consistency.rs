@@ -117,14 +117,11 @@ impl ConsistencyFilter {
         }
         let need = self.min_agree.min(self.history.len());
         let (a0, a1) = (self.agreement(cam, primary), self.agreement(cam, alternative));
-        let unseen = self.unseen_pixels(cam, primary);
-        let mut chosen = Vec::with_capacity(primary.len());
-        let mut out = Vec::with_capacity(primary.len());
-        for i in 0..primary.len() {
-            let (d, a) = if a1[i] >= a0[i] + ALTERNATIVE_MARGIN { (alternative[i], a1[i]) } else { (primary[i], a0[i]) };
-            chosen.push(d);
-            out.push(if (a as usize) < need && !unseen[i] { 0.0 } else { d });
-        }
+        let (chosen, agree): (Vec<f32>, Vec<u16>) =
+            (0..primary.len()).map(|i| if a1[i] >= a0[i] + ALTERNATIVE_MARGIN { (alternative[i], a1[i]) } else { (primary[i], a0[i]) }).unzip();
+        // Whether the previous views could see the point is asked of the depth chosen.
+        let unseen = self.unseen_pixels(cam, &chosen);
+        let out = chosen.iter().zip(&agree).zip(&unseen).map(|((&d, &a), &u)| if (a as usize) < need && !u { 0.0 } else { d }).collect();
         self.remember(cam, &chosen);
         out
     }
