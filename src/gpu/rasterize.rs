@@ -4,9 +4,10 @@
 //! Stages (one command submission each, a 4-byte readback of the pair count between
 //! binning and sorting): `project.wgsl` (one thread per Gaussian: splat data, tile
 //! rectangle, tile count), an exclusive scan of the counts (`bin.wgsl`, 256-wide blocks,
-//! recursive), `emit` of `(tile, depth bits)` keys with the scene index as value, a bitonic
-//! sort of the padded keys (ties broken by the index: the CPU's depth key), each tile's
-//! range, then `composite.wgsl` (one workgroup per 16x16 tile).
+//! recursive), `emit` of `(tile, depth bits)` keys with the scene index as value (in index
+//! order), a stable LSD radix sort of the keys (`radix.wgsl`, 4 bits per pass: equal keys
+//! stay in index order, which is the CPU's depth key), each tile's range, then
+//! `composite.wgsl` (one workgroup per 16x16 tile).
 
 use super::context::{GpuContext, grid};
 use crate::camera::Camera;
@@ -41,7 +42,7 @@ impl GpuScene {
 pub struct GpuRenderTimings {
     /// Projection, the scan of tile counts and the pair-count readback.
     pub project_ms: f64,
-    /// Key emission, the bitonic sort and the tile ranges.
+    /// Key emission, the radix sort and the tile ranges.
     pub sort_ms: f64,
     pub composite_ms: f64,
     /// Copying the output planes back.
@@ -55,9 +56,8 @@ pub struct GpuRasterizer {
     scan_blocks: wgpu::ComputePipeline,
     add_sums: wgpu::ComputePipeline,
     emit: wgpu::ComputePipeline,
-    pad: wgpu::ComputePipeline,
-    sort_step: wgpu::ComputePipeline,
-    sort_local: wgpu::ComputePipeline,
+    radix_count: wgpu::ComputePipeline,
+    radix_scatter: wgpu::ComputePipeline,
     ranges: wgpu::ComputePipeline,
     composite: wgpu::ComputePipeline,
 }
@@ -74,6 +74,7 @@ impl GpuRasterizer {
     /// Compiles the pipelines (an error names the stage whose shader the device rejects).
     pub fn new(ctx: Arc<GpuContext>) -> Result<Self> {
         let bin = include_str!("bin.wgsl");
+        let radix = include_str!("radix.wgsl");
         let c = ctx.clone();
         c.scoped("compiling the rasterizer's shaders", || {
             Ok(GpuRasterizer {
@@ -81,9 +82,8 @@ impl GpuRasterizer {
                 scan_blocks: ctx.pipeline_all_bindings("scan", bin, "scan_blocks", 5),
                 add_sums: ctx.pipeline_all_bindings("scan add", bin, "add_sums", 5),
                 emit: ctx.pipeline_all_bindings("emit", bin, "emit", 5),
-                pad: ctx.pipeline_all_bindings("pad", bin, "pad", 5),
-                sort_step: ctx.pipeline_all_bindings("sort", bin, "sort_step", 5),
-                sort_local: ctx.pipeline_all_bindings("sort local", bin, "sort_local", 5),
+                radix_count: ctx.pipeline_all_bindings("radix count", radix, "radix_count", 5),
+                radix_scatter: ctx.pipeline_all_bindings("radix scatter", radix, "radix_scatter", 5),
                 ranges: ctx.pipeline_all_bindings("ranges", bin, "ranges", 5),
                 composite: ctx.pipeline("composite", include_str!("composite.wgsl"), "main"),
                 ctx,
@@ -199,48 +199,30 @@ impl GpuRasterizer {
 
         let npx = (w * h) as usize;
         let pairs = total.max(1);
-        let padded = pairs.next_power_of_two();
-        if padded as u64 * 8 > ctx.max_binding() {
+        if pairs as u64 * 8 > ctx.max_binding() {
             return Err(Error::Gpu(format!("{total} Gaussian-tile pairs exceed what the device binds ({} MiB)", ctx.max_binding() >> 20)));
         }
-        let keys = ctx.storage("keys", padded as u64 * 8);
-        let vals = ctx.storage("vals", padded as u64 * 4);
+        let keys = ctx.storage("keys", pairs as u64 * 8);
+        let vals = ctx.storage("vals", pairs as u64 * 4);
         let tile_ranges = ctx.storage("tile ranges", n_tiles as u64 * 8);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         enc.clear_buffer(&tile_ranges, 0, None);
         ctx.queue.submit([enc.finish()]);
         let dummy = ctx.storage("dummy", 4);
         let params = |a: u32, b: u32, c: u32, d: u32| ctx.uniform_with("params", bytemuck::cast_slice(&[a, b, c, d]));
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
         if total > 0 {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
             let p = params(scene.len, tiles_x, 0, 0);
             self.dispatch(&mut enc, &self.emit, &[&p, &offsets, &rects, &keys, &vals, &splats], scene.len.div_ceil(256));
+            ctx.queue.submit([enc.finish()]);
         }
-        let p = params(total, padded, 0, 0);
-        self.dispatch(&mut enc, &self.pad, &[&p, &dummy, &dummy, &keys, &vals, &dummy], (padded - total).div_ceil(256).max(1));
-        // Bitonic network: k = 2, 4, ..., padded; j = k/2, ..., 1. Steps with j < 512 stay
-        // inside 512-element chunks and run in workgroup memory (all stages k <= 512 in one
-        // dispatch, then the tail j = 256..1 of every larger stage in one dispatch each).
-        let chunks = padded.div_ceil(512);
-        let p = params(padded, 0, 0, 1);
-        self.dispatch(&mut enc, &self.sort_local, &[&p, &dummy, &dummy, &keys, &vals, &dummy], chunks);
-        let mut k = 1024u32;
-        while k <= padded {
-            let mut j = k / 2;
-            while j >= 512 {
-                let p = params(padded, j, k, 0);
-                self.dispatch(&mut enc, &self.sort_step, &[&p, &dummy, &dummy, &keys, &vals, &dummy], padded.div_ceil(256));
-                j /= 2;
-            }
-            let p = params(padded, 256, k, 0);
-            self.dispatch(&mut enc, &self.sort_local, &[&p, &dummy, &dummy, &keys, &vals, &dummy], chunks);
-            k *= 2;
-        }
+        let (keys, vals) = self.radix_sort(keys, vals, total, n_tiles);
         if total > 0 {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
             let p = params(total, 0, 0, 0);
             self.dispatch(&mut enc, &self.ranges, &[&p, &dummy, &dummy, &keys, &vals, &tile_ranges], total.div_ceil(256));
+            ctx.queue.submit([enc.finish()]);
         }
-        ctx.queue.submit([enc.finish()]);
         lap(ctx, |t| &mut t.sort_ms);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         let alt = s.alt_depth.map(|d| depth_code(d) as f32).unwrap_or(-1.0);
@@ -292,6 +274,42 @@ impl GpuRasterizer {
         self.ctx.record(enc, pipeline, buffers, groups);
     }
 
+    /// Sorts the first `n` `(tile, depth bits)` keys of `keys` (values alongside) by a
+    /// stable LSD radix sort (`radix.wgsl`), 4 bits per pass: the depth word's 8 passes,
+    /// then as many as the tile index of `n_tiles` tiles needs. Stable, so equal keys keep
+    /// `emit`'s scene-index order. Returns the buffers holding the result (the passes
+    /// ping-pong between two pairs).
+    fn radix_sort(&self, keys: wgpu::Buffer, vals: wgpu::Buffer, n: u32, n_tiles: u32) -> (wgpu::Buffer, wgpu::Buffer) {
+        const DIGITS: u32 = 16;
+        // 256 threads x ITEMS of radix.wgsl.
+        const BLOCK_KEYS: u32 = 256 * 32;
+        if n <= 1 {
+            return (keys, vals);
+        }
+        let ctx = &self.ctx;
+        let tile_bits = 32 - n_tiles.saturating_sub(1).leading_zeros();
+        let passes = 8 + tile_bits.div_ceil(4);
+        let blocks = n.div_ceil(BLOCK_KEYS);
+        let hist = ctx.storage("radix histogram", (DIGITS * blocks) as u64 * 4);
+        let (mut src_k, mut src_v) = (keys, vals);
+        let (mut dst_k, mut dst_v) = (ctx.storage("keys (sorted)", n as u64 * 8), ctx.storage("vals (sorted)", n as u64 * 4));
+        for pass in 0..passes {
+            // Digits 0..8 from the depth word, then the tile word's.
+            let shift = if pass < 8 { 4 * pass } else { 32 + 4 * (pass - 8) };
+            let p = ctx.uniform_with("radix params", bytemuck::cast_slice(&[n, shift, blocks, 0u32]));
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            self.dispatch(&mut enc, &self.radix_count, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
+            ctx.queue.submit([enc.finish()]);
+            self.scan(&hist, DIGITS * blocks);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            self.dispatch(&mut enc, &self.radix_scatter, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
+            ctx.queue.submit([enc.finish()]);
+            std::mem::swap(&mut src_k, &mut dst_k);
+            std::mem::swap(&mut src_v, &mut dst_v);
+        }
+        (src_k, src_v)
+    }
+
     /// Exclusive prefix sum of `data[..n]` in place (recursive over 256-wide blocks).
     fn scan(&self, data: &wgpu::Buffer, n: u32) {
         let ctx = &self.ctx;
@@ -307,6 +325,48 @@ impl GpuRasterizer {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             self.dispatch(&mut enc, &self.add_sums, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
             ctx.queue.submit([enc.finish()]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A small deterministic generator (splitmix64).
+    fn next(state: &mut u64) -> u64 {
+        *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = *state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// The GPU radix sort against a stable sort on the CPU: keys with many exact ties
+    /// (few tiles, few depths) so stability shows, counts around the block size and
+    /// across several levels of the histogram scan, tile counts with an even and an odd
+    /// number of passes, and depth words over the whole 32 bits.
+    #[test]
+    fn radix_sort_equals_a_stable_sort_on_the_cpu() {
+        let raster = GpuRasterizer::new(GpuContext::shared().expect("a wgpu adapter (lavapipe: mesa-vulkan-drivers)")).unwrap();
+        let ctx = raster.context().clone();
+        let mut state = 7u64;
+        for (n, n_tiles, depths) in
+            [(1u32, 1u32, 1u64), (5, 3, 2), (1023, 37, 5), (1024, 37, 1 << 32), (1025, 70_000, 9), (300_001, 8160, 1 << 32), (70_000, 1, 3)]
+        {
+            let keys: Vec<[u32; 2]> = (0..n)
+                .map(|_| [(next(&mut state) % n_tiles as u64) as u32, (next(&mut state) % depths) as u32 * if depths < 100 { 0x0101_0101 } else { 1 }])
+                .collect();
+            let vals: Vec<u32> = (0..n).collect();
+            let kb = ctx.storage_with("test keys", bytemuck::cast_slice(&keys));
+            let vb = ctx.storage_with("test vals", bytemuck::cast_slice(&vals));
+            let (ks, vs) = raster.radix_sort(kb, vb, n, n_tiles);
+            let got_k: Vec<[u32; 2]> = bytemuck::pod_collect_to_vec(&ctx.read(&ks, n as u64 * 8).unwrap());
+            let got_v: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&vs, n as u64 * 4).unwrap());
+            let mut want: Vec<([u32; 2], u32)> = keys.iter().copied().zip(vals.iter().copied()).collect();
+            want.sort_by_key(|(k, _)| (k[0], k[1]));
+            let mismatch = (0..n as usize).find(|&i| (got_k[i], got_v[i]) != want[i]);
+            assert_eq!(mismatch, None, "n {n}, {n_tiles} tiles: first mismatch at {mismatch:?}");
         }
     }
 }
