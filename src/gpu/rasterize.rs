@@ -1,8 +1,9 @@
 //! The 3DGS forward pass on the GPU: [`crate::render::render`]'s outputs from WGSL
 //! compute shaders.
 //!
-//! Stages (one command submission each, a 4-byte readback of the pair count between
-//! binning and sorting): `project.wgsl` (one thread per Gaussian: splat data, tile
+//! Stages (three command submissions: projection and the scan, then emission, the sort and
+//! the ranges, then compositing; a 4-byte readback of the pair count between the first
+//! two): `project.wgsl` (one thread per Gaussian: splat data, tile
 //! rectangle, tile count), an exclusive scan of the counts (`bin.wgsl`, 256-wide blocks,
 //! recursive), `emit` of `(tile, depth bits)` keys with the scene index as value (in index
 //! order), a stable LSD radix sort of the keys (`radix.wgsl`, 4 bits per pass: equal keys
@@ -191,8 +192,8 @@ impl GpuRasterizer {
             let (gx, gy) = grid(scene.len.div_ceil(128));
             pass.dispatch_workgroups(gx, gy, 1);
         }
+        self.record_scan(&mut enc, &offsets, n + 1);
         ctx.queue.submit([enc.finish()]);
-        self.scan(&offsets, n + 1);
         let tail: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read_range(&offsets, n as u64 * 4, 8)?);
         let (total, visible) = (tail[0], tail[1] as usize);
         lap(ctx, |t| &mut t.project_ms);
@@ -205,24 +206,21 @@ impl GpuRasterizer {
         let keys = ctx.storage("keys", pairs as u64 * 8);
         let vals = ctx.storage("vals", pairs as u64 * 4);
         let tile_ranges = ctx.storage("tile ranges", n_tiles as u64 * 8);
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        enc.clear_buffer(&tile_ranges, 0, None);
-        ctx.queue.submit([enc.finish()]);
         let dummy = ctx.storage("dummy", 4);
         let params = |a: u32, b: u32, c: u32, d: u32| ctx.uniform_with("params", bytemuck::cast_slice(&[a, b, c, d]));
+        // Emission, the sort and the ranges in one submission.
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.clear_buffer(&tile_ranges, 0, None);
         if total > 0 {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
             let p = params(scene.len, tiles_x, 0, 0);
             self.dispatch(&mut enc, &self.emit, &[&p, &offsets, &rects, &keys, &vals, &splats], scene.len.div_ceil(256));
-            ctx.queue.submit([enc.finish()]);
         }
-        let (keys, vals) = self.radix_sort(keys, vals, total, n_tiles);
+        let (keys, vals) = self.record_radix_sort(&mut enc, keys, vals, total, n_tiles);
         if total > 0 {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
             let p = params(total, 0, 0, 0);
             self.dispatch(&mut enc, &self.ranges, &[&p, &dummy, &dummy, &keys, &vals, &tile_ranges], total.div_ceil(256));
-            ctx.queue.submit([enc.finish()]);
         }
+        ctx.queue.submit([enc.finish()]);
         lap(ctx, |t| &mut t.sort_ms);
         let mut enc = ctx.device.create_command_encoder(&Default::default());
         let alt = s.alt_depth.map(|d| depth_code(d) as f32).unwrap_or(-1.0);
@@ -277,9 +275,10 @@ impl GpuRasterizer {
     /// Sorts the first `n` `(tile, depth bits)` keys of `keys` (values alongside) by a
     /// stable LSD radix sort (`radix.wgsl`), 4 bits per pass: the depth word's 8 passes,
     /// then as many as the tile index of `n_tiles` tiles needs. Stable, so equal keys keep
-    /// `emit`'s scene-index order. Returns the buffers holding the result (the passes
-    /// ping-pong between two pairs).
-    fn radix_sort(&self, keys: wgpu::Buffer, vals: wgpu::Buffer, n: u32, n_tiles: u32) -> (wgpu::Buffer, wgpu::Buffer) {
+    /// `emit`'s scene-index order. Recorded into `enc` (one submission for all passes: a
+    /// submission costs tens of microseconds on a GPU); returns the buffers that will hold
+    /// the result (the passes ping-pong between two pairs).
+    fn record_radix_sort(&self, enc: &mut wgpu::CommandEncoder, keys: wgpu::Buffer, vals: wgpu::Buffer, n: u32, n_tiles: u32) -> (wgpu::Buffer, wgpu::Buffer) {
         const DIGITS: u32 = 16;
         // 256 threads x ITEMS of radix.wgsl.
         const BLOCK_KEYS: u32 = 256 * 32;
@@ -297,34 +296,28 @@ impl GpuRasterizer {
             // Digits 0..8 from the depth word, then the tile word's.
             let shift = if pass < 8 { 4 * pass } else { 32 + 4 * (pass - 8) };
             let p = ctx.uniform_with("radix params", bytemuck::cast_slice(&[n, shift, blocks, 0u32]));
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            self.dispatch(&mut enc, &self.radix_count, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
-            ctx.queue.submit([enc.finish()]);
-            self.scan(&hist, DIGITS * blocks);
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            self.dispatch(&mut enc, &self.radix_scatter, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
-            ctx.queue.submit([enc.finish()]);
+            self.dispatch(enc, &self.radix_count, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
+            self.record_scan(enc, &hist, DIGITS * blocks);
+            self.dispatch(enc, &self.radix_scatter, &[&p, &hist, &src_k, &src_v, &dst_k, &dst_v], blocks);
             std::mem::swap(&mut src_k, &mut dst_k);
             std::mem::swap(&mut src_v, &mut dst_v);
         }
         (src_k, src_v)
     }
 
-    /// Exclusive prefix sum of `data[..n]` in place (recursive over 256-wide blocks).
-    fn scan(&self, data: &wgpu::Buffer, n: u32) {
+    /// Records into `enc` the exclusive prefix sum of `data[..n]` in place: each 256-wide
+    /// block scanned with its total set aside, the totals scanned the same way
+    /// (recursively), then added back. Passes of one encoder run in order.
+    fn record_scan(&self, enc: &mut wgpu::CommandEncoder, data: &wgpu::Buffer, n: u32) {
         let ctx = &self.ctx;
         let blocks = n.div_ceil(256);
         let sums = ctx.storage("scan sums", blocks as u64 * 4);
         let dummy = ctx.storage("dummy", 4);
         let p = ctx.uniform_with("params", bytemuck::cast_slice(&[n, 0u32, 0, 0]));
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        self.dispatch(&mut enc, &self.scan_blocks, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
-        ctx.queue.submit([enc.finish()]);
+        self.dispatch(enc, &self.scan_blocks, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
         if blocks > 1 {
-            self.scan(&sums, blocks);
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            self.dispatch(&mut enc, &self.add_sums, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
-            ctx.queue.submit([enc.finish()]);
+            self.record_scan(enc, &sums, blocks);
+            self.dispatch(enc, &self.add_sums, &[&p, data, &sums, &dummy, &dummy, &dummy], blocks);
         }
     }
 }
@@ -360,7 +353,9 @@ mod tests {
             let vals: Vec<u32> = (0..n).collect();
             let kb = ctx.storage_with("test keys", bytemuck::cast_slice(&keys));
             let vb = ctx.storage_with("test vals", bytemuck::cast_slice(&vals));
-            let (ks, vs) = raster.radix_sort(kb, vb, n, n_tiles);
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            let (ks, vs) = raster.record_radix_sort(&mut enc, kb, vb, n, n_tiles);
+            ctx.queue.submit([enc.finish()]);
             let got_k: Vec<[u32; 2]> = bytemuck::pod_collect_to_vec(&ctx.read(&ks, n as u64 * 8).unwrap());
             let got_v: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(&vs, n as u64 * 4).unwrap());
             let mut want: Vec<([u32; 2], u32)> = keys.iter().copied().zip(vals.iter().copied()).collect();
