@@ -547,27 +547,36 @@ impl Tsdf {
 /// The block keys one image row's samples touch, without the repeats of its recent
 /// samples (neighbouring pixels march through mostly the same blocks, so this removes
 /// most duplicates before the global sort).
-#[derive(Default)]
 struct RecentKeys {
     keys: Vec<BlockKey>,
-    recent: [BlockKey; RECENT_KEYS],
-    filled: usize,
-    next: usize,
+    /// A direct-mapped cache of pushed keys: slot `hash(key) % RECENT_SLOTS` holds the
+    /// latest key that hashed there (valid where its bit of `filled` is set).
+    recent: [BlockKey; RECENT_SLOTS],
+    filled: u64,
 }
 
-/// How many of the latest keys [`RecentKeys`] compares against.
-const RECENT_KEYS: usize = 16;
+/// Slots of [`RecentKeys`]' cache (one bit each in a `u64`).
+const RECENT_SLOTS: usize = 64;
+
+impl Default for RecentKeys {
+    fn default() -> Self {
+        RecentKeys { keys: Vec::new(), recent: [BlockKey::ZERO; RECENT_SLOTS], filled: 0 }
+    }
+}
 
 impl RecentKeys {
+    /// Records `key` unless the cache holds it: one hash and one compare, where a linear
+    /// scan of the last 16 keys cost 16 (a view pushes hundreds of thousands of keys).
     #[inline]
     fn push(&mut self, key: BlockKey) {
-        if self.recent[..self.filled].contains(&key) {
+        let h = (key.x as u32).wrapping_mul(0x9e37_79b1) ^ (key.y as u32).wrapping_mul(0x85eb_ca77) ^ (key.z as u32).wrapping_mul(0xc2b2_ae3d);
+        let slot = (h >> 26) as usize;
+        if self.filled & (1 << slot) != 0 && self.recent[slot] == key {
             return;
         }
         self.keys.push(key);
-        self.recent[self.next] = key;
-        self.next = (self.next + 1) % RECENT_KEYS;
-        self.filled = (self.filled + 1).min(RECENT_KEYS);
+        self.recent[slot] = key;
+        self.filled |= 1 << slot;
     }
 }
 
