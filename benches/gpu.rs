@@ -9,7 +9,12 @@
 //! mode beside it. The GPU render is also
 //! broken down per stage (projection + scan, sort, compositing, readback).
 //!
-//! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120).
+//! In a `--features gpu` build the network (the shipped weights) runs on the same views on
+//! burn's CPU backend and on its wgpu backend, one after the other: ms per view over three
+//! streamed views after a first one (which compiles the wgpu kernels), `D*` read back.
+//!
+//! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120;
+//! `cargo bench --features gpu --bench gpu` adds the network).
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::fusion::{IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
@@ -45,7 +50,7 @@ fn main() {
     let _ = raster.render(&uploaded, &cams[0], &s).unwrap();
 
     let (mut cpu_render, mut gpu_render, mut stages, mut pairs) = (0.0, 0.0, GpuRenderTimings::default(), 0usize);
-    let mut depths = vec![];
+    let (mut depths, mut masks) = (vec![], vec![]);
     for c in &cams {
         let t = Instant::now();
         let out = render(&scene, c, &s);
@@ -59,6 +64,7 @@ fn main() {
         stages.composite_ms += st.composite_ms;
         stages.readback_ms += st.readback_ms;
         depths.push((out.masked_depth(DepthChoice::Median), out.rgb));
+        masks.push(out.mask);
     }
     let extent = (hi - lo).max_element();
     let cfg = TsdfConfig::for_extent(extent, 100.0 * extent);
@@ -126,6 +132,17 @@ fn main() {
         gpu_mc / n,
         gpu_mc / cpu_mc
     );
+    #[cfg(feature = "gpu")]
+    {
+        let timed = if smoke { 1 } else { 3 };
+        let [cpu_model, gpu_model] = model_ms(&scene, &cams, &depths, &masks, timed);
+        println!(
+            "| the network (shipped weights, `--depth model`; {timed} streamed views after a first) | {cpu_model:.0} | {gpu_model:.0} | {:.2}x |",
+            gpu_model / cpu_model
+        );
+    }
+    #[cfg(not(feature = "gpu"))]
+    let _ = &masks;
     println!(
         "wgpu render stages, ms/view: projection + scan {:.1}, sort {:.1}, compositing {:.1}, readback {:.1}",
         stages.project_ms / n,
@@ -133,4 +150,29 @@ fn main() {
         stages.composite_ms / n,
         stages.readback_ms / n
     );
+}
+
+/// The network's ms per view on burn's CPU and wgpu backends: views `1..=timed` of one
+/// stream (view 0 warms up: the wgpu backend compiles its kernels there), `D*` read back
+/// to the host as a session needs it for fusion.
+#[cfg(feature = "gpu")]
+fn model_ms(scene: &GaussianScene, cams: &[Camera], views: &[(Vec<f32>, Vec<f32>)], masks: &[Vec<bool>], timed: usize) -> [f64; 2] {
+    use anygs2mesh::model::{ModelDevice, StreamState, ViewInput, default_weights, util, weights};
+    let path = default_weights();
+    [ModelDevice::Cpu, ModelDevice::Wgpu].map(|dev| {
+        let net = weights::load(&path, dev.device().expect("the model device")).expect("the shipped weights");
+        let ctx = net.encode_scene(scene, 0).expect("the scene's Gaussian context");
+        let mut state = StreamState::new(&net.config);
+        let mut total = 0.0;
+        for (i, c) in cams.iter().enumerate().take(timed + 1) {
+            let view = ViewInput { camera: c, rgb: &views[i].1, depth: &views[i].0, mask: &masks[i] };
+            let t = Instant::now();
+            let p = net.forward_view(&view, &ctx, &mut state).expect("a forward pass");
+            let _ = util::to_vec(p.depth);
+            if i > 0 {
+                total += ms(t);
+            }
+        }
+        total / timed as f64
+    })
 }

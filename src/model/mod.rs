@@ -298,8 +298,8 @@ impl DepthModel {
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        let fused = chosen_depth(&self.fuse, depth, util::to_vec(pred.depth));
-        let confidence = util::to_vec(pred.confidence);
+        let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?);
+        let confidence = util::try_to_vec(pred.confidence)?;
         let depth = fusion_depth_at(&fused, &confidence, self.fuse.min_confidence);
         let weight = fusion_weights(self.fuse.weight, &depth, &confidence);
         Ok(FusedView { depth, weight })

@@ -37,9 +37,25 @@ pub fn boolean<const D: usize>(v: Vec<bool>, shape: [usize; D], device: &Device)
     Tensor::from_data(TensorData::new(v, shape), device)
 }
 
-/// Reads a float tensor back to the host.
+/// Reads a float tensor back to the host (panics where the device failed: for tests and
+/// training; a session reads its predictions through [`try_to_vec`]).
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 tensor data")
+}
+
+/// Reads a float tensor back to the host; a failure of the device that computed it (an
+/// allocation past the adapter's limits, a lost device) is a [`super::ModelError::Device`]
+/// naming its root cause, not a panic.
+pub fn try_to_vec<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>, super::ModelError> {
+    let data = t.try_into_data().map_err(|e| super::ModelError::Device(format!("the network's run on its device failed: {}", root_cause(e.reason()))))?;
+    data.convert::<f32>().try_into_vec::<f32>().map_err(|e| super::ModelError::Device(format!("the network's output is not f32 data: {e:?}")))
+}
+
+/// The innermost cause of a burn execution error's reason: the line after its last
+/// `Caused by:` (the whole reason when there is none).
+fn root_cause(reason: &str) -> &str {
+    let lines: Vec<&str> = reason.lines().map(str::trim).collect();
+    lines.iter().rposition(|l| *l == "Caused by:").and_then(|i| lines.get(i + 1).copied()).filter(|l| !l.is_empty()).unwrap_or(reason.trim())
 }
 
 /// VGGT's `create_uv_grid` + `position_grid_to_embed` (omega_0 = 100): a `[1, c, h, w]`
@@ -75,4 +91,17 @@ pub fn uv_embed(c: usize, h: usize, w: usize, aspect: f32, device: &Device) -> T
 /// computed from a parameter at init is not a leaf, so its gradient would not be tracked.
 pub fn leaf<const D: usize>(t: Tensor<D>) -> Tensor<D> {
     if t.is_autodiff() { t.detach().require_grad() } else { t }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::root_cause;
+
+    #[test]
+    fn a_device_failure_is_reported_by_its_root_cause() {
+        // As burn's wgpu backend reported a 640x480 view on lavapipe (abridged).
+        let reason = "Several failures at once\nCaused by:\n  The bytes were never written (failure #6530)\n  skipped `KernelBinop`\nCaused by:\n  An IO error happened\nCaused by:\n  can't allocate buffer of size: 166926400\nNo backtrace available\nAsked at:\nNo backtrace available";
+        assert_eq!(root_cause(reason), "can't allocate buffer of size: 166926400");
+        assert_eq!(root_cause("out of memory"), "out of memory");
+    }
 }
