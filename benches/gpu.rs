@@ -154,25 +154,32 @@ fn main() {
 
 /// The network's ms per view on burn's CPU and wgpu backends: views `1..=timed` of one
 /// stream (view 0 warms up: the wgpu backend compiles its kernels there), `D*` read back
-/// to the host as a session needs it for fusion.
+/// to the host as a session needs it for fusion. A backend that fails (an adapter's
+/// allocation limit) gives NaN, its error printed.
 #[cfg(feature = "gpu")]
 fn model_ms(scene: &GaussianScene, cams: &[Camera], views: &[(Vec<f32>, Vec<f32>)], masks: &[Vec<bool>], timed: usize) -> [f64; 2] {
-    use anygs2mesh::model::{ModelDevice, StreamState, ViewInput, default_weights, util, weights};
+    use anygs2mesh::model::{ModelDevice, ModelError, StreamState, ViewInput, default_weights, util, weights};
     let path = default_weights();
-    [ModelDevice::Cpu, ModelDevice::Wgpu].map(|dev| {
-        let net = weights::load(&path, dev.device().expect("the model device")).expect("the shipped weights");
-        let ctx = net.encode_scene(scene, 0).expect("the scene's Gaussian context");
+    let run = |dev: ModelDevice| -> Result<f64, ModelError> {
+        let net = weights::load(&path, dev.device()?)?;
+        let ctx = net.encode_scene(scene, 0)?;
         let mut state = StreamState::new(&net.config);
         let mut total = 0.0;
         for (i, c) in cams.iter().enumerate().take(timed + 1) {
             let view = ViewInput { camera: c, rgb: &views[i].1, depth: &views[i].0, mask: &masks[i] };
             let t = Instant::now();
-            let p = net.forward_view(&view, &ctx, &mut state).expect("a forward pass");
-            let _ = util::to_vec(p.depth);
+            let p = net.forward_view(&view, &ctx, &mut state)?;
+            util::try_to_vec(p.depth)?;
             if i > 0 {
                 total += ms(t);
             }
         }
-        total / timed as f64
+        Ok(total / timed as f64)
+    };
+    [ModelDevice::Cpu, ModelDevice::Wgpu].map(|dev| {
+        run(dev).unwrap_or_else(|e| {
+            println!("the network on {dev:?}: {e}");
+            f64::NAN
+        })
     })
 }
