@@ -18,7 +18,7 @@ BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 [ -x "$BIN" ] || cargo build --release -q
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
-runs=(median expected consistent)
+runs=(median expected consistent photometric)
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
 # refined D*), the confidence threshold and the multi-view check of the kept pixels
 # (none, or consistent); the product default is prior at 0.5 with the consistent check.

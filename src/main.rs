@@ -347,6 +347,9 @@ enum DepthArg {
     /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %), or
     /// where none of them could see it (see --consistency-unseen).
     Consistent,
+    /// `consistent` on the median depth refined first by a photometric plane sweep against
+    /// the previous 4 views' renders (patch NCC, +-3 %; multi-view stereo on the splat's renders).
+    Photometric,
 }
 
 #[derive(Copy, Clone, ValueEnum)]
@@ -394,8 +397,9 @@ struct FusionArgs {
     #[arg(long, value_enum, default_value = "coarse")]
     background: BackgroundArg,
     /// Which depth to fuse: a rendered prior (`consistent`, the default: the median depth
-    /// where the previous views agree), or the network's (`model`: it needs the Gaussian
-    /// scene, which `serve` gets from the trainer's `N/scene`).
+    /// where the previous views agree; `photometric`: the same after a plane sweep over the
+    /// previous views' renders moved it to where their colours agree), or the network's
+    /// (`model`: it needs the Gaussian scene, which `serve` gets from the trainer's `N/scene`).
     #[arg(long, value_enum, default_value = "consistent")]
     depth: DepthArg,
     /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
@@ -896,6 +900,7 @@ fn depth_mode(
         DepthArg::Median => DepthMode::Prior(DepthChoice::Median),
         DepthArg::Expected => DepthMode::Prior(DepthChoice::Expected),
         DepthArg::Consistent => DepthMode::Consistent(Default::default()),
+        DepthArg::Photometric => DepthMode::Consistent(anygs2mesh::depth::ConsistencySpec { photometric: Some(Default::default()), ..Default::default() }),
         DepthArg::Model => DepthMode::Model(anygs2mesh::depth::ModelSpec {
             weights: weights.map(Path::to_path_buf).unwrap_or_else(anygs2mesh::model::default_weights),
             device: network_device(device),

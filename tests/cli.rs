@@ -183,6 +183,10 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     let default_mesh = anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles;
     assert_eq!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
     assert_ne!(default_mesh, shipped.triangles);
+    // `photometric` runs from the command line and meshes (its effect: tests/reconstruction.rs)
+    let photo = d.join("photometric.ply");
+    ok(&["mesh", &scene, "--orbit", "4", "--resolution", "96x72", "--depth", "photometric", "-o", &s(&photo)]);
+    assert!(anygs2mesh::fusion::read_mesh(&photo).unwrap().triangles.len() > 500);
     // a missing or foreign weight file is a clear error before any view
     let o = run(&["mesh", &scene, "--orbit", "2", "--depth", "model", "--weights", &s(&d.join("none.safetensors")), "-o", &s(&mesh)]);
     assert!(!o.status.success());

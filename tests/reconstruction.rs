@@ -102,3 +102,72 @@ fn the_alternative_median_depth_is_the_other_definition_of_the_same_gaussian() {
         assert!(differ > 100, "plane and centre depth differ at only {differ} pixels");
     }
 }
+
+/// `--depth photometric` through a session, on priors from outside with known geometry:
+/// the exact textured render of a sphere in a room, its depth pushed 2 % towards the
+/// camera on the object in every view (as a fitted Gaussian lying off the surface is, the
+/// same from every view). `consistent` fuses that wrong surface (the views agree on it);
+/// the photometric sweep brings the fused depth back to where the images agree.
+#[test]
+fn the_photometric_sweep_moves_a_consistently_wrong_prior_to_the_surface_the_images_agree_on() {
+    use anygs2mesh::depth::{ConsistencySpec, DepthMode};
+    use anygs2mesh::render::RenderOutput;
+    use anygs2mesh::stream::roi::RoiSource;
+    use anygs2mesh::stream::{Background, RegionOfInterest};
+    use anygs2mesh::synth::Primitive;
+    use anygs2mesh::synth::photo::{PhotoSpec, Surface, normalize_mesh, photo_cameras, render_view, room_mesh, scene_textures};
+    let mut obj = Primitive::Sphere { centre: glam::Vec3::ZERO, radius: 0.5 }.mesh(64);
+    normalize_mesh(&mut obj);
+    let room = room_mesh();
+    let (to, tr) = scene_textures(3);
+    let surfaces = [Surface { mesh: &obj, texture: to, specular: 0.0, is_object: true }, Surface { mesh: &room, texture: tr, specular: 0.0, is_object: false }];
+    let cams = photo_cameras(&PhotoSpec { views: 24, width: 192, height: 144, ..Default::default() });
+    let views: Vec<_> = cams.iter().map(|c| render_view(&surfaces, c)).collect();
+    // (mean relative error over object pixels fused, their count, the fraction within 0.5 % of the truth)
+    let run = |depth: DepthMode| -> (f64, usize, f64) {
+        let roi = RegionOfInterest { lo: glam::Vec3::splat(-0.6), hi: glam::Vec3::splat(0.6), source: RoiSource::Given };
+        let mut cfg = SessionConfig::for_region(roi, Background::Drop, None, &cams);
+        cfg.depth = depth;
+        let mut s = Reconstructor::new(cfg).unwrap();
+        let (mut err, mut n, mut close) = (0f64, 0usize, 0usize);
+        for (i, (cam, v)) in cams.iter().zip(&views).enumerate() {
+            let px = v.depth.len();
+            let prior: Vec<f32> = v.depth.iter().zip(&v.object_coverage).map(|(&d, &o)| if o == 1.0 { d * 0.98 } else { d }).collect();
+            let priors = RenderOutput {
+                width: cam.width,
+                height: cam.height,
+                rgb: v.rgb.clone(),
+                alpha: vec![1.0; px],
+                // Haze in front of the object (the expected depth 5 % nearer than the median):
+                // where the render is sure (expected = median) the sweep leaves a pixel alone.
+                depth_expected: prior.iter().zip(&v.object_coverage).map(|(&d, &o)| if o == 1.0 { d * 0.95 } else { d }).collect(),
+                depth_median: prior.clone(),
+                depth_median_alt: vec![],
+                normal: vec![0.0; 3 * px],
+                mask: prior.iter().map(|&d| d > 0.0).collect(),
+                visible: 0,
+                intersections: 0,
+            };
+            s.push_view(ViewFrame { sequence: i as u64, camera: cam.clone(), priors: Some(priors) }).unwrap();
+            // The second half of the stream (enough earlier views to compare against).
+            if i >= 12 {
+                for ((&f, &t), &o) in s.last_fused_depth().iter().zip(&v.depth).zip(&v.object_coverage) {
+                    if o == 1.0 && f > 0.0 {
+                        err += ((f - t).abs() / t) as f64;
+                        n += 1;
+                        close += usize::from((f - t).abs() < 0.005 * t);
+                    }
+                }
+            }
+        }
+        (err / n.max(1) as f64, n, close as f64 / n.max(1) as f64)
+    };
+    let (e_cons, n_cons, c_cons) = run(DepthMode::Consistent(ConsistencySpec::default()));
+    let (e_photo, n_photo, c_photo) = run(DepthMode::Consistent(ConsistencySpec { photometric: Some(Default::default()), ..Default::default() }));
+    assert!(e_cons > 0.018 && c_cons < 0.01, "consistent keeps the views' common 2 % error: {e_cons}, {c_cons} within 0.5 %");
+    // (Where the texture is smooth at this size a 2 % error is about a pixel of parallax and
+    // the images do not clearly disagree: those pixels keep the prior. Measured: 0.0119.)
+    assert!(e_photo < 0.7 * e_cons, "photometric: mean relative depth error {e_photo} on {n_photo} object pixels; consistent {e_cons} on {n_cons}");
+    assert!(c_photo > 0.25, "{c_photo} of the fused object pixels within 0.5 % of the truth");
+    assert!(n_photo > n_cons / 2, "the sweep keeps most object pixels: {n_photo} vs {n_cons}");
+}

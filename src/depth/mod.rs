@@ -2,6 +2,7 @@
 
 pub mod consistency;
 pub mod normals;
+pub mod photometric;
 
 use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};
@@ -24,7 +25,7 @@ pub enum DepthMode {
 }
 
 /// Settings of [`DepthMode::Consistent`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ConsistencySpec {
     /// The rendered depth that is filtered.
     pub choice: DepthChoice,
@@ -35,11 +36,15 @@ pub struct ConsistencySpec {
     /// Pixels no previous view could see: dropped (the default) or kept.
     #[serde(default)]
     pub unseen: consistency::Unseen,
+    /// The rendered depth refined first by a photometric plane sweep against the previous
+    /// views' renders ([`photometric`]; `--depth photometric`), or used as rendered.
+    #[serde(default)]
+    pub photometric: Option<photometric::SweepSpec>,
 }
 
 impl Default for ConsistencySpec {
     fn default() -> Self {
-        ConsistencySpec { choice: DepthChoice::Median, previous: 8, min_agree: 2, unseen: consistency::Unseen::Keep }
+        ConsistencySpec { choice: DepthChoice::Median, previous: 8, min_agree: 2, unseen: consistency::Unseen::Keep, photometric: None }
     }
 }
 

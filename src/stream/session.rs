@@ -258,6 +258,8 @@ pub struct Reconstructor {
     last_depth: Vec<f32>,
     /// The previous views' depths, for `DepthMode::Consistent`.
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
+    /// The previous views' renders, for `--depth photometric`.
+    photometric: Option<crate::depth::photometric::PhotometricRefiner>,
     /// Which block meshes the last `push_view` (or reset) may have changed.
     remeshed: Remeshed,
     /// For [`RegionGrowth::FromViews`]: the box of what the views so far see near their
@@ -318,6 +320,10 @@ impl Reconstructor {
             _ => None,
         }
         .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize).with_unseen(c.unseen));
+        let photometric = match &config.depth {
+            DepthMode::Consistent(c) => c.photometric.map(crate::depth::photometric::PhotometricRefiner::new),
+            _ => None,
+        };
         let renderer = crate::gpu::SceneRenderer::new(config.device)?;
         let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
@@ -331,6 +337,7 @@ impl Reconstructor {
             model_scene_stale: true,
             last_depth: vec![],
             consistency,
+            photometric,
             remeshed: Remeshed::All,
             seen: None,
             first_half_side,
@@ -364,6 +371,9 @@ impl Reconstructor {
         }
         if let Some(c) = self.consistency.as_mut() {
             c.clear();
+        }
+        if let Some(p) = self.photometric.as_mut() {
+            p.clear();
         }
         Ok(())
     }
@@ -436,8 +446,14 @@ impl Reconstructor {
         let t1 = Instant::now();
         // The depth to fuse and, from the network, per-pixel weights (`None`: 1 each).
         let (depth, weight) = match (&self.config.depth, self.consistency.as_mut()) {
-            (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median()) {
-                (crate::render::DepthChoice::Median, Some(alt)) => (filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt), None),
+            (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median(), self.photometric.as_mut()) {
+                (_, _, Some(sweep)) => {
+                    let prior = priors.masked_depth(spec.choice);
+                    let (refined, _) = sweep.refine(&frame.camera, &priors.rgb, &prior, &priors.depth_expected);
+                    // The check runs on (and remembers) the refined depth.
+                    (filter.filter(&frame.camera, &refined), None)
+                }
+                (crate::render::DepthChoice::Median, Some(alt), None) => (filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt), None),
                 _ => (filter.filter(&frame.camera, &priors.masked_depth(spec.choice)), None),
             },
             _ => match self.config.depth.select_prior(&priors) {
