@@ -14,11 +14,11 @@
 //! or behind the point, had its chance (it looked through the point or at it); a point in
 //! front of every view's surface is a floater and still needs its confirmations.
 
+use super::recent::RecentViews;
 use crate::camera::Camera;
 use glam::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
 
 /// Forward-backward reprojection error allowed, pixels.
 pub const REPROJECTION_PX: f32 = 1.0;
@@ -53,19 +53,18 @@ pub enum Unseen {
 /// The recent views' cameras and depths, and the filter over them.
 #[derive(Debug, Clone)]
 pub struct ConsistencyFilter {
-    /// At most this many previous views are kept (oldest dropped first).
-    pub previous: usize,
     /// Agreeing views needed to keep a pixel (fewer while fewer views have been seen).
     pub min_agree: usize,
     /// What happens to pixels no previous view could see.
     pub unseen: Unseen,
-    history: VecDeque<(Camera, Vec<f32>)>,
+    /// The previous views' cameras and (unfiltered or chosen) depths.
+    history: RecentViews<(Camera, Vec<f32>)>,
 }
 
 impl ConsistencyFilter {
     /// The plain check (unseen pixels dropped; [`Self::with_unseen`] changes it).
     pub fn new(previous: usize, min_agree: usize) -> Self {
-        ConsistencyFilter { previous: previous.max(1), min_agree: min_agree.max(1), unseen: Unseen::Drop, history: VecDeque::new() }
+        ConsistencyFilter { min_agree: min_agree.max(1), unseen: Unseen::Drop, history: RecentViews::new(previous) }
     }
 
     /// The same filter with `unseen` pixels handled so.
@@ -74,13 +73,9 @@ impl ConsistencyFilter {
         self
     }
 
-    /// Views held.
-    pub fn len(&self) -> usize {
-        self.history.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.history.is_empty()
+    /// The previous views held (oldest dropped first beyond `previous`).
+    pub fn history(&self) -> &RecentViews<(Camera, Vec<f32>)> {
+        &self.history
     }
 
     /// Forgets every previous view (a new scene version with `--scene-update reset`).
@@ -170,10 +165,7 @@ impl ConsistencyFilter {
     /// Adds a view (its unfiltered depth) to the history, dropping the oldest beyond
     /// `previous`.
     pub fn remember(&mut self, cam: &Camera, depth: &[f32]) {
-        self.history.push_back((cam.clone(), depth.to_vec()));
-        while self.history.len() > self.previous {
-            self.history.pop_front();
-        }
+        self.history.push((cam.clone(), depth.to_vec()));
     }
 }
 
@@ -287,7 +279,7 @@ mod tests {
         let out = f.filter(&c2, &d2);
         assert!((10..20).all(|y| (10..20).all(|x| out[y * 40 + x] == 0.0)), "the floater is dropped");
         assert!(out.iter().filter(|&&d| d > 0.0).count() > 900);
-        assert_eq!(f.len(), 3);
+        assert_eq!(f.history().len(), 3);
     }
 
     #[test]

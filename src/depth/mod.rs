@@ -3,6 +3,7 @@
 pub mod consistency;
 pub mod normals;
 pub mod photometric;
+pub mod recent;
 
 use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};

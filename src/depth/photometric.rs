@@ -26,11 +26,11 @@
 //! (grey standard deviation below [`SweepSpec::min_texture`]), where no previous view sees
 //! it, or where the best score is below [`SweepSpec::min_score`].
 
+use super::recent::RecentViews;
 use crate::camera::Camera;
 use glam::{Mat3, Vec3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
 
 /// Samples per patch side (odd; the patch is centred on the pixel).
 pub const PATCH_SAMPLES: usize = 5;
@@ -108,7 +108,7 @@ struct SourceView {
 #[derive(Debug, Clone)]
 pub struct PhotometricRefiner {
     pub spec: SweepSpec,
-    history: VecDeque<SourceView>,
+    history: RecentViews<SourceView>,
 }
 
 /// Grey value of linear RGB (Rec. 601 weights), `H x W x 3` -> `H x W`.
@@ -118,16 +118,12 @@ pub fn grey(rgb: &[f32]) -> Vec<f32> {
 
 impl PhotometricRefiner {
     pub fn new(spec: SweepSpec) -> Self {
-        PhotometricRefiner { spec, history: VecDeque::new() }
+        PhotometricRefiner { spec, history: RecentViews::new(spec.pool as usize) }
     }
 
-    /// Views held.
-    pub fn len(&self) -> usize {
+    /// The previous views held (the last [`SweepSpec::pool`]).
+    pub fn history_len(&self) -> usize {
         self.history.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.history.is_empty()
     }
 
     /// Forgets every previous view.
@@ -143,10 +139,7 @@ impl PhotometricRefiner {
     pub fn refine(&mut self, cam: &Camera, rgb: &[f32], depth: &[f32], expected: &[f32]) -> (Vec<f32>, SweepStats) {
         let g = grey(rgb);
         let out = self.sweep(cam, &g, depth, expected);
-        self.history.push_back(SourceView { cam: cam.clone(), grey: g, depth: depth.to_vec() });
-        while self.history.len() > self.spec.pool.max(1) as usize {
-            self.history.pop_front();
-        }
+        self.history.push(SourceView { cam: cam.clone(), grey: g, depth: depth.to_vec() });
         out
     }
 
@@ -481,7 +474,7 @@ mod tests {
         // The wrong left half moves (less its border); the right half's prior is already
         // the best hypothesis.
         assert!(stats.refined > stats.valid / 3, "{stats:?}");
-        assert_eq!(f.len(), 5);
+        assert_eq!(f.history_len(), 5);
         // A view looking the same way as every held one has no parallax: no sources.
         let mut one = PhotometricRefiner::new(SweepSpec::default());
         one.refine(&c, &rgb, &truth, &[]);

@@ -371,7 +371,7 @@ impl Network {
             }
         }
         let agree = history.agreement(cam, &d0);
-        let held = history.len();
+        let held = history.history().len();
         let mut cues = vec![0.0f32; 3 * h * w];
         for i in 0..h * w {
             cues[i] = valid0[i];
