@@ -348,7 +348,9 @@ enum DepthArg {
     /// where none of them could see it (see --consistency-unseen).
     Consistent,
     /// `consistent` on the median depth refined first by a photometric plane sweep against
-    /// the previous 4 views' renders (patch NCC, +-3 %; multi-view stereo on the splat's renders).
+    /// the renders of the 4 of the last 24 views closest in viewing direction (patch NCC,
+    /// +-3 %; where expected and median depth differ by 1 % or more; multi-view stereo on
+    /// the splat's renders).
     Photometric,
 }
 

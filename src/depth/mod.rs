@@ -21,7 +21,8 @@ pub enum DepthMode {
     Model(ModelSpec),
     /// A rendered depth kept only where previous views agree with it, or (by default)
     /// where none of them could see it (multi-view geometric consistency,
-    /// [`consistency`]): the non-learned baseline.
+    /// [`consistency`]): the non-learned baseline; optionally moved first to where the
+    /// previous views' renders agree ([`ConsistencySpec::photometric`]).
     Consistent(ConsistencySpec),
 }
 
