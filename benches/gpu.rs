@@ -166,7 +166,7 @@ fn model_ms(scene: &GaussianScene, cams: &[Camera], views: &[(Vec<f32>, Vec<f32>
         let mut state = StreamState::new(&net.config);
         let mut total = 0.0;
         for (i, c) in cams.iter().enumerate().take(timed + 1) {
-            let view = ViewInput { camera: c, rgb: &views[i].1, depth: &views[i].0, mask: &masks[i] };
+            let view = ViewInput { camera: c, rgb: &views[i].1, depth: &views[i].0, mask: &masks[i], expected: &[] };
             let t = Instant::now();
             let p = net.forward_view(&view, &ctx, &mut state)?;
             util::try_to_vec(p.depth)?;

@@ -33,7 +33,7 @@ fn run_case(w: u32, h: u32, views: usize) {
     let mut state = StreamState::new(&net.config);
     let mut ms = vec![];
     for (i, c) in cams.iter().enumerate() {
-        let v = ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask };
+        let v = ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask, expected: &priors[i].depth_expected };
         let t = Instant::now();
         let p = net.forward_view(&v, &ctx, &mut state).unwrap();
         let _ = anygs2mesh::model::util::to_vec(p.depth);

@@ -150,8 +150,9 @@ struct TrainArgs {
     #[arg(long, value_enum, default_value_t = anygs2mesh::model::Ablation::Full)]
     ablation: anygs2mesh::model::Ablation,
     /// What the confidence learns to keep: pixels whose `prior` (median) depth is within
-    /// tau of the truth (what `--depth model` fuses by default, `--model-fuse prior`), or
-    /// whose `refined` depth D* is (`--model-fuse refined`).
+    /// tau of the truth (what `--depth model` fuses by default, `--model-fuse prior`),
+    /// whose `refined` depth D* is (`--model-fuse refined`), or whose `swept` prior is
+    /// (`--model-fuse swept`; needs `--cues agreement-and-sweep`).
     #[arg(long, value_enum, default_value_t = anygs2mesh::train::KeepTarget::Refined)]
     keep_target: anygs2mesh::train::KeepTarget,
     /// `cached-stream` (with `--scope shdr` and `--scenes`): stream every scene once
@@ -159,6 +160,12 @@ struct TrainArgs {
     /// SHDR alone on the cached inputs; `per-step`: the whole network on every sample.
     #[arg(long, value_enum, default_value_t = anygs2mesh::train::TrunkPass::PerStep)]
     trunk: anygs2mesh::train::TrunkPass,
+    /// The multi-view cues SHDR reads: `agreement` (geometric), or
+    /// `agreement-and-sweep` (plus the photometric sweep's evidence against the previous
+    /// views' renders; `--init` weights trained without it are widened, the new inputs
+    /// starting at zero weight).
+    #[arg(long, value_enum, default_value_t = anygs2mesh::model::config::ShdrCues::Agreement)]
+    cues: anygs2mesh::model::config::ShdrCues,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -1206,6 +1213,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.trunk = a.trunk;
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;
+    cfg.model.shdr.cues = a.cues;
     if let Some(c) = &a.crop {
         let (w, h) = parse_size("--crop", c)?;
         cfg.crop = Some((w as usize, h as usize));

@@ -29,7 +29,7 @@ fn stream(net: &Network, scene: &GaussianScene, cams: &[Camera]) -> Vec<(Vec<f32
         .map(|c| {
             let out = render(scene, c, &RenderSettings::default());
             let depth = out.masked_depth(DepthChoice::Median);
-            let view = ViewInput { camera: c, rgb: &out.rgb, depth: &depth, mask: &out.mask };
+            let view = ViewInput { camera: c, rgb: &out.rgb, depth: &depth, mask: &out.mask, expected: &out.depth_expected };
             let p = net.forward_view(&view, &ctx, &mut state).unwrap();
             (util::to_vec(p.depth), util::to_vec(p.confidence), state.cache.stats().total_bytes)
         })

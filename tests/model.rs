@@ -54,7 +54,7 @@ fn priors(scene: &GaussianScene, cams: &[Camera]) -> Vec<Priors> {
 }
 
 fn inputs(p: &[Priors]) -> Vec<ViewInput<'_>> {
-    p.iter().map(|p| ViewInput { camera: &p.cam, rgb: &p.out.rgb, depth: &p.depth, mask: &p.out.mask }).collect()
+    p.iter().map(|p| ViewInput { camera: &p.cam, rgb: &p.out.rgb, depth: &p.depth, mask: &p.out.mask, expected: &p.out.depth_expected }).collect()
 }
 
 /// The backend's RNG is one per process and the tests run in parallel: every draw from it
@@ -546,4 +546,55 @@ fn format_1_weights_are_refused_by_name_and_upgrade_for_training() {
     let (same, none) = weights::load_upgrading(&p2, Device::flex()).unwrap();
     assert!(none.is_empty());
     assert_eq!(qkv(&same), qkv(&net));
+}
+
+#[test]
+fn sweep_cues_widen_trained_weights_without_changing_them_and_are_then_read() {
+    use anygs2mesh::model::config::ShdrCues;
+    let s = scene();
+    let mut net = new_net(micro(), Device::flex(), None);
+    responsive(&mut net);
+    let mut cfg = net.config.clone();
+    cfg.shdr.cues = ShdrCues::AgreementAndSweep;
+    let mut wide = new_net(cfg, Device::flex(), None);
+    wide.net = net.net.clone();
+    wide.net.shdr = wide.net.shdr.with_sweep_cues();
+    let ctx = net.encode_scene(&s, 0).unwrap();
+    let p = priors(&s, &cameras(&s, &[(64, 48), (64, 48), (64, 48)]));
+    let views = inputs(&p);
+    let run = |n: &Network| {
+        let mut st = StreamState::new(&n.config);
+        views.iter().map(|v| n.forward_view(v, &ctx, &mut st).unwrap()).collect::<Vec<_>>()
+    };
+    let (a, b) = (run(&net), run(&wide));
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!(x.swept.is_none() && y.swept.as_ref().is_some_and(|d| d.len() == 64 * 48), "view {i}: the swept prior comes with the sweep's cues only");
+        assert!(max_rel_diff(&to_vec(x.depth.clone()), &to_vec(y.depth.clone())) < 1e-5, "view {i}: widening changed D*");
+        assert!(max_rel_diff(&to_vec(x.confidence.clone()), &to_vec(y.confidence.clone())) < 1e-5, "view {i}: widening changed the confidence");
+    }
+    // Streaming equals the batched pass with the sweep's history too.
+    let batch = wide.forward_batch(&views, &ctx).unwrap();
+    for (i, (x, y)) in batch.iter().zip(&b).enumerate() {
+        assert!(max_rel_diff(&to_vec(x.confidence.clone()), &to_vec(y.confidence.clone())) < 1e-4, "view {i}");
+        assert_eq!(x.swept, y.swept, "view {i}");
+    }
+    // The new inputs are read: a weight on the spread plane (the last input) moves the
+    // confidence where the render's expected depth is off its median.
+    let skip = wide.net.shdr.fusion.confidence_skip.weight.val();
+    let [o, c, kh, kw] = skip.dims();
+    let mut w = vec![0f32; o * c * kh * kw];
+    w[c - 1] = 5.0;
+    let mut read = wide.clone();
+    read.net.shdr.fusion.confidence_skip.weight = Param::from_tensor(skip.clone() + Tensor::<4>::from_data(TensorData::new(w, [o, c, kh, kw]), &skip.device()));
+    let moved = run(&read);
+    let gap = max_rel_diff(&to_vec(moved[1].confidence.clone()), &to_vec(b[1].confidence.clone()));
+    assert!(gap > 1e-2, "the spread plane changed the confidence by only {gap}");
+    // The config round-trips through a weight file.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("wide.safetensors");
+    weights::save(&wide, &path).unwrap();
+    let back = weights::load(&path, Device::flex()).unwrap();
+    assert_eq!(back.config.shdr.cues, ShdrCues::AgreementAndSweep);
+    let again = run(&back);
+    assert!(max_rel_diff(&to_vec(again[2].depth.clone()), &to_vec(b[2].depth.clone())) < 1e-6);
 }

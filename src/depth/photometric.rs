@@ -95,6 +95,30 @@ pub struct SweepStats {
     pub certain: usize,
 }
 
+/// What the sweep measured at every pixel it scored (`H x W` maps, for a learned model to
+/// read beside the prior; [`PhotometricRefiner::measure`]). A pixel is
+/// scored when it has a prior depth, its patch is textured and at least [`MIN_SOURCES`]
+/// previous views see a hypothesis; elsewhere every map holds 0 and `scored` is false.
+/// Unlike the refined depth, the evidence is not gated by [`SweepSpec::min_spread`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SweepEvidence {
+    pub scored: Vec<bool>,
+    /// The score (mean NCC of the better half of the sources, `-1..=1`) of the prior depth
+    /// itself; the lowest score where no source saw the prior depth but one saw another.
+    pub at_prior: Vec<f32>,
+    /// The best hypothesis' score (`>= at_prior`).
+    pub best: Vec<f32>,
+    /// The best hypothesis relative to the prior: `z = d0 (1 + offset)`, `|offset| <=
+    /// range` (plus a quarter step where the fine sweep ran).
+    pub offset: Vec<f32>,
+}
+
+impl SweepEvidence {
+    fn empty(n: usize) -> Self {
+        SweepEvidence { scored: vec![false; n], at_prior: vec![0.0; n], best: vec![0.0; n], offset: vec![0.0; n] }
+    }
+}
+
 /// One previous view: its camera, grey image (`H x W`, `[0, 1]`) and prior depth (`H x W`,
 /// camera z, 0 = none).
 #[derive(Debug, Clone)]
@@ -138,53 +162,102 @@ impl PhotometricRefiner {
     /// for those that follow. Invalid pixels stay 0; the first view passes unchanged.
     pub fn refine(&mut self, cam: &Camera, rgb: &[f32], depth: &[f32], expected: &[f32]) -> (Vec<f32>, SweepStats) {
         let g = grey(rgb);
-        let out = self.sweep(cam, &g, depth, expected);
+        let (out, stats, _) = self.sweep(cam, &g, depth, expected, false);
         self.history.push(SourceView { cam: cam.clone(), grey: g, depth: depth.to_vec() });
-        out
+        (out, stats)
     }
 
-    /// The sweep itself (the history is not changed).
-    fn sweep(&self, cam: &Camera, grey: &[f32], depth: &[f32], expected: &[f32]) -> (Vec<f32>, SweepStats) {
+    /// [`Self::refine`] without remembering the view ([`Self::remember`] does), that also
+    /// scores the pixels the spread gate keeps and returns what it measured everywhere
+    /// ([`SweepEvidence`]); the refined depth is the same.
+    pub fn measure(&self, cam: &Camera, rgb: &[f32], depth: &[f32], expected: &[f32]) -> (Vec<f32>, SweepStats, SweepEvidence) {
+        let (out, stats, ev) = self.sweep(cam, &grey(rgb), depth, expected, true);
+        (out, stats, ev.unwrap_or_else(|| SweepEvidence::empty(depth.len())))
+    }
+
+    /// Holds a view (its render `rgb`, `H x W x 3`, and prior `depth`, camera z, 0 =
+    /// none) for the views that follow, dropping the oldest beyond [`SweepSpec::pool`].
+    pub fn remember(&mut self, cam: &Camera, rgb: &[f32], depth: &[f32]) {
+        self.history.push(SourceView { cam: cam.clone(), grey: grey(rgb), depth: depth.to_vec() });
+    }
+
+    /// The sweep itself (the history is not changed); with `evidence`, every valid pixel is
+    /// scored and the scores are returned.
+    fn sweep(&self, cam: &Camera, grey: &[f32], depth: &[f32], expected: &[f32], evidence: bool) -> (Vec<f32>, SweepStats, Option<SweepEvidence>) {
         let (w, h) = (cam.width as usize, cam.height as usize);
         let mut out = depth.to_vec();
         let valid = depth.iter().filter(|&&d| d > 0.0).count();
         if self.history.is_empty() || grey.len() != w * h || depth.len() != w * h {
-            return (out, SweepStats { valid, ..Default::default() });
+            return (out, SweepStats { valid, ..Default::default() }, None);
         }
         let sources: Vec<Projector> = self.sources_for(cam).into_iter().map(|s| Projector::new(cam, s)).collect();
         let spec = self.spec;
         if sources.is_empty() {
-            return (out, SweepStats { valid, ..Default::default() });
+            return (out, SweepStats { valid, ..Default::default() }, None);
         }
         let gated = expected.len() == depth.len();
-        let counts: Vec<(usize, usize, usize)> = out
-            .par_chunks_mut(w)
-            .enumerate()
-            .map(|(y, row)| {
-                let (mut refined, mut flat, mut certain) = (0, 0, 0);
-                for (x, d) in row.iter_mut().enumerate() {
-                    let d0 = *d;
-                    if d0 <= 0.0 {
-                        continue;
-                    }
-                    if gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0 {
-                        certain += 1;
-                        continue;
-                    }
-                    match refine_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
-                        PixelResult::Refined(z) => {
-                            *d = z;
-                            refined += 1;
+        let mut ev = SweepEvidence::empty(if evidence { w * h } else { 0 });
+        let counts: Vec<(usize, usize, usize)> = if evidence {
+            let rows = out
+                .par_chunks_mut(w)
+                .zip(ev.scored.par_chunks_mut(w))
+                .zip(ev.at_prior.par_chunks_mut(w))
+                .zip(ev.best.par_chunks_mut(w))
+                .zip(ev.offset.par_chunks_mut(w));
+            rows.enumerate()
+                .map(|(y, ((((row, scored), at_prior), best), offset))| {
+                    let (mut refined, mut flat, mut certain) = (0, 0, 0);
+                    for (x, d) in row.iter_mut().enumerate() {
+                        let d0 = *d;
+                        if d0 <= 0.0 {
+                            continue;
                         }
-                        PixelResult::Textureless => flat += 1,
-                        PixelResult::Kept => {}
+                        let sure = gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0;
+                        certain += usize::from(sure);
+                        match sweep_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
+                            PixelSweep::Scored(p) => {
+                                (scored[x], at_prior[x], best[x], offset[x]) = (true, p.at_prior, p.best, p.offset);
+                                if p.moves && !sure {
+                                    *d = d0 * (1.0 + p.offset);
+                                    refined += 1;
+                                }
+                            }
+                            PixelSweep::Textureless => flat += usize::from(!sure),
+                            PixelSweep::Unseen => {}
+                        }
                     }
-                }
-                (refined, flat, certain)
-            })
-            .collect();
+                    (refined, flat, certain)
+                })
+                .collect()
+        } else {
+            out.par_chunks_mut(w)
+                .enumerate()
+                .map(|(y, row)| {
+                    let (mut refined, mut flat, mut certain) = (0, 0, 0);
+                    for (x, d) in row.iter_mut().enumerate() {
+                        let d0 = *d;
+                        if d0 <= 0.0 {
+                            continue;
+                        }
+                        if gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0 {
+                            certain += 1;
+                            continue;
+                        }
+                        match sweep_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
+                            PixelSweep::Scored(p) if p.moves => {
+                                *d = d0 * (1.0 + p.offset);
+                                refined += 1;
+                            }
+                            PixelSweep::Textureless => flat += 1,
+                            _ => {}
+                        }
+                    }
+                    (refined, flat, certain)
+                })
+                .collect()
+        };
         let (refined, textureless, certain) = counts.iter().fold((0, 0, 0), |(a, b, c), &(r, t, k)| (a + r, b + t, c + k));
-        (out, SweepStats { valid, refined, textureless, certain })
+        (out, SweepStats { valid, refined, textureless, certain }, evidence.then_some(ev))
     }
 }
 
@@ -252,15 +325,28 @@ impl<'a> Projector<'a> {
     }
 }
 
-enum PixelResult {
-    Refined(f32),
+/// What the sweep found at one pixel.
+enum PixelSweep {
+    Scored(PixelScores),
+    /// The patch is textureless ([`SweepSpec::min_texture`]).
     Textureless,
-    Kept,
+    /// No hypothesis was seen by [`MIN_SOURCES`] sources.
+    Unseen,
 }
 
-/// The sweep at one pixel `(x, y)` with prior depth `d0`.
+/// A scored pixel: see [`SweepEvidence`]; `moves` when the best hypothesis passes
+/// [`SweepSpec::min_gain`] and [`SweepSpec::min_score`].
+struct PixelScores {
+    at_prior: f32,
+    best: f32,
+    offset: f32,
+    moves: bool,
+}
+
+/// The sweep at one pixel `(x, y)` with prior depth `d0`: the coarse sweep; where its best
+/// gains at least [`SweepSpec::min_gain`] over the prior, the fine sweep and the parabola.
 #[allow(clippy::too_many_arguments)]
-fn refine_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[f32], w: usize, h: usize, x: usize, y: usize, d0: f32) -> PixelResult {
+fn sweep_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[f32], w: usize, h: usize, x: usize, y: usize, d0: f32) -> PixelSweep {
     // The reference patch (nearest pixels, clamped at the border), zero mean, unit norm.
     let half = (PATCH_SAMPLES / 2) as f32;
     let mut uv = [(0f32, 0f32); N_SAMPLES];
@@ -277,7 +363,7 @@ fn refine_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[
     let mean = r.iter().sum::<f32>() / N_SAMPLES as f32;
     let var = r.iter().map(|&g| (g - mean) * (g - mean)).sum::<f32>();
     if var < spec.min_texture * spec.min_texture * N_SAMPLES as f32 {
-        return PixelResult::Textureless;
+        return PixelSweep::Textureless;
     }
     let norm = var.sqrt();
     for g in &mut r {
@@ -290,20 +376,25 @@ fn refine_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[
     let score = |z: f32| hypothesis_score(sources, &rays, &r, z);
     let step = spec.range / spec.steps.max(1) as f32;
     let n = spec.steps.max(1) as i32;
-    let (mut best_r, mut best, mut at_prior) = (0f32, f32::NEG_INFINITY, f32::NEG_INFINITY);
+    let (mut best_r, mut best, mut at_prior, mut worst) = (0f32, f32::NEG_INFINITY, f32::NEG_INFINITY, f32::INFINITY);
     for k in -n..=n {
         let rr = k as f32 * step;
         if let Some(s) = score(d0 * (1.0 + rr)) {
             if k == 0 {
                 at_prior = s;
             }
+            worst = worst.min(s);
             if s > best {
                 (best_r, best) = (rr, s);
             }
         }
     }
-    if !best.is_finite() || best < at_prior + spec.min_gain {
-        return PixelResult::Kept;
+    if !best.is_finite() {
+        return PixelSweep::Unseen;
+    }
+    let prior_score = if at_prior.is_finite() { at_prior } else { worst };
+    if best < at_prior + spec.min_gain {
+        return PixelSweep::Scored(PixelScores { at_prior: prior_score, best, offset: best_r, moves: false });
     }
     // The fine sweep: a quarter step apart about the best, then a parabola.
     let fine = step * 0.25;
@@ -313,9 +404,6 @@ fn refine_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[
         *s = if i == 3 { best } else { score(d0 * (1.0 + rr)).unwrap_or(f32::NEG_INFINITY) };
     }
     let (bi, &bs) = scores.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).expect("7 scores");
-    if bs < spec.min_score {
-        return PixelResult::Kept;
-    }
     let mut rr = best_r + (bi as f32 - 3.0) * fine;
     if (1..6).contains(&bi) && scores[bi - 1].is_finite() && scores[bi + 1].is_finite() {
         let (a, c) = (scores[bi - 1], scores[bi + 1]);
@@ -324,7 +412,7 @@ fn refine_pixel(spec: &SweepSpec, sources: &[Projector], grey: &[f32], depth: &[
             rr += (0.5 * (a - c) / denom).clamp(-0.5, 0.5) * fine;
         }
     }
-    PixelResult::Refined(d0 * (1.0 + rr))
+    PixelSweep::Scored(PixelScores { at_prior: prior_score, best: bs, offset: rr, moves: bs >= spec.min_score })
 }
 
 /// The patch's shape from the prior: each sample's depth over the centre's on the plane
@@ -459,6 +547,23 @@ mod tests {
         // Where the render is sure of its depth (expected = median) nothing moves.
         let (sure, st) = f.clone().refine(&c, &rgb, &prior, &prior);
         assert!(sure == prior && st.certain == st.valid && st.refined == 0, "{st:?}");
+        // ... but the evidence is measured there too: the right half's prior scores high
+        // and is the best hypothesis, the left half's prior scores lower and its best lies
+        // about 1 / 0.98 - 1 = +2 % behind it.
+        let (same, st_ev, ev) = f.measure(&c, &rgb, &prior, &prior);
+        assert_eq!((same, st_ev), (sure, st));
+        let inner_px: Vec<usize> =
+            (0..prior.len()).filter(|&i| (20..w - 20).contains(&(i % w)) && (20..76).contains(&(i / w)) && (i % w).abs_diff(w / 2) > 8).collect();
+        assert!(inner_px.iter().all(|&i| ev.scored[i]), "every textured inner pixel is scored");
+        let mean = |f: &dyn Fn(usize) -> f32, left: bool| {
+            let v: Vec<f32> = inner_px.iter().filter(|&&i| (i % w < w / 2) == left).map(|&i| f(i)).collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        let (right_prior, left_prior) = (mean(&|i| ev.at_prior[i], false), mean(&|i| ev.at_prior[i], true));
+        assert!(right_prior > 0.9 && left_prior < right_prior - 0.1, "NCC at the prior: right {right_prior}, left {left_prior}");
+        assert!(mean(&|i| ev.offset[i], false).abs() < 0.002, "the right half's best is its prior: {}", mean(&|i| ev.offset[i], false));
+        assert!((mean(&|i| ev.offset[i], true) - 0.0204).abs() < 0.003, "the left half's best offset: {}", mean(&|i| ev.offset[i], true));
+        assert!(inner_px.iter().all(|&i| ev.best[i] >= ev.at_prior[i]));
         // Hazy (the expected depth 5 % nearer): the sweep runs.
         let hazy: Vec<f32> = prior.iter().map(|&d| d * 0.95).collect();
         let (out, stats) = f.refine(&c, &rgb, &prior, &hazy);

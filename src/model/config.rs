@@ -83,6 +83,36 @@ pub struct ShdrConfig {
     pub align_channels: Vec<usize>,
     /// Channels of the fusion U-Net levels.
     pub fusion_channels: Vec<usize>,
+    /// Which multi-view evidence about the prior depth the fusion U-Net reads beside the
+    /// images and depths (weight files of older builds lack it: agreement only).
+    #[serde(default)]
+    pub cues: ShdrCues,
+}
+
+/// The multi-view cues SHDR's fusion U-Net reads ([`crate::model::network::StreamState`]
+/// keeps what they need of the previous views).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum ShdrCues {
+    /// Geometric: prior validity, the fraction of the previous views whose prior depth
+    /// agrees with this view's (the `--depth consistent` test), and how many there were.
+    #[default]
+    Agreement,
+    /// The agreement cues plus the photometric plane sweep's evidence about the prior
+    /// depth against the previous views' renders ([`crate::depth::photometric`]):
+    /// whether the sweep could score the pixel, the score of the prior depth, how much the
+    /// best hypothesis beats it, where that hypothesis lies, and the render's depth
+    /// spread (expected against median).
+    AgreementAndSweep,
+}
+
+impl ShdrCues {
+    /// Cue planes the U-Net reads.
+    pub fn planes(self) -> usize {
+        match self {
+            ShdrCues::Agreement => 3,
+            ShdrCues::AgreementAndSweep => 8,
+        }
+    }
 }
 
 /// Every dimension of the AnyGS2Mesh network.
@@ -146,7 +176,7 @@ impl ModelConfig {
             ptv3: Ptv3Config { grid: 96, channels: vec![32, 64], depths: vec![1, 1], heads: vec![2, 4], dec_depth: 1, patch: 128, out_dim: 48 },
             assoc: AssocConfig { max_per_patch: 50, rel_threshold: 0.1 },
             gauss_head: GaussHeadConfig { hidden: 64, max_per_pixel: 8 },
-            shdr: ShdrConfig { align_channels: vec![16, 32, 32, 32], fusion_channels: vec![16, 32, 48] },
+            shdr: ShdrConfig { align_channels: vec![16, 32, 32, 32], fusion_channels: vec![16, 32, 48], cues: ShdrCues::Agreement },
             kv: KvCacheConfig { budget_bytes: 2 << 30, policy: KvPolicy::SlidingWindow { anchor_views: 1 } },
             trained_without: crate::model::Ablation::Full,
         }
@@ -181,7 +211,7 @@ impl ModelConfig {
             },
             assoc: AssocConfig { max_per_patch: 50, rel_threshold: 0.1 },
             gauss_head: GaussHeadConfig { hidden: 256, max_per_pixel: 16 },
-            shdr: ShdrConfig { align_channels: vec![32, 64, 128, 128], fusion_channels: vec![32, 64, 128, 256] },
+            shdr: ShdrConfig { align_channels: vec![32, 64, 128, 128], fusion_channels: vec![32, 64, 128, 256], cues: ShdrCues::Agreement },
             kv: KvCacheConfig { budget_bytes: 16 << 30, policy: KvPolicy::SlidingWindow { anchor_views: 1 } },
             trained_without: crate::model::Ablation::Full,
         }

@@ -6,6 +6,7 @@
 pub mod association;
 pub mod attention;
 pub mod config;
+pub mod cues;
 pub mod dpt;
 pub mod gauss_head;
 pub mod gsrt;
@@ -135,6 +136,9 @@ pub enum FusedDepth {
     /// The prior `D0` where `D*` agrees with it within [`FuseRule::agreement`] (relative):
     /// a pixel the network would move far is dropped as suspect.
     PriorWhereAgreeing,
+    /// The prior after the photometric sweep (what `--depth photometric` fuses before its
+    /// check); needs weights that read the sweep's cues ([`config::ShdrCues`]).
+    Swept,
 }
 
 /// Default relative tolerance of [`FusedDepth::PriorWhereAgreeing`].
@@ -211,18 +215,22 @@ pub fn fusion_depth_at(depth: &[f32], confidence: &[f32], min_confidence: f32) -
     depth.iter().zip(confidence).map(|(&d, &c)| if c >= min_confidence && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
 }
 
-/// The depth [`FuseRule::depth`] picks from the prior `D0` and the network's `D*` (both
-/// `H x W`, metric z-depth, 0 = none), before the confidence threshold.
-pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>) -> Vec<f32> {
+/// The depth [`FuseRule::depth`] picks from the prior `D0`, the network's `D*` and the
+/// swept prior (all `H x W`, metric z-depth, 0 = none), before the confidence threshold;
+/// an error for [`FusedDepth::Swept`] without a swept prior.
+pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: Option<Vec<f32>>) -> Result<Vec<f32>, ModelError> {
     let has = |p: f32| p > 0.0 && p.is_finite();
-    match rule.depth {
+    Ok(match rule.depth {
+        FusedDepth::Swept => swept.ok_or_else(|| {
+            ModelError::Config("the fused depth 'swept' needs weights trained with the sweep's cues (config shdr.cues = agreement-and-sweep)".into())
+        })?,
         FusedDepth::Prior => prior,
         FusedDepth::Refined => refined,
         FusedDepth::RefinedOnPrior => refined.into_iter().zip(&prior).map(|(r, &p)| if has(p) { r } else { 0.0 }).collect(),
         FusedDepth::PriorWhereAgreeing => {
             prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
         }
-    }
+    })
 }
 
 /// The per-pixel fusion weights of [`FuseWeight`] for the fused depth `depth` (`H x W`, 0 =
@@ -296,9 +304,12 @@ impl DepthModel {
             )));
         }
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
-        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
+        if self.fuse.depth == FusedDepth::Swept && self.network.config.shdr.cues != config::ShdrCues::AgreementAndSweep {
+            return Err(chosen_depth(&self.fuse, vec![], vec![], None).expect_err("no swept depth"));
+        }
+        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected: &priors.depth_expected };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?);
+        let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?, pred.swept)?;
         let confidence = util::try_to_vec(pred.confidence)?;
         let depth = fusion_depth_at(&fused, &confidence, self.fuse.min_confidence);
         let weight = fusion_weights(self.fuse.weight, &depth, &confidence);
@@ -321,13 +332,18 @@ mod tests {
         let prior = vec![2.0, 2.0, 0.0];
         let refined = vec![2.01, 2.2, 1.5];
         let rule = |depth| FuseRule { depth, ..Default::default() };
-        assert_eq!(chosen_depth(&rule(FusedDepth::Prior), prior.clone(), refined.clone()), prior);
-        assert_eq!(chosen_depth(&rule(FusedDepth::Refined), prior.clone(), refined.clone()), refined);
-        assert_eq!(chosen_depth(&rule(FusedDepth::RefinedOnPrior), prior.clone(), refined.clone()), vec![2.01, 2.2, 0.0]);
+        assert_eq!(chosen_depth(&rule(FusedDepth::Prior), prior.clone(), refined.clone(), None).unwrap(), prior);
+        assert_eq!(chosen_depth(&rule(FusedDepth::Refined), prior.clone(), refined.clone(), None).unwrap(), refined);
+        assert_eq!(chosen_depth(&rule(FusedDepth::RefinedOnPrior), prior.clone(), refined.clone(), None).unwrap(), vec![2.01, 2.2, 0.0]);
         // 2 % agreement keeps pixel 0 (0.5 % apart), drops pixel 1 (10 %) and the hole.
-        assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone()), vec![2.0, 0.0, 0.0]);
+        assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 0.0, 0.0]);
         let loose = FuseRule { depth: FusedDepth::PriorWhereAgreeing, agreement: 0.2, ..Default::default() };
-        assert_eq!(chosen_depth(&loose, prior, refined), vec![2.0, 2.0, 0.0]);
+        assert_eq!(chosen_depth(&loose, prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 2.0, 0.0]);
+        // The swept prior, where there is one; an error naming the config where not.
+        let swept = vec![2.04, 2.0, 0.0];
+        assert_eq!(chosen_depth(&rule(FusedDepth::Swept), prior.clone(), refined.clone(), Some(swept.clone())).unwrap(), swept);
+        let e = chosen_depth(&rule(FusedDepth::Swept), prior, refined, None).unwrap_err().to_string();
+        assert!(e.contains("shdr.cues"), "{e}");
     }
 
     #[test]

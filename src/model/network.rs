@@ -11,6 +11,7 @@
 
 use super::association::{PatchAssociation, associate};
 use super::config::ModelConfig;
+use super::cues::CueHistory;
 use super::dpt::DptHead;
 use super::gauss_head::{GaussianHead, PredictedGaussians, render_depth};
 use super::gsrt::Gsrt;
@@ -23,7 +24,6 @@ use super::util::float;
 use super::voxel::{Hierarchy, Voxels, voxelize};
 use super::{ModelError, attention::block_causal_mask};
 use crate::camera::Camera;
-use crate::depth::consistency::ConsistencyFilter;
 use crate::scene::GaussianScene;
 use burn::prelude::*;
 use glam::{Mat3, Quat, Vec3};
@@ -65,6 +65,9 @@ pub struct ViewInput<'a> {
     pub depth: &'a [f32],
     /// Valid prior geometry.
     pub mask: &'a [bool],
+    /// The render's expected depth (z, scene units), or empty where the source has none
+    /// (the sweep's spread cue is then 0; [`super::cues`]).
+    pub expected: &'a [f32],
 }
 
 impl ViewInput<'_> {
@@ -82,6 +85,9 @@ impl ViewInput<'_> {
         if self.mask.len() != n {
             return Err(bad("mask", self.mask.len(), n));
         }
+        if !self.expected.is_empty() && self.expected.len() != n {
+            return Err(bad("expected", self.expected.len(), n));
+        }
         if w < 1 || h < 1 {
             return Err(ModelError::Input("empty image".into()));
         }
@@ -89,8 +95,7 @@ impl ViewInput<'_> {
     }
 }
 
-/// Previous views the multi-view agreement cue asks (the `consistent` baseline's window).
-pub const CUE_WINDOW: usize = 8;
+pub use super::cues::CUE_WINDOW;
 
 /// The network's per-view outputs (tensors keep their autodiff graph in training).
 #[derive(Debug, Clone)]
@@ -101,6 +106,9 @@ pub struct ViewPrediction {
     pub confidence: Tensor<2>,
     /// `[H, W]` 1 where the prior had a valid depth (an input, not a limit on `D*`).
     pub prior_valid: Tensor<2>,
+    /// With the sweep's cues: the prior after the sweep (the whole view, `H x W` metric
+    /// z-depth, 0 = none, whatever the training window), as `--depth photometric` moves it.
+    pub swept: Option<Vec<f32>>,
     /// `[H, W]` metric `a D2D + b` and `D3D`, the SHDR weight `W`.
     pub d2d: Tensor<2>,
     pub d3d: Tensor<2>,
@@ -124,13 +132,13 @@ pub struct SceneContext {
 }
 
 /// The live streaming state: KV cache, the first view's frame (pose normalisation) and
-/// the last [`CUE_WINDOW`] views' prior depths (the agreement cue), all causal.
+/// what the multi-view cues need of the previous views, all causal.
 #[derive(Debug, Clone)]
 pub struct StreamState {
     pub cache: KvCache,
     pub anchor: Option<Anchor>,
     pub views: u64,
-    pub cues: ConsistencyFilter,
+    pub cues: CueHistory,
 }
 
 /// The first view defines the pose frame: poses are expressed relative to its camera and
@@ -144,7 +152,7 @@ pub struct Anchor {
 
 impl StreamState {
     pub fn new(c: &ModelConfig) -> Self {
-        StreamState { cache: KvCache::new(c.causal_layers(), c.dim, c.kv), anchor: None, views: 0, cues: ConsistencyFilter::new(CUE_WINDOW, 1) }
+        StreamState { cache: KvCache::new(c.causal_layers(), c.dim, c.kv), anchor: None, views: 0, cues: CueHistory::new(c.shdr.cues) }
     }
 }
 
@@ -157,8 +165,10 @@ pub struct ShdrInputs {
     pub valid3d: Tensor<4>,
     /// The DPT head's depth.
     pub d2d: Tensor<4>,
-    /// Prior validity, agreement with the previous views, history length.
+    /// The cue planes ([`super::cues::CueHistory::compute`]).
     pub cues: Tensor<4>,
+    /// See [`ViewPrediction::swept`].
+    pub swept: Option<Vec<f32>>,
     /// The prior's validity.
     pub valid0: Tensor<4>,
     /// The view's depth scale (metres per unit).
@@ -174,6 +184,7 @@ impl ShdrInputs {
             valid3d: self.valid3d.detach(),
             d2d: self.d2d.detach(),
             cues: self.cues.detach(),
+            swept: self.swept,
             valid0: self.valid0.detach(),
             scale: self.scale,
         }
@@ -194,8 +205,9 @@ struct Prepared {
     normal_in: Tensor<4>,
     log_d0: Tensor<4>,
     valid0: Tensor<4>,
-    /// `[1, 3, H, W]` prior validity, agreement fraction, history fraction.
+    /// `[1, planes, H, W]` the cue planes.
     cues: Tensor<4>,
+    swept: Option<Vec<f32>>,
     /// The prior depth as the agreement cue reads it (`H x W`, 0 = invalid), remembered
     /// for the views that follow.
     prior: Vec<f32>,
@@ -325,9 +337,9 @@ impl Network {
         Ok(SceneContext { voxels, index, f3d, g3, gaussians })
     }
 
-    /// Host-side inputs of one view; `history` holds the previous views' prior depths
-    /// (the agreement cue), read only.
-    fn prepare(&self, v: &ViewInput, scene: &SceneContext, history: &ConsistencyFilter) -> Result<Prepared, ModelError> {
+    /// Host-side inputs of one view; `history` holds what the cues need of the previous
+    /// views, read only.
+    fn prepare(&self, v: &ViewInput, scene: &SceneContext, history: &CueHistory) -> Result<Prepared, ModelError> {
         v.validate()?;
         let dev = &self.device;
         let cam = v.camera;
@@ -370,14 +382,8 @@ impl Network {
                 }
             }
         }
-        let agree = history.agreement(cam, &d0);
-        let held = history.history().len();
-        let mut cues = vec![0.0f32; 3 * h * w];
-        for i in 0..h * w {
-            cues[i] = valid0[i];
-            cues[h * w + i] = if held == 0 { valid0[i] } else { agree[i] as f32 / held as f32 };
-            cues[2 * h * w + i] = held as f32 / CUE_WINDOW as f32;
-        }
+        let cues = history.compute(cam, v.rgb, &d0, v.expected);
+        let planes = cues.planes.len() / (h * w);
         let specials = self.specials();
         let c = &self.config;
         let assoc = associate(&scene.voxels.mean, cam, &d0, p, c.assoc.max_per_patch, c.assoc.rel_threshold);
@@ -394,7 +400,8 @@ impl Network {
             normal_in: float(normal_in, [1, 4, hp, wp], dev),
             log_d0: float(log_d0, [1, 1, h, w], dev),
             valid0: float(valid0, [1, 1, h, w], dev),
-            cues: float(cues, [1, 3, h, w], dev),
+            cues: float(cues.planes, [1, planes, h, w], dev),
+            swept: cues.swept,
             prior: d0,
             win: WindowLayout::new(rows, cols, c.window, specials, c.head_dim(), c.rope_freq, dev),
             rope: view_rope(specials, rows, cols, c.head_dim(), c.rope_freq, dev),
@@ -494,7 +501,16 @@ impl Network {
             valid3d = valid3d.zeros_like();
         }
         let d3d = (r.depth / p.scale).reshape([1, 1, h, w]) * valid3d.clone().reshape([1, 1, h, w]);
-        ShdrInputs { rgb: p.rgb.clone(), d3d, d2d, valid3d: valid3d.reshape([1, 1, h, w]), cues: p.cues.clone(), valid0: p.valid0.clone(), scale: p.scale }
+        ShdrInputs {
+            rgb: p.rgb.clone(),
+            d3d,
+            d2d,
+            valid3d: valid3d.reshape([1, 1, h, w]),
+            cues: p.cues.clone(),
+            swept: p.swept.clone(),
+            valid0: p.valid0.clone(),
+            scale: p.scale,
+        }
     }
 
     /// Runs SHDR on `x` and converts to metric depth. `index`: the view's place in the
@@ -511,6 +527,7 @@ impl Network {
                 d2d: d2d.reshape([h, w]).mul_scalar(s),
                 d3d: d3d.reshape([h, w]).mul_scalar(s),
                 weight: Tensor::ones([h, w], &self.device),
+                swept: x.swept.clone(),
                 scale: s,
                 window: None,
             };
@@ -526,6 +543,7 @@ impl Network {
             d2d: out.aligned.reshape([h, w]).mul_scalar(s),
             d3d: cut(d3d).mul_scalar(s),
             weight: out.weight.reshape([h, w]),
+            swept: x.swept.clone(),
             scale: s,
             window,
         }
@@ -553,7 +571,7 @@ impl Network {
             self.run_to_shdr(&views, &[pose], &[first], scene, &mut mode)
         };
         state.cache.commit(state.views, tokens);
-        state.cues.remember(view.camera, &views[0].prior);
+        state.cues.remember(view.camera, view.rgb, &views[0].prior);
         state.anchor = Some(anchor);
         state.views += 1;
         Ok(out.pop().unwrap())
@@ -565,11 +583,11 @@ impl Network {
         if views.is_empty() {
             return Ok(vec![]);
         }
-        let mut history = ConsistencyFilter::new(CUE_WINDOW, 1);
+        let mut history = CueHistory::new(self.config.shdr.cues);
         let mut prepared = Vec::with_capacity(views.len());
         for v in views {
             let p = self.prepare(v, scene, &history)?;
-            history.remember(v.camera, &p.prior);
+            history.remember(v.camera, v.rgb, &p.prior);
             prepared.push(p);
         }
         let anchor = Anchor { rotation: views[0].camera.rotation, translation: views[0].camera.translation, scale: prepared[0].scale };

@@ -11,7 +11,7 @@
 //! holes). `D*` is not multiplied by the prior's mask: where the prior is missing or wrong
 //! the network may fill or move the surface and keep it with a high confidence.
 
-use super::config::ShdrConfig;
+use super::config::{ShdrConfig, ShdrCues};
 use super::util::{conv, resize};
 use burn::nn::conv::Conv2d;
 use burn::nn::{Linear, LinearConfig};
@@ -20,9 +20,14 @@ use burn::tensor::activation::{relu, sigmoid, softplus};
 use burn::tensor::module::max_pool2d;
 use burn::tensor::ops::MaxPoolOptions;
 
-/// Channels into `F_fusion`: RGB, D3D (filled), aligned D2D, |difference|, D3D validity,
-/// and the three cues (prior validity, agreement, history).
-pub const FUSION_INPUTS: usize = 10;
+/// Channels into `F_fusion` before the cues: RGB, D3D (filled), aligned D2D,
+/// |difference|, D3D validity; the cue planes ([`ShdrCues::planes`]) follow.
+pub const FUSION_IMAGE_INPUTS: usize = 7;
+
+/// Channels into `F_fusion` with `cues`.
+pub fn fusion_inputs(cues: ShdrCues) -> usize {
+    FUSION_IMAGE_INPUTS + cues.planes()
+}
 
 /// Shallow stride-2 encoder, global average pooling, two linear predictors.
 #[derive(Module, Debug)]
@@ -97,7 +102,7 @@ impl Shdr {
         shift.bias = shift.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
         let fc = &c.fusion_channels;
         let mut enc = vec![];
-        let mut cin = FUSION_INPUTS;
+        let mut cin = fusion_inputs(c.cues);
         for &ch in fc {
             enc.push(DoubleConv::new(cin, ch, device));
             cin = ch;
@@ -108,20 +113,38 @@ impl Shdr {
         // which starts at the prior), the confidence logit at the prior's validity offset
         out.weight = out.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
         out.bias = out.bias.map(|b| b.map(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0, 0.0], [3]), &t.device()))));
-        let mut confidence_skip = conv(FUSION_INPUTS, 1, 1, 1, true, device);
+        let mut confidence_skip = conv(fusion_inputs(c.cues), 1, 1, 1, true, device);
         confidence_skip.weight = confidence_skip.weight.map(|w| super::util::leaf(w.zeros_like()));
         confidence_skip.bias = confidence_skip.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
         Shdr { align: AlignHead { convs, scale, shift }, fusion: FusionNet { enc, dec, out, confidence_skip } }
     }
 
     /// `rgb` `[1,3,H,W]`, `d3d`, `d2d`, `valid3d` (1 where D3D exists) `[1,1,H,W]`,
-    /// `cues` `[1,3,H,W]`: prior validity (0/1), the fraction of previous views agreeing
-    /// with the prior depth, and the number of previous views asked / the window (a
-    /// constant plane).
+    /// `cues` `[1, planes, H, W]` ([`ShdrCues`]): prior validity (0/1), the fraction of
+    /// previous views agreeing with the prior depth, and the number of previous views
+    /// asked / the window (a constant plane); then, with the sweep, its five planes (see
+    /// `network::sweep_cues`).
     ///
     /// `crop` (`y0, x0, height, width`, pixels) runs the fusion U-Net on that window only
     /// (training: SHDR's cost is per pixel); the alignment still sees the whole view, and
     /// every output map is the window's.
+    /// The same network reading the sweep's cue planes too ([`ShdrCues::AgreementAndSweep`]),
+    /// computing exactly what it computed before: the new inputs' weights in the U-Net's
+    /// first layer and the confidence skip start at zero. For fine-tuning weights trained
+    /// on the agreement cues alone.
+    pub fn with_sweep_cues(mut self) -> Self {
+        let extra = ShdrCues::AgreementAndSweep.planes() - ShdrCues::Agreement.planes();
+        let widen = |w: Tensor<4>| {
+            let [o, _, kh, kw] = w.dims();
+            let zeros = Tensor::zeros([o, extra, kh, kw], &w.device());
+            super::util::leaf(Tensor::cat(vec![w, zeros], 1))
+        };
+        let first = &mut self.fusion.enc[0].conv1;
+        first.weight = first.weight.clone().map(widen);
+        self.fusion.confidence_skip.weight = self.fusion.confidence_skip.weight.clone().map(widen);
+        self
+    }
+
     pub fn forward(&self, rgb: Tensor<4>, d3d: Tensor<4>, d2d: Tensor<4>, valid3d: Tensor<4>, cues: Tensor<4>, crop: Option<[usize; 4]>) -> ShdrOutput {
         let mut x = Tensor::cat(vec![rgb.clone(), d3d.clone(), d2d.clone(), valid3d.clone()], 1);
         for c in &self.align.convs {

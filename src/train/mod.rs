@@ -16,6 +16,7 @@ pub mod loss;
 pub mod raster;
 
 use crate::error::{Error, Result};
+use crate::model::config::ShdrCues;
 use crate::model::network::ViewInput;
 use crate::model::util::{float, to_vec};
 use crate::model::{ModelConfig, Network, weights};
@@ -130,8 +131,9 @@ pub enum TrunkPass {
     CachedStream,
 }
 
-/// One view's cached SHDR inputs ([`TrunkPass::CachedStream`]) and its prior depth
-/// (masked median, metres, 0 = none).
+/// One view's cached SHDR inputs ([`TrunkPass::CachedStream`]) and the depth its keep
+/// target judges (masked median, or the swept prior for [`KeepTarget::Swept`]; metres, 0 =
+/// none).
 struct CachedView {
     inputs: crate::model::network::ShdrInputs,
     prior: Vec<f32>,
@@ -139,7 +141,7 @@ struct CachedView {
 
 /// Streams every view of every scene through `net` up to SHDR (see
 /// [`TrunkPass::CachedStream`]).
-fn cache_streams(net: &Network, scenes: &[fitted::FittedScene]) -> Result<Vec<Vec<CachedView>>> {
+fn cache_streams(net: &Network, scenes: &[fitted::FittedScene], keep: KeepTarget) -> Result<Vec<Vec<CachedView>>> {
     let settings = RenderSettings::default();
     let mut out = Vec::with_capacity(scenes.len());
     for fs in scenes {
@@ -150,9 +152,13 @@ fn cache_streams(net: &Network, scenes: &[fitted::FittedScene]) -> Result<Vec<Ve
         for c in &fs.cameras {
             let priors = render(&fs.scene, c, &settings);
             let depth = priors.masked_depth(DepthChoice::Median);
-            let view = ViewInput { camera: c, rgb: &priors.rgb, depth: &depth, mask: &priors.mask };
+            let view = ViewInput { camera: c, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected: &priors.depth_expected };
             let inputs = net.forward_view_to_shdr(&view, &ctx, &mut state)?.detach();
-            views.push(CachedView { inputs, prior: depth });
+            let prior = match keep {
+                KeepTarget::Swept => inputs.swept.clone().ok_or_else(|| fail("--keep-target swept needs --cues agreement-and-sweep"))?,
+                _ => depth,
+            };
+            views.push(CachedView { inputs, prior });
         }
         tracing::info!("cached the trunk's stream of {} ({} views, {:.0} s)", fs.dir.display(), views.len(), t0.elapsed().as_secs_f64());
         out.push(views);
@@ -170,6 +176,9 @@ pub enum KeepTarget {
     /// The median prior `D0` (what the default `--model-fuse prior` fuses); a pixel
     /// without a prior is a reject.
     Prior,
+    /// The prior after the photometric sweep (what `--model-fuse swept` fuses); needs the
+    /// sweep's cues ([`crate::model::config::ShdrCues::AgreementAndSweep`]).
+    Swept,
 }
 
 /// Which parameters an optimisation step updates.
@@ -325,9 +334,15 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let mut net = Network::new(cfg.model.clone(), device.clone())?;
     let mut pretrained = vec![];
     if let Some(init) = &cfg.init {
-        let (src, reinit) = weights::load_upgrading(init, device.clone())?;
+        let (mut src, reinit) = weights::load_upgrading(init, device.clone())?;
         if !reinit.is_empty() {
             tracing::warn!("--init {}: older weight format, {} changed parameter(s) start fresh: {reinit:?}", init.display(), reinit.len());
+        }
+        // Weights that read the agreement cues alone start a run that adds the sweep's.
+        if src.config.shdr.cues == ShdrCues::Agreement && cfg.model.shdr.cues == ShdrCues::AgreementAndSweep {
+            tracing::info!("--init {}: SHDR widened to the sweep's cues (their weights start at zero)", init.display());
+            src.net.shdr = src.net.shdr.with_sweep_cues();
+            src.config.shdr.cues = ShdrCues::AgreementAndSweep;
         }
         // Weights trained whole may start a run without a part (and the other way round).
         let mut theirs = src.config.clone();
@@ -387,7 +402,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
             if cfg.scope != TrainScope::Shdr || fitted.is_empty() {
                 return Err(fail("--trunk cached-stream needs --scope shdr (the cached part must not train) and --scenes (fitted scenes to stream)"));
             }
-            Some(cache_streams(&net, &fitted)?)
+            Some(cache_streams(&net, &fitted, cfg.keep_target)?)
         }
     };
     let bar = if progress { indicatif::ProgressBar::new(cfg.steps) } else { indicatif::ProgressBar::hidden() };
@@ -567,12 +582,23 @@ fn train_step(
             let settings = RenderSettings::default();
             let priors: Vec<_> = s.cameras.iter().map(|c| render(&s.scene, c, &settings)).collect();
             let depths: Vec<Vec<f32>> = priors.iter().map(|p| p.masked_depth(DepthChoice::Median)).collect();
-            let views: Vec<ViewInput> =
-                s.cameras.iter().enumerate().map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask }).collect();
+            let views: Vec<ViewInput> = s
+                .cameras
+                .iter()
+                .enumerate()
+                .map(|(i, c)| ViewInput { camera: c, rgb: &priors[i].rgb, depth: &depths[i], mask: &priors[i].mask, expected: &priors[i].depth_expected })
+                .collect();
             let t1 = Instant::now();
             let ctx = net.encode_scene(&s.scene, (step % 4) as usize)?;
             let t2 = Instant::now();
             let preds = net.forward_batch(&views, &ctx)?;
+            let depths = match cfg.keep_target {
+                KeepTarget::Swept => preds
+                    .iter()
+                    .map(|p| p.swept.clone().ok_or_else(|| fail("--keep-target swept needs --cues agreement-and-sweep")))
+                    .collect::<Result<Vec<_>>>()?,
+                _ => depths,
+            };
             (s.cameras, s.truth, depths, preds, t1, t2)
         }
     };
@@ -608,7 +634,7 @@ fn train_step(
             gt_depth: float(gt_depth, [h, w], &dev),
             gt_normal: float(normal, [3, h, w], &dev),
             scale: p.scale,
-            prior: (cfg.keep_target == KeepTarget::Prior).then(|| float(prior.clone(), [h, w], &dev)),
+            prior: matches!(cfg.keep_target, KeepTarget::Prior | KeepTarget::Swept).then(|| float(prior.clone(), [h, w], &dev)),
         });
     }
     let l = total_loss(&lviews, cfg.losses);
