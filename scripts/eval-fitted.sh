@@ -5,7 +5,9 @@
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
-#   [SPLIT=val] [MODEL_ROWS=rules|prior] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]   (SPLIT: eval (default) or val, the model-selection scenes)
+#   [SPLIT=val] [MODEL_ROWS=rules|prior] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
+# (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
+# rows, DEPTH@W meshing with --min-weight W)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -18,7 +20,7 @@ BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
 [ -x "$BIN" ] || cargo build --release -q
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
-runs=(median expected consistent photometric)
+runs=(median expected consistent photometric ${BASELINES:-})
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
 # refined D*), the confidence threshold and the multi-view check of the kept pixels
 # (none, or consistent); the product default is prior at 0.5 with the consistent check.
@@ -62,7 +64,12 @@ for d in "$OUT"/"$SPLIT"/*/; do
       extra+=(--model-weight "$weight")
       [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; }
     else
-      label=$depth; key=$depth; extra=(--depth "$depth")
+      # "DEPTH@W": the depth source with the mesh's weight threshold at W (--min-weight),
+      # the fair baseline for confidence weights (up to 2 a pixel).
+      case $depth in
+        *@*) label="$depth (--min-weight ${depth#*@})"; key="${depth%@*}-mw${depth#*@}"; extra=(--depth "${depth%@*}" --min-weight "${depth#*@}") ;;
+        *) label=$depth; key=$depth; extra=(--depth "$depth") ;;
+      esac
     fi
     m="$d/eval-$key.ply"; s="$d/eval-$key.json"
     if [ ! -f "$s" ]; then

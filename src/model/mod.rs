@@ -307,7 +307,10 @@ impl DepthModel {
         if self.fuse.depth == FusedDepth::Swept && self.network.config.shdr.cues != config::ShdrCues::AgreementAndSweep {
             return Err(chosen_depth(&self.fuse, vec![], vec![], None).expect_err("no swept depth"));
         }
-        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected: &priors.depth_expected };
+        // A published or replayed view carries one depth plane (`depth_expected` is a copy
+        // of it): its expected depth is unknown, not equal to the median.
+        let expected: &[f32] = if priors.depth_expected == priors.depth_median { &[] } else { &priors.depth_expected };
+        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
         let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?, pred.swept)?;
         let confidence = util::try_to_vec(pred.confidence)?;
