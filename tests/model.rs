@@ -505,20 +505,29 @@ fn the_consistent_check_filters_the_network_output_against_the_previous_views_ou
     let cams = cameras(&s, &[(56, 42); 4]);
     let dir = tempfile::tempdir().unwrap();
     let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
-    let mut plain = micro_session(dir.path(), &s, &cams);
-    let mut checked = micro_session_checked(dir.path(), &s, &cams, anygs2mesh::model::ModelCheck::Consistent);
-    let spec = anygs2mesh::depth::ConsistencySpec::default();
-    let mut filter = anygs2mesh::depth::consistency::ConsistencyFilter::new(spec.previous as usize, spec.min_agree as usize);
-    let mut dropped = 0;
-    for i in 0..4 {
-        plain.push_view(frame(i)).unwrap();
-        checked.push_view(frame(i)).unwrap();
-        let unchecked = plain.last_fused_depth().to_vec();
-        let expect = filter.filter(&cams[i], &unchecked);
-        assert_eq!(checked.last_fused_depth(), &expect[..], "view {i}");
-        dropped += unchecked.iter().zip(&expect).filter(|(a, b)| **a > 0.0 && **b == 0.0).count();
+    use anygs2mesh::depth::consistency::Unseen;
+    use anygs2mesh::model::ModelCheck;
+    let mut kept_unseen = 0;
+    for (check, unseen) in [(ModelCheck::Consistent, Unseen::Drop), (ModelCheck::ConsistentKeepUnseen, Unseen::Keep)] {
+        let mut plain = micro_session(dir.path(), &s, &cams);
+        let mut checked = micro_session_checked(dir.path(), &s, &cams, check);
+        let spec = anygs2mesh::depth::ConsistencySpec::default();
+        let mut filter = anygs2mesh::depth::consistency::ConsistencyFilter::new(spec.previous as usize, spec.min_agree as usize).with_unseen(unseen);
+        let mut dropped = 0;
+        for i in 0..4 {
+            plain.push_view(frame(i)).unwrap();
+            checked.push_view(frame(i)).unwrap();
+            let unchecked = plain.last_fused_depth().to_vec();
+            let expect = filter.filter(&cams[i], &unchecked);
+            assert_eq!(checked.last_fused_depth(), &expect[..], "{check:?}, view {i}");
+            dropped += unchecked.iter().zip(&expect).filter(|(a, b)| **a > 0.0 && **b == 0.0).count();
+            if i == 0 && check == ModelCheck::ConsistentKeepUnseen {
+                kept_unseen = expect.iter().filter(|&&d| d > 0.0).count();
+            }
+        }
+        assert!(dropped > 0, "{check:?}: the check dropped no pixel in 4 views");
     }
-    assert!(dropped > 0, "the check dropped no pixel in 4 views");
+    assert!(kept_unseen > 0, "keeping unseen pixels, the first view (which no earlier view saw) is fused");
 }
 
 #[test]

@@ -158,6 +158,10 @@ pub enum ModelCheck {
     /// view could see are dropped, as when this rule was chosen).
     #[default]
     Consistent,
+    /// The same test, but a pixel no previous view could see is kept (as `--depth
+    /// consistent` does by default since that rule measured better; [`ModelCheck::Consistent`]
+    /// keeps the rule the `--depth model` default was chosen with).
+    ConsistentKeepUnseen,
 }
 
 /// How much each fused pixel counts in the TSDF's running average.

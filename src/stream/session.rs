@@ -314,9 +314,15 @@ impl Reconstructor {
         let consistency = match &config.depth {
             DepthMode::Consistent(c) => Some(*c),
             // (The network's rule was chosen with unseen pixels dropped.)
-            DepthMode::Model(m) if m.fuse.check == crate::model::ModelCheck::Consistent => {
-                Some(crate::depth::ConsistencySpec { unseen: crate::depth::consistency::Unseen::Drop, ..Default::default() })
-            }
+            DepthMode::Model(m) => match m.fuse.check {
+                crate::model::ModelCheck::Consistent => {
+                    Some(crate::depth::ConsistencySpec { unseen: crate::depth::consistency::Unseen::Drop, ..Default::default() })
+                }
+                crate::model::ModelCheck::ConsistentKeepUnseen => {
+                    Some(crate::depth::ConsistencySpec { unseen: crate::depth::consistency::Unseen::Keep, ..Default::default() })
+                }
+                crate::model::ModelCheck::None => None,
+            },
             _ => None,
         }
         .map(|c| crate::depth::consistency::ConsistencyFilter::new(c.previous as usize, c.min_agree as usize).with_unseen(c.unseen));
