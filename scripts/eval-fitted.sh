@@ -16,7 +16,7 @@ export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
 OUT=${OUT:-$HOME/.cache/anygs2mesh-fitted}
 WEIGHTS=${1:?usage: eval-fitted.sh WEIGHTS [INIT_WEIGHTS]}
 INIT=${2:-}
-BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
+BIN=${BIN:-$CARGO_TARGET_DIR/release/anygs2mesh}
 [ -x "$BIN" ] || cargo build --release -q
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)

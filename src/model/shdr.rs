@@ -6,7 +6,8 @@
 //!
 //! Beyond the paper, `F_fusion` also sees the prior's validity and the multi-view
 //! agreement of the prior depth with the previous views (the fraction that confirm each
-//! pixel, and how many views were there to ask), and predicts a per-pixel **confidence**
+//! pixel, and how many views were there to ask), optionally the photometric sweep's
+//! evidence about it ([`ShdrCues`], [`super::cues`]), and predicts a per-pixel **confidence**
 //! `C` in `(0, 1)`: fusion drops pixels with `C < 0.5` (floaters, haze, holes that stay
 //! holes). `D*` is not multiplied by the prior's mask: where the prior is missing or wrong
 //! the network may fill or move the surface and keep it with a high confidence.
