@@ -192,6 +192,21 @@ fn training_shdr_on_a_cached_stream_moves_only_shdr_and_needs_a_frozen_trunk() {
         assert!(pixels > 0 && pixels <= 3 * 20 * 16, "the losses cover the windows only: {pixels} pixels");
         assert!(row[2].parse::<f32>().unwrap().is_finite());
     }
+    // The same run reading the sweep's cues: the agreement-only init is widened, the
+    // confidence judges the swept prior, and the new inputs' weights train.
+    t.model.shdr.cues = anygs2mesh::model::config::ShdrCues::AgreementAndSweep;
+    t.keep_target = anygs2mesh::train::KeepTarget::Swept;
+    let r = train(&t, &out.path().join("sweep"), None, false, &stop).unwrap();
+    let wide = weights::load(&r.weights, Device::flex()).unwrap();
+    assert_eq!(wide.config.shdr.cues, anygs2mesh::model::config::ShdrCues::AgreementAndSweep);
+    let skip = anygs2mesh::model::util::to_vec(wide.net.shdr.fusion.confidence_skip.weight.val());
+    let old = anygs2mesh::model::util::to_vec(init.net.shdr.fusion.confidence_skip.weight.val());
+    assert_eq!(skip.len(), old.len() + 5, "five more input planes");
+    assert!(skip[old.len()..].iter().any(|w| w.abs() > 1e-7), "the sweep planes' weights did not train: {skip:?}");
+    // Without the sweep's cues there is no swept prior to judge.
+    t.model.shdr.cues = anygs2mesh::model::config::ShdrCues::Agreement;
+    let e = train(&t, &out.path().join("no-sweep"), None, false, &stop).unwrap_err().to_string();
+    assert!(e.contains("--cues agreement-and-sweep"), "{e}");
 }
 
 #[test]
