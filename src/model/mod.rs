@@ -225,9 +225,7 @@ pub fn fusion_depth_at(depth: &[f32], confidence: &[f32], min_confidence: f32) -
 pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: Option<Vec<f32>>) -> Result<Vec<f32>, ModelError> {
     let has = |p: f32| p > 0.0 && p.is_finite();
     Ok(match rule.depth {
-        FusedDepth::Swept => swept.ok_or_else(|| {
-            ModelError::Config("the fused depth 'swept' needs weights trained with the sweep's cues (config shdr.cues = agreement-and-sweep)".into())
-        })?,
+        FusedDepth::Swept => swept.ok_or_else(no_swept_depth)?,
         FusedDepth::Prior => prior,
         FusedDepth::Refined => refined,
         FusedDepth::RefinedOnPrior => refined.into_iter().zip(&prior).map(|(r, &p)| if has(p) { r } else { 0.0 }).collect(),
@@ -235,6 +233,11 @@ pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: 
             prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
         }
     })
+}
+
+/// [`FusedDepth::Swept`] with weights that do not read the sweep's cues.
+fn no_swept_depth() -> ModelError {
+    ModelError::Config("the fused depth 'swept' needs weights trained with the sweep's cues (config shdr.cues = agreement-and-sweep)".into())
 }
 
 /// The per-pixel fusion weights of [`FuseWeight`] for the fused depth `depth` (`H x W`, 0 =
@@ -309,12 +312,9 @@ impl DepthModel {
         }
         let depth = priors.masked_depth(crate::render::DepthChoice::Median);
         if self.fuse.depth == FusedDepth::Swept && self.network.config.shdr.cues != config::ShdrCues::AgreementAndSweep {
-            return Err(chosen_depth(&self.fuse, vec![], vec![], None).expect_err("no swept depth"));
+            return Err(no_swept_depth());
         }
-        // A published or replayed view carries one depth plane (`depth_expected` is a copy
-        // of it): its expected depth is unknown, not equal to the median.
-        let expected: &[f32] = if priors.depth_expected == priors.depth_median { &[] } else { &priors.depth_expected };
-        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected };
+        let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected: priors.known_expected_depth() };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
         let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?, pred.swept)?;
         let confidence = util::try_to_vec(pred.confidence)?;

@@ -129,6 +129,14 @@ impl RenderOutput {
         d.iter().zip(&self.mask).map(|(&z, &m)| if m { z } else { 0.0 }).collect()
     }
 
+    /// The expected depth where it says something of its own (`H x W`), or empty for priors
+    /// that arrive from outside with one depth plane, where `depth_expected` is a copy of
+    /// `depth_median` ([`crate::transport`]): there the spread between the two is
+    /// unknown, not zero.
+    pub fn known_expected_depth(&self) -> &[f32] {
+        if self.depth_expected == self.depth_median { &[] } else { &self.depth_expected }
+    }
+
     /// [`Self::depth_median_alt`] masked by `mask`, or `None` when it was not rendered.
     pub fn masked_alt_median(&self) -> Option<Vec<f32>> {
         (self.depth_median_alt.len() == self.mask.len()).then(|| self.depth_median_alt.iter().zip(&self.mask).map(|(&z, &m)| if m { z } else { 0.0 }).collect())

@@ -455,9 +455,7 @@ impl Reconstructor {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median(), self.photometric.as_mut()) {
                 (_, _, Some(sweep)) => {
                     let prior = priors.masked_depth(spec.choice);
-                    // (A published view's one depth plane is no evidence of a sure render.)
-                    let expected: &[f32] = if priors.depth_expected == priors.depth_median { &[] } else { &priors.depth_expected };
-                    let (refined, _) = sweep.refine(&frame.camera, &priors.rgb, &prior, expected);
+                    let (refined, _) = sweep.refine(&frame.camera, &priors.rgb, &prior, priors.known_expected_depth());
                     // The check runs on (and remembers) the refined depth.
                     (filter.filter(&frame.camera, &refined), None)
                 }

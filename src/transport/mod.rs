@@ -40,3 +40,22 @@ pub(crate) fn priors_from_images(camera: &Camera, rgb: Option<&[u8]>, depth: Vec
         intersections: 0,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{Mat3, Vec3};
+
+    #[test]
+    fn a_published_views_one_depth_plane_leaves_the_expected_depth_unknown() {
+        let cam = Camera::from_cam_to_world("c".into(), 4, 2, [4.0, 4.0, 2.0, 1.0], Mat3::IDENTITY, Vec3::ZERO);
+        let depth = vec![1.0, 2.0, 0.0, f32::NAN, 1.5, 1.5, 3.0, -1.0];
+        let p = priors_from_images(&cam, None, depth);
+        assert_eq!(p.depth_median, vec![1.0, 2.0, 0.0, 0.0, 1.5, 1.5, 3.0, 0.0]);
+        assert!(p.known_expected_depth().is_empty(), "a copy of the median is no expected depth");
+        // A render's own expected depth is known.
+        let mut r = p.clone();
+        r.depth_expected[0] = 0.9;
+        assert_eq!(r.known_expected_depth(), &r.depth_expected[..]);
+    }
+}
