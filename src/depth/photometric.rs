@@ -196,68 +196,50 @@ impl PhotometricRefiner {
             return (out, SweepStats { valid, ..Default::default() }, None);
         }
         let gated = expected.len() == depth.len();
-        let mut ev = SweepEvidence::empty(if evidence { w * h } else { 0 });
-        let counts: Vec<(usize, usize, usize)> = if evidence {
-            let rows = out
-                .par_chunks_mut(w)
-                .zip(ev.scored.par_chunks_mut(w))
-                .zip(ev.at_prior.par_chunks_mut(w))
-                .zip(ev.best.par_chunks_mut(w))
-                .zip(ev.offset.par_chunks_mut(w));
-            rows.enumerate()
-                .map(|(y, ((((row, scored), at_prior), best), offset))| {
-                    let (mut refined, mut flat, mut certain) = (0, 0, 0);
-                    for (x, d) in row.iter_mut().enumerate() {
-                        let d0 = *d;
-                        if d0 <= 0.0 {
-                            continue;
-                        }
-                        let sure = gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0;
-                        certain += usize::from(sure);
-                        match sweep_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
-                            PixelSweep::Scored(p) => {
-                                (scored[x], at_prior[x], best[x], offset[x]) = (true, p.at_prior, p.best, p.offset);
-                                if p.moves && !sure {
-                                    *d = d0 * (1.0 + p.offset);
-                                    refined += 1;
-                                }
-                            }
-                            PixelSweep::Textureless => flat += usize::from(!sure),
-                            PixelSweep::Unseen => {}
-                        }
+        // Per row: the counts and, with `evidence`, the scores of the pixels it scored.
+        let rows: Vec<((usize, usize, usize), Vec<(usize, PixelScores)>)> = out
+            .par_chunks_mut(w)
+            .enumerate()
+            .map(|(y, row)| {
+                let (mut refined, mut flat, mut certain, mut scored) = (0, 0, 0, vec![]);
+                for (x, d) in row.iter_mut().enumerate() {
+                    let d0 = *d;
+                    if d0 <= 0.0 {
+                        continue;
                     }
-                    (refined, flat, certain)
-                })
-                .collect()
-        } else {
-            out.par_chunks_mut(w)
-                .enumerate()
-                .map(|(y, row)| {
-                    let (mut refined, mut flat, mut certain) = (0, 0, 0);
-                    for (x, d) in row.iter_mut().enumerate() {
-                        let d0 = *d;
-                        if d0 <= 0.0 {
-                            continue;
-                        }
-                        if gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0 {
-                            certain += 1;
-                            continue;
-                        }
-                        match sweep_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
-                            PixelSweep::Scored(p) if p.moves => {
+                    // Where the render is sure of its depth the pixel keeps it (and is
+                    // swept only to measure the evidence).
+                    let sure = gated && (expected[y * w + x] - d0).abs() < spec.min_spread * d0;
+                    certain += usize::from(sure);
+                    if sure && !evidence {
+                        continue;
+                    }
+                    match sweep_pixel(&spec, &sources, grey, depth, w, h, x, y, d0) {
+                        PixelSweep::Scored(p) => {
+                            if p.moves && !sure {
                                 *d = d0 * (1.0 + p.offset);
                                 refined += 1;
                             }
-                            PixelSweep::Textureless => flat += 1,
-                            _ => {}
+                            if evidence {
+                                scored.push((y * w + x, p));
+                            }
                         }
+                        PixelSweep::Textureless => flat += usize::from(!sure),
+                        PixelSweep::Unseen => {}
                     }
-                    (refined, flat, certain)
-                })
-                .collect()
-        };
-        let (refined, textureless, certain) = counts.iter().fold((0, 0, 0), |(a, b, c), &(r, t, k)| (a + r, b + t, c + k));
-        (out, SweepStats { valid, refined, textureless, certain }, evidence.then_some(ev))
+                }
+                ((refined, flat, certain), scored)
+            })
+            .collect();
+        let (refined, textureless, certain) = rows.iter().fold((0, 0, 0), |(a, b, c), &((r, t, k), _)| (a + r, b + t, c + k));
+        let ev = evidence.then(|| {
+            let mut ev = SweepEvidence::empty(w * h);
+            for (i, p) in rows.into_iter().flat_map(|(_, s)| s) {
+                (ev.scored[i], ev.at_prior[i], ev.best[i], ev.offset[i]) = (true, p.at_prior, p.best, p.offset);
+            }
+            ev
+        });
+        (out, SweepStats { valid, refined, textureless, certain }, ev)
     }
 }
 
