@@ -86,6 +86,9 @@ def main():
     print(f"config: {run['views']} views at {run['width']}x{run['height']}, voxel {run['voxel']:.5f}, trunc {run['truncation']:.5f}")
     print(f"integration ms/view (median of each view's best of 3): anygs2mesh {ours['integrate_ms_median']:.1f}  Open3D VBG {o3_med:.1f}  "
           f"-> anygs2mesh is {o3_med / ours['integrate_ms_median']:.2f}x Open3D's throughput")
+    if "integrate_nearest_ms_median" in ours:
+        nm = ours["integrate_nearest_ms_median"]
+        print(f"  like for like (nearest pixel depth, as Open3D): anygs2mesh {nm:.1f} -> {o3_med / nm:.2f}x")
     print(f"full mesh extraction: anygs2mesh {ours['full_mesh_ms']:.0f} ms ({ours['full_mesh_triangles']} tris)  "
           f"Open3D {o3_ext:.0f} ms ({o3_tris} tris)")
     print(f"incremental meshing ms/view (median): anygs2mesh {ours['incremental_mesh_ms_median']:.1f} "
@@ -112,11 +115,17 @@ def summary(dirs):
     r0 = runs[0]
     print(f"best of {len(dirs)} alternating rounds, {r0['views']} views at {r0['width']}x{r0['height']}:")
     print(f"  integration ms/view: anygs2mesh {ours_int:.1f}  Open3D VBG {o3_int:.1f}  -> {o3_int / ours_int:.2f}x Open3D's throughput")
+    near_int = None
+    if all("integrate_nearest_ms" in r["ours"] for r in runs):
+        near_int = float(np.median(np.min([r["ours"]["integrate_nearest_ms"] for r in runs], axis=0)))
+        print(f"  like for like, nearest pixel depth as Open3D reads it: anygs2mesh {near_int:.1f}  -> {o3_int / near_int:.2f}x")
     ours_full = min(r["ours"]["full_mesh_ms"] for r in runs)
     o3_ext = min(p["open3d_extract_ms"] for p in peers)
     print(f"  full mesh extraction: anygs2mesh {ours_full:.0f} ms  Open3D {o3_ext:.0f} ms  -> {o3_ext / ours_full:.1f}x")
     out = {"rounds": len(dirs), "ours_integrate_ms_median": ours_int, "open3d_integrate_ms_median": o3_int, "integrate_ratio": o3_int / ours_int,
            "ours_full_mesh_ms": ours_full, "open3d_extract_ms": o3_ext}
+    if near_int is not None:
+        out.update({"ours_nearest_integrate_ms_median": near_int, "nearest_integrate_ratio": o3_int / near_int})
     if all("skimage_ms" in p for p in peers):
         ours_rate = r0["ours"]["full_mesh_triangles"] / (ours_full / 1e3)
         sk = min(peers, key=lambda p: p["skimage_ms"])

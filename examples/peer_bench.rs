@@ -1,12 +1,13 @@
 //! Side-by-side benchmark driver (see `scripts/bench-peers.sh`): renders the views of a
 //! scene once, writes the depth maps, colours and cameras for the peers (Open3D,
 //! scikit-image), then times anygs2mesh's TSDF integration and incremental meshing on the
-//! very same depth maps and exports its final volume as a dense grid for scikit-image.
+//! very same depth maps (with bilinear depth, the default, and nearest, what Open3D reads)
+//! and exports its final volume as a dense grid for scikit-image.
 //!
 //! Usage: peer_bench SCENE OUT_DIR VIEWS WIDTH HEIGHT VOXEL_DIVISOR [DENSE=1|0]
 
 use anygs2mesh::camera::{OrbitSpec, orbit_cameras};
-use anygs2mesh::fusion::{IncrementalMesher, MeshSettings, Tsdf, TsdfConfig, write_mesh};
+use anygs2mesh::fusion::{DepthSampling, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig, write_mesh};
 use anygs2mesh::render::{DepthChoice, RenderSettings, render, write_npy_f32};
 use anygs2mesh::scene::{LoadOptions, load_scene};
 use std::path::PathBuf;
@@ -49,11 +50,16 @@ fn main() -> anyhow::Result<()> {
     }
 
     // Ours: integrate + incremental meshing per view; the whole sequence three times into a
-    // fresh volume, each view's best time kept (the peers are timed the same way).
+    // fresh volume, each view's best time kept (the peers are timed the same way). Both
+    // depth samplings, alternating: bilinear (the default) and nearest (the pixel the
+    // projection falls in, what Open3D's VoxelBlockGrid reads: the like-for-like row).
     let mut integ_ms = vec![f64::INFINITY; views.len()];
+    let mut nearest_ms = vec![f64::INFINITY; views.len()];
     let mut mesh_ms = vec![f64::INFINITY; views.len()];
     let mut dirty = vec![];
     let mut tsdf = Tsdf::new(cfg)?;
+    let nearest_cfg = TsdfConfig { sampling: DepthSampling::Nearest, ..cfg };
+    let mut nearest = Tsdf::new(nearest_cfg)?;
     for _ in 0..REPEATS {
         tsdf = Tsdf::new(cfg)?;
         let mut mesher = IncrementalMesher::new();
@@ -67,7 +73,14 @@ fn main() -> anyhow::Result<()> {
             mesh_ms[i] = mesh_ms[i].min(t.elapsed().as_secs_f64() * 1e3);
             dirty.push(rep.dirty.len());
         }
+        nearest = Tsdf::new(nearest_cfg)?;
+        for (i, (c, d, rgb)) in views.iter().enumerate() {
+            let t = Instant::now();
+            nearest.integrate(c, d, Some(rgb))?;
+            nearest_ms[i] = nearest_ms[i].min(t.elapsed().as_secs_f64() * 1e3);
+        }
     }
+    write_mesh(&IncrementalMesher::full(&nearest, &ms).assemble(), &out.join("ours-nearest.ply"))?;
     // Full extraction of the final volume (what Open3D and scikit-image do).
     // Best of three, as for scikit-image (benches/peers.py).
     let mut full_ms = f64::INFINITY;
@@ -119,6 +132,7 @@ fn main() -> anyhow::Result<()> {
         "cameras": cam_json,
         "ours": {
             "integrate_ms_median": med(&integ_ms), "integrate_ms": integ_ms,
+            "integrate_nearest_ms_median": med(&nearest_ms), "integrate_nearest_ms": nearest_ms,
             "incremental_mesh_ms_median": med(&mesh_ms), "incremental_mesh_ms": mesh_ms, "dirty_blocks": dirty,
             "full_mesh_ms": full_ms, "full_mesh_triangles": full_tris, "blocks": tsdf.block_count(),
         },
@@ -126,8 +140,9 @@ fn main() -> anyhow::Result<()> {
     });
     std::fs::write(out.join("run.json"), serde_json::to_string_pretty(&res)?)?;
     eprintln!(
-        "ours: integrate {:.1} ms/view (median), incremental mesh {:.1} ms/view, full mesh {:.0} ms ({} triangles)",
+        "ours: integrate {:.1} ms/view (median; nearest depth {:.1}), incremental mesh {:.1} ms/view, full mesh {:.0} ms ({} triangles)",
         med(&integ_ms),
+        med(&nearest_ms),
         med(&mesh_ms),
         full_ms,
         full_tris

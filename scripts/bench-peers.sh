@@ -35,7 +35,7 @@ for cfg in "24 640 480 256 1" "12 1600 1200 512 0"; do
     "$VENV/bin/python" benches/peers.py "$dir"
   done
   "$VENV/bin/python" benches/peers.py summary "${dirs[@]}"
-  for m in ours open3d; do
+  for m in ours ours-nearest open3d; do
     printf '%-8s mesh quality vs ground truth: ' "$m"
     "$BIN/anygs2mesh" eval "${dirs[0]}/$m.ply" --gt $DATA/gt/stanford-bunny.obj --gt-transform unit-bbox --gt-transform diag:-1,-1,1 --samples 100000 --json
   done

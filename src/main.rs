@@ -434,7 +434,9 @@ struct FusionArgs {
     #[arg(long, default_value_t = anygs2mesh::model::AGREEMENT, value_parser = parse_unit)]
     model_agreement: f32,
     /// `--depth model`: how much a kept pixel counts in the TSDF's running average
-    /// (`uniform`: 1; `confidence`: its confidence / 0.5, so 1 at the decision boundary, 2 when sure).
+    /// (`uniform`: 1; `confidence`: its confidence / 0.5, so 1 at the decision boundary, 2 when
+    /// sure; `relative`: its confidence over the view's mean, so the view adds the weight a
+    /// uniform one does and the confidence only redistributes it, capped at 2).
     #[arg(long, value_enum, default_value = "confidence")]
     model_weight: anygs2mesh::model::FuseWeight,
     /// `--depth consistent`: pixels no previous view could see (outside their images, or

@@ -174,7 +174,16 @@ pub enum FuseWeight {
     /// [`KEEP_CONFIDENCE`]): 1 at the boundary, up to 2 where the network is sure; with a
     /// `min_confidence` below 0.5 the pixels under the boundary count less than 1.
     Confidence,
+    /// A kept pixel counts `C / mean(C)`, the mean over the view's fused pixels, capped at
+    /// [`RELATIVE_WEIGHT_CAP`]: the confidence only moves weight between a view's pixels and
+    /// adds none, so the view weighs in the TSDF as a uniformly weighted one does (the
+    /// comparison with `--depth consistent` that [`FuseWeight::Confidence`]'s scale of up
+    /// to 2 confounds).
+    Relative,
 }
+
+/// The most a pixel counts under [`FuseWeight::Relative`] (twice the view's mean).
+pub const RELATIVE_WEIGHT_CAP: f32 = 2.0;
 
 /// How the network's output becomes the depth that is fused.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -242,11 +251,21 @@ fn no_swept_depth() -> ModelError {
 
 /// The per-pixel fusion weights of [`FuseWeight`] for the fused depth `depth` (`H x W`, 0 =
 /// not fused) and the confidence `C` it was kept by: `None` for uniform weights, else
-/// `C / KEEP_CONFIDENCE` where a depth is fused and 0 elsewhere.
+/// `C / KEEP_CONFIDENCE` ([`FuseWeight::Confidence`]) or `C / mean(C)` ([`FuseWeight::Relative`])
+/// where a depth is fused and 0 elsewhere.
 pub fn fusion_weights(weight: FuseWeight, depth: &[f32], confidence: &[f32]) -> Option<Vec<f32>> {
+    let scaled = |scale: f32, cap: f32| depth.iter().zip(confidence).map(|(&d, &c)| if d > 0.0 { (c.clamp(0.0, 1.0) * scale).min(cap) } else { 0.0 }).collect();
     match weight {
         FuseWeight::Uniform => None,
-        FuseWeight::Confidence => Some(depth.iter().zip(confidence).map(|(&d, &c)| if d > 0.0 { c.clamp(0.0, 1.0) / KEEP_CONFIDENCE } else { 0.0 }).collect()),
+        FuseWeight::Confidence => Some(scaled(1.0 / KEEP_CONFIDENCE, f32::INFINITY)),
+        FuseWeight::Relative => {
+            let (sum, n) =
+                depth.iter().zip(confidence).filter(|(d, _)| **d > 0.0).fold((0.0f64, 0usize), |(s, n), (_, &c)| (s + f64::from(c.clamp(0.0, 1.0)), n + 1));
+            // A view whose fused pixels all have confidence 0 keeps uniform weights
+            // (nothing to redistribute by).
+            let mean = if n > 0 { (sum / n as f64) as f32 } else { 0.0 };
+            if mean > 1e-6 { Some(scaled(1.0 / mean, RELATIVE_WEIGHT_CAP)) } else { None }
+        }
     }
 }
 
@@ -359,5 +378,16 @@ mod tests {
         let conf = [0.5, 0.9, 1.0, 0.25];
         assert_eq!(fusion_weights(FuseWeight::Uniform, &depth, &conf), None);
         assert_eq!(fusion_weights(FuseWeight::Confidence, &depth, &conf), Some(vec![1.0, 0.0, 2.0, 0.5]));
+        // Relative: the fused pixels' mean confidence is (0.5 + 1.0 + 0.25) / 3 = 7/12, so
+        // the weights are C * 12/7 and average 1 over the fused pixels.
+        let w = fusion_weights(FuseWeight::Relative, &depth, &conf).unwrap();
+        let expect = [0.5 * 12.0 / 7.0, 0.0, 12.0 / 7.0, 0.25 * 12.0 / 7.0];
+        assert!(w.iter().zip(expect).all(|(a, b)| (a - b).abs() < 1e-6), "{w:?}");
+        assert!(((w[0] + w[2] + w[3]) / 3.0 - 1.0).abs() < 1e-6);
+        // One sure pixel among unsure ones is capped at twice the mean.
+        let w = fusion_weights(FuseWeight::Relative, &[1.0, 1.0, 1.0, 1.0], &[1.0, 0.01, 0.01, 0.01]).unwrap();
+        assert_eq!(w[0], RELATIVE_WEIGHT_CAP);
+        // No confidence anywhere: nothing to redistribute by, uniform weights.
+        assert_eq!(fusion_weights(FuseWeight::Relative, &[1.0, 2.0], &[0.0, 0.0]), None);
     }
 }
