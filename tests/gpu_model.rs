@@ -2,7 +2,8 @@
 //! streamed views (the KV cache grows and is read), `D*` and the confidence within 1e-3
 //! relative; and the `paper` preset's architecture runs one view on wgpu (at reduced
 //! width on a CPU adapter, the full preset where a real GPU is present: set
-//! `ANYGS2MESH_PAPER_FULL=1`).
+//! `ANYGS2MESH_PAPER_FULL=1`). `ANYGS2MESH_GPU_MODEL_VIEWS=5@640x480` streams more views at
+//! the product's size (default `3@128x96`; minutes per view on lavapipe).
 //!
 //! Only in `--features gpu` builds (burn's wgpu backend); the test command runs it on
 //! lavapipe where there is no GPU.
@@ -36,6 +37,17 @@ fn stream(net: &Network, scene: &GaussianScene, cams: &[Camera]) -> Vec<(Vec<f32
         .collect()
 }
 
+/// Views and size of the shipped-weights test: `ANYGS2MESH_GPU_MODEL_VIEWS` (`N@WxH`), else 3 at 128x96.
+fn views_and_size() -> (usize, u32, u32) {
+    let Ok(spec) = std::env::var("ANYGS2MESH_GPU_MODEL_VIEWS") else { return (3, 128, 96) };
+    let parse = || -> Option<(usize, u32, u32)> {
+        let (n, wh) = spec.split_once('@')?;
+        let (w, h) = wh.split_once('x')?;
+        Some((n.parse().ok()?, w.parse().ok()?, h.parse().ok()?))
+    };
+    parse().filter(|&(n, w, h)| n >= 2 && w >= 14 && h >= 14).unwrap_or_else(|| panic!("ANYGS2MESH_GPU_MODEL_VIEWS={spec}: expected N@WxH, N >= 2"))
+}
+
 fn max_rel(a: &[f32], b: &[f32]) -> f32 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs() / x.abs().max(1e-3)).fold(0f32, f32::max)
 }
@@ -45,7 +57,8 @@ fn shipped_weights_on_wgpu_equal_the_cpu_kv_cache_included() {
     let weights = anygs2mesh::model::default_weights();
     let cpu = anygs2mesh::model::weights::load(&weights, ModelDevice::Cpu.device().unwrap()).unwrap();
     let gpu = anygs2mesh::model::weights::load(&weights, ModelDevice::Wgpu.device().unwrap()).unwrap();
-    let (scene, cams) = scene_and_cameras(3, 128, 96);
+    let (n, w, h) = views_and_size();
+    let (scene, cams) = scene_and_cameras(n, w, h);
     let (a, b) = (stream(&cpu, &scene, &cams), stream(&gpu, &scene, &cams));
     for (i, ((da, ca, ka), (db, cb, kb))) in a.iter().zip(&b).enumerate() {
         let (dd, dc) = (max_rel(da, db), max_rel(ca, cb));

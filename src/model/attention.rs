@@ -10,6 +10,35 @@ use burn::prelude::*;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
+/// The most attention scores (`B x heads x Nq x Nk` floats) one `attention` call may hold:
+/// 16M floats, 64 MiB. Longer query sequences are attended in chunks of rows. Backends
+/// that materialise the score matrix need one buffer of that size: Mesa's lavapipe binds
+/// at most 128 MiB, which a 640x480 view with a few cached views exceeded (4 heads x 1615
+/// queries x 6460 keys: 167 MB); the CPU's peak memory falls with it.
+pub const MAX_ATTENTION_SCORES: usize = 16 << 20;
+
+/// `softmax(q k^T / sqrt(dh) + mask) v` (`q` `[B, H, Nq, dh]`, `k`/`v` `[B, H, Nk, dh]`, `mask`
+/// `[B, H, Nq, Nk]`, `true` = masked), in chunks of query rows so that no call holds more than
+/// `max_scores` scores. Each row's softmax reads only its own scores, so the result is the
+/// unchunked one (to the backends' float rounding).
+pub fn chunked_attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, mask: Option<Tensor<4, Bool>>, max_scores: usize) -> Tensor<4> {
+    let [b, h, nq, _] = q.dims();
+    let nk = k.dims()[2];
+    let rows = (max_scores / (b * h * nk).max(1)).max(1);
+    if rows >= nq {
+        return attention(q, k, v, mask, None, AttentionModuleOptions::default());
+    }
+    let chunks = (0..nq)
+        .step_by(rows)
+        .map(|r0| {
+            let n = rows.min(nq - r0);
+            let m = mask.as_ref().map(|m| m.clone().narrow(2, r0, n));
+            attention(q.clone().narrow(2, r0, n), k.clone(), v.clone(), m, None, AttentionModuleOptions::default())
+        })
+        .collect();
+    Tensor::cat(chunks, 2)
+}
+
 /// Per-channel residual scale (`x * gamma`), CaiT/DINOv2's LayerScale.
 #[derive(Module, Debug)]
 pub struct LayerScale {
@@ -96,7 +125,7 @@ impl Attention {
             let [_, _, nq, nk] = m.dims();
             m.expand([b, h, nq, nk])
         });
-        let o = attention(q, k, v, mask, None, AttentionModuleOptions::default());
+        let o = chunked_attention(q, k, v, mask, MAX_ATTENTION_SCORES);
         self.proj.forward(o.swap_dims(1, 2).reshape([b, n, h * dh]))
     }
 
@@ -212,7 +241,7 @@ impl CrossBlock {
         let k = kv.clone().narrow(2, 0, 1).reshape([b, nk, h, dh]).swap_dims(1, 2);
         let v = kv.narrow(2, 1, 1).reshape([b, nk, h, dh]).swap_dims(1, 2);
         let mask = key_mask.map(|m| m.reshape([b, 1, 1, nk]).expand([b, h, nq, nk]));
-        let o = attention(q, k, v, mask, None, AttentionModuleOptions::default());
+        let o = chunked_attention(q, k, v, mask, MAX_ATTENTION_SCORES);
         let o = self.proj.forward(o.swap_dims(1, 2).reshape([b, nq, c]));
         let y = self.ls1.forward(o);
         y.clone() + self.ls2.forward(self.mlp.forward(self.norm2.forward(y)))
@@ -252,6 +281,28 @@ mod tests {
         let y = b.forward(x.clone(), None, None);
         let d: f32 = (y - x).abs().max().into_scalar();
         assert!(d < 1e-6);
+    }
+
+    #[test]
+    fn attention_in_query_chunks_equals_one_call() {
+        let dev = Device::flex();
+        let r = |d| Tensor::<4>::random(d, Distribution::Normal(0.0, 1.0), &dev);
+        let (q, k, v) = (r([2, 3, 37, 8]), r([2, 3, 29, 8]), r([2, 3, 29, 8]));
+        let mask = Tensor::<4>::random([2, 3, 37, 29], Distribution::Uniform(0.0, 1.0), &dev).lower_elem(0.3);
+        // Keep one key per row unmasked (a fully masked row has no softmax).
+        let mask = mask
+            .slice_assign([0..2, 0..3, 0..37, 0..1], Tensor::<4, Bool>::from_bool(burn::tensor::TensorData::new(vec![false; 2 * 3 * 37], [2, 3, 37, 1]), &dev));
+        let whole = chunked_attention(q.clone(), k.clone(), v.clone(), Some(mask.clone()), usize::MAX);
+        // 2 x 3 x 29 scores a row: 5 rows per chunk (the last chunk 2 rows), or one row.
+        for max in [5 * 2 * 3 * 29, 1] {
+            let parts = chunked_attention(q.clone(), k.clone(), v.clone(), Some(mask.clone()), max);
+            assert_eq!(parts.dims(), [2, 3, 37, 8]);
+            let d: f32 = (parts - whole.clone()).abs().max().into_scalar();
+            assert!(d < 1e-6, "{max}: {d}");
+        }
+        let plain = attention(q, k, v, Some(mask), None, AttentionModuleOptions::default());
+        let d: f32 = (plain - whole).abs().max().into_scalar();
+        assert_eq!(d, 0.0);
     }
 
     #[test]
