@@ -3,7 +3,9 @@
 # build, which compiles burn's cubecl stack and re-compiles most of the tree with other
 # features (about 30 min more on 2 cores), so it is not part of scripts/test.sh.
 # On a machine without a GPU, Mesa's lavapipe is the adapter (installed here if missing).
-# `ANYGS2MESH_PAPER_FULL=1` runs the full-width `paper` preset (a real GPU).
+# `ANYGS2MESH_PAPER_FULL=1` runs the full-width `paper` preset (a real GPU);
+# `ANYGS2MESH_GPU_MODEL_VIEWS=5@640x480` streams five views at the product's size (about 11 min
+# on lavapipe with 2 cores) instead of three at 128x96.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json >/dev/null 2>&1; then
