@@ -254,17 +254,24 @@ fn no_swept_depth() -> ModelError {
 /// `C / KEEP_CONFIDENCE` ([`FuseWeight::Confidence`]) or `C / mean(C)` ([`FuseWeight::Relative`])
 /// where a depth is fused and 0 elsewhere.
 pub fn fusion_weights(weight: FuseWeight, depth: &[f32], confidence: &[f32]) -> Option<Vec<f32>> {
-    let scaled = |scale: f32, cap: f32| depth.iter().zip(confidence).map(|(&d, &c)| if d > 0.0 { (c.clamp(0.0, 1.0) * scale).min(cap) } else { 0.0 }).collect();
+    // (`cap` after the scale; a NaN confidence stays NaN, which fusion's weight check names.)
+    let scaled = |scale: f32, cap: Option<f32>| {
+        depth
+            .iter()
+            .zip(confidence)
+            .map(|(&d, &c)| if d > 0.0 { cap.map_or(c.clamp(0.0, 1.0) * scale, |m| (c.clamp(0.0, 1.0) * scale).min(m)) } else { 0.0 })
+            .collect()
+    };
     match weight {
         FuseWeight::Uniform => None,
-        FuseWeight::Confidence => Some(scaled(1.0 / KEEP_CONFIDENCE, f32::INFINITY)),
+        FuseWeight::Confidence => Some(scaled(1.0 / KEEP_CONFIDENCE, None)),
         FuseWeight::Relative => {
             let (sum, n) =
                 depth.iter().zip(confidence).filter(|(d, _)| **d > 0.0).fold((0.0f64, 0usize), |(s, n), (_, &c)| (s + f64::from(c.clamp(0.0, 1.0)), n + 1));
             // A view whose fused pixels all have confidence 0 keeps uniform weights
             // (nothing to redistribute by).
             let mean = if n > 0 { (sum / n as f64) as f32 } else { 0.0 };
-            if mean > 1e-6 { Some(scaled(1.0 / mean, RELATIVE_WEIGHT_CAP)) } else { None }
+            if mean > 1e-6 { Some(scaled(1.0 / mean, Some(RELATIVE_WEIGHT_CAP))) } else { None }
         }
     }
 }
