@@ -254,7 +254,8 @@ fn no_swept_depth() -> ModelError {
 /// `C / KEEP_CONFIDENCE` ([`FuseWeight::Confidence`]) or `C / mean(C)` ([`FuseWeight::Relative`])
 /// where a depth is fused and 0 elsewhere.
 pub fn fusion_weights(weight: FuseWeight, depth: &[f32], confidence: &[f32]) -> Option<Vec<f32>> {
-    // (`cap` after the scale; a NaN confidence stays NaN, which fusion's weight check names.)
+    // (`cap` after the scale. Confidence weights keep a NaN confidence as NaN, which fusion's
+    // weight check names; under Relative a NaN makes the mean NaN, so the view is uniform.)
     let scaled = |scale: f32, cap: Option<f32>| {
         depth
             .iter()
