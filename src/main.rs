@@ -166,6 +166,12 @@ struct TrainArgs {
     /// starting at zero weight).
     #[arg(long, value_enum, default_value_t = anygs2mesh::model::config::ShdrCues::Agreement)]
     cues: anygs2mesh::model::config::ShdrCues,
+    /// Where the confidence is judged: `view` (every pixel, a keep within 1 % of the
+    /// view's mean depth), or `object` (with `--scenes`: only pixels whose true or judged
+    /// depth lies in the object's box + 5 %, what the evaluation scores, a keep within 1 %
+    /// of the object's size).
+    #[arg(long, value_enum, default_value_t = anygs2mesh::train::ConfidenceTarget::View)]
+    confidence_target: anygs2mesh::train::ConfidenceTarget,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -1212,6 +1218,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.meshes = a.mesh;
     cfg.scope = a.scope;
     cfg.keep_target = a.keep_target;
+    cfg.confidence_target = a.confidence_target;
     cfg.trunk = a.trunk;
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;

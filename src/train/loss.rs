@@ -59,6 +59,26 @@ pub struct LossView<'a> {
     /// `[H, W]` prior depth (0 = none) when the confidence vouches for the prior rather
     /// than for `depth` ([`keep_target`]).
     pub prior: Option<Tensor<2>>,
+    /// How the confidence is judged: on which pixels, with which tolerance.
+    pub judging: ConfidenceJudging,
+}
+
+/// Where and how strictly the confidence's keep target judges a view.
+#[derive(Debug, Clone)]
+pub struct ConfidenceJudging {
+    /// `[H, W]` 1 where the confidence is judged, 0 where it is not (neither keep nor
+    /// reject: the loss ignores the pixel); `None`: every pixel.
+    pub region: Option<Tensor<2>>,
+    /// A pixel is a keep when its judged depth lies within this distance of the truth
+    /// (scene units).
+    pub tolerance: f32,
+}
+
+impl ConfidenceJudging {
+    /// Every pixel, within `tau` = [`TAU_REL`] x `scale` (the view's mean prior depth).
+    pub fn whole_view(scale: f32) -> Self {
+        ConfidenceJudging { region: None, tolerance: TAU_REL * scale }
+    }
 }
 
 /// Loss terms (scalars, `[1]`).
@@ -93,26 +113,32 @@ pub fn robust_depth(v: &LossView) -> Tensor<1> {
 
 /// The keep target of every pixel: ground truth exists and the judged depth (`D*`, or
 /// the prior when [`LossView::prior`] is given: then a pixel without a prior is a
-/// reject) is within `tau` of it.
+/// reject) is within [`ConfidenceJudging::tolerance`] of it. Pixels outside the judged
+/// region are 0 here too; [`confidence_bce`] leaves them out.
 pub fn keep_target(v: &LossView) -> Tensor<2> {
-    let tau = TAU_REL * v.scale;
     let judged = v.prior.clone().unwrap_or_else(|| v.depth.clone().detach());
-    let close = (judged - v.gt_depth.clone()).abs().lower_elem(tau).float();
-    close * v.gt_depth.clone().greater_elem(0.0).float()
+    let close = (judged - v.gt_depth.clone()).abs().lower_elem(v.judging.tolerance).float();
+    let t = close * v.gt_depth.clone().greater_elem(0.0).float();
+    match &v.judging.region {
+        Some(r) => t * r.clone(),
+        None => t,
+    }
 }
 
-/// Class-balanced binary cross-entropy of the confidence against [`keep_target`]: keep
-/// and reject pixels weigh half each whatever their share of the view, so `C >= 0.5`
-/// means "more like the pixels worth keeping than like the others". Plain BCE on fitted
-/// scenes (most room pixels are off by more than `tau`) learns the base rate and rejects
-/// everything.
+/// Class-balanced binary cross-entropy of the confidence against [`keep_target`] over the
+/// judged pixels ([`ConfidenceJudging::region`]): keep and reject pixels weigh half each
+/// whatever their share, so `C >= 0.5` means "more like the pixels worth keeping than
+/// like the others". Plain BCE on fitted scenes (most room pixels are off by more than
+/// `tau`) learns the base rate and rejects everything. A view without judged pixels costs 0.
 pub fn confidence_bce(v: &LossView) -> Tensor<1> {
     let t = keep_target(v);
-    let share = to_scalar(t.clone().mean()).clamp(0.01, 0.99);
+    let region = v.judging.region.clone().unwrap_or_else(|| Tensor::ones(t.dims(), &t.device()));
+    let judged = to_scalar(region.clone().sum());
+    let share = (to_scalar(t.clone().sum()) / judged.max(1.0)).clamp(0.01, 0.99);
     let c = v.confidence.clone().clamp(1e-6, 1.0 - 1e-6);
     let keep = t.clone() * c.clone().log() * (0.5 / share);
-    let reject = (t.neg() + 1.0) * (c.neg() + 1.0).log() * (0.5 / (1.0 - share));
-    (keep + reject).mean().neg()
+    let reject = (region - t) * (c.neg() + 1.0).log() * (0.5 / (1.0 - share));
+    (keep + reject).sum().neg() / judged.max(1.0)
 }
 
 fn to_scalar(t: Tensor<1>) -> f32 {
@@ -321,6 +347,7 @@ mod tests {
                 gt_normal: Tensor::zeros([3, 24, 32], dev),
                 scale: 2.0,
                 prior: None,
+                judging: ConfidenceJudging::whole_view(2.0),
             }
         }
         let (a, b) = (mk(&ca, 1.0, &dev), mk(&cb, 1.0, &dev));
@@ -349,6 +376,7 @@ mod tests {
             gt_normal: Tensor::zeros([3, 24, 32], &dev),
             scale: 2.0,
             prior: None,
+            judging: ConfidenceJudging::whole_view(2.0),
         };
         let r: f32 = robust_depth(&v).into_scalar();
         // exact pixels cost 0, the floaters (error >> tau) cost ~1 each
@@ -376,5 +404,45 @@ mod tests {
         let v = LossView { prior: Some(float(prior, [24, 32], &dev)), ..v };
         let t = crate::model::util::to_vec(keep_target(&v));
         assert!(t.iter().enumerate().all(|(i, &k)| k == if i % 2 == 1 { 1.0 } else { 0.0 }), "the prior's target");
+    }
+
+    #[test]
+    fn the_confidence_loss_ignores_pixels_outside_the_judged_region() {
+        let dev = Device::flex();
+        let c = cam(Vec3::ZERO);
+        let gt = plane_depth(&c);
+        let n = gt.len();
+        // Left half (x < 16): exact depth, confident. Right half: 30 % off, and confident too.
+        let pred: Vec<f32> = gt.iter().enumerate().map(|(i, d)| if i % 32 < 16 { *d } else { 0.7 * d }).collect();
+        let left: Vec<f32> = (0..n).map(|i| if i % 32 < 16 { 1.0 } else { 0.0 }).collect();
+        let mk = |judging: ConfidenceJudging| LossView {
+            camera: &c,
+            depth: float(pred.clone(), [24, 32], &dev),
+            confidence: Tensor::full([24, 32], 0.9, &dev),
+            valid: Tensor::ones([24, 32], &dev),
+            gt_depth: float(gt.clone(), [24, 32], &dev),
+            gt_normal: Tensor::zeros([3, 24, 32], &dev),
+            scale: 2.0,
+            prior: None,
+            judging,
+        };
+        // Judged everywhere: the confident wrong half costs -ln(0.1) at half weight.
+        let all: f32 = confidence_bce(&mk(ConfidenceJudging::whole_view(2.0))).into_scalar();
+        assert!((all - 0.5 * (-(0.9f32.ln()) - 0.1f32.ln())).abs() < 1e-3, "{all}");
+        // Judged on the left half only: every judged pixel is a keep, confidently kept
+        // (the share clamps at 0.99, so the keep weight is 0.5 / 0.99).
+        let region = ConfidenceJudging { region: Some(float(left.clone(), [24, 32], &dev)), tolerance: 0.02 };
+        let v = mk(region);
+        let t = crate::model::util::to_vec(keep_target(&v));
+        assert_eq!(t, left, "keeps only inside the region");
+        let some: f32 = confidence_bce(&v).into_scalar();
+        assert!((some - 0.5 / 0.99 * -(0.9f32.ln())).abs() < 1e-4, "{some}");
+        // A region without pixels costs nothing.
+        let none = ConfidenceJudging { region: Some(Tensor::zeros([24, 32], &dev)), tolerance: 0.02 };
+        let z: f32 = confidence_bce(&mk(none)).into_scalar();
+        assert_eq!(z, 0.0);
+        // The tolerance decides: 30 % off at depth ~2.2 is within 1.0, so all keep.
+        let loose = mk(ConfidenceJudging { region: None, tolerance: 1.0 });
+        assert!(crate::model::util::to_vec(keep_target(&loose)).iter().all(|&k| k == 1.0));
     }
 }

@@ -39,6 +39,9 @@ fn check_settings(cfg: &TrainConfig) -> Result<()> {
     if cfg.ablation == crate::model::Ablation::WithoutShdr {
         return Err(fail("training without SHDR trains nothing the fitted-scene losses reach; use --ablation full or without3d"));
     }
+    if cfg.confidence_target == ConfidenceTarget::Object && cfg.scenes.is_empty() {
+        return Err(fail("--confidence-target object judges against the object's box of fitted scenes: give --scenes"));
+    }
     if cfg.model.trained_without != cfg.ablation {
         return Err(fail(format!(
             "the model config's trained_without ({:?}) must equal the training ablation ({:?})",
@@ -113,7 +116,29 @@ pub struct TrainConfig {
     /// How the (frozen) trunk runs under `scope: Shdr` on fitted scenes.
     #[serde(default)]
     pub trunk: TrunkPass,
+    /// On which pixels, and how strictly, the confidence's keep target judges.
+    #[serde(default)]
+    pub confidence_target: ConfidenceTarget,
 }
+
+/// Where the confidence is judged and with what tolerance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+pub enum ConfidenceTarget {
+    /// Every pixel of the view, a keep within `tau` = 1 % of the view's mean prior depth
+    /// ([`loss::TAU_REL`]): the room's pixels dominate the count.
+    #[default]
+    View,
+    /// What the fitted-scene evaluation scores: only the pixels whose true or judged depth
+    /// lies in the object's box grown by 5 % ([`fitted::ObjectBox::region`]: the object and
+    /// the floaters hanging in the box), a keep within 1 % of the object's longest side
+    /// ([`OBJECT_KEEP_TOLERANCE`], the F-score's wider threshold). Needs fitted scenes
+    /// with their `gt.obj`.
+    Object,
+}
+
+/// The keep tolerance of [`ConfidenceTarget::Object`], as a fraction of the object's
+/// longest side (`eval --thresholds 0.005,0.01` in object units: the wider one).
+pub const OBJECT_KEEP_TOLERANCE: f32 = 0.01;
 
 /// How samples get through the network before SHDR.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -220,6 +245,7 @@ impl TrainConfig {
             ablation: crate::model::Ablation::Full,
             keep_target: KeepTarget::Refined,
             trunk: TrunkPass::PerStep,
+            confidence_target: ConfidenceTarget::View,
         }
     }
 
@@ -535,12 +561,14 @@ struct StepData<'a> {
     scene: std::borrow::Cow<'a, crate::scene::GaussianScene>,
     cameras: Vec<crate::camera::Camera>,
     truth: Vec<raster::GroundTruth>,
+    /// The fitted scene's object box (`None` for generated samples).
+    object: Option<fitted::ObjectBox>,
 }
 
 fn step_data<'a>(cfg: &TrainConfig, data_cfg: &DataConfig, scenes: &'a [fitted::FittedScene], step: u64) -> StepData<'a> {
     if scenes.is_empty() {
         let s = data::sample(Split::Train, cfg.seed, step, data_cfg);
-        return StepData { scene: std::borrow::Cow::Owned(s.scene), cameras: s.cameras, truth: s.truth };
+        return StepData { scene: std::borrow::Cow::Owned(s.scene), cameras: s.cameras, truth: s.truth, object: None };
     }
     let p = fitted::pick(scenes, cfg.views, cfg.seed, step);
     let fs = &scenes[p.scene];
@@ -548,6 +576,7 @@ fn step_data<'a>(cfg: &TrainConfig, data_cfg: &DataConfig, scenes: &'a [fitted::
         scene: std::borrow::Cow::Borrowed(&fs.scene),
         cameras: p.views.iter().map(|&v| fs.cameras[v].clone()).collect(),
         truth: p.views.iter().map(|&v| fitted::ground_truth(fs, v)).collect(),
+        object: fs.object,
     }
 }
 
@@ -565,7 +594,7 @@ fn train_step(
 ) -> Result<StepMetrics> {
     let t0 = Instant::now();
     net.shdr_crop = cfg.crop.map(|(w, h)| crate::model::network::ShdrCrop { height: h, width: w, seed: cfg.seed.wrapping_mul(0x1_0000_01b3) ^ step });
-    let (cameras, truth, depths, preds, t1, t2) = match cache {
+    let (cameras, truth, depths, preds, object, t1, t2) = match cache {
         Some(cache) => {
             // A run of consecutive views of one scene, SHDR alone on their cached inputs.
             let p = fitted::pick(scenes, cfg.views, cfg.seed, step);
@@ -575,7 +604,7 @@ fn train_step(
             let depths: Vec<Vec<f32>> = p.views.iter().map(|&v| cache[p.scene][v].prior.clone()).collect();
             let t1 = Instant::now();
             let preds: Vec<_> = p.views.iter().enumerate().map(|(i, &v)| net.finish(&cache[p.scene][v].inputs, i)).collect();
-            (cameras, truth, depths, preds, t1, t1)
+            (cameras, truth, depths, preds, fs.object, t1, t1)
         }
         None => {
             let s = step_data(cfg, data_cfg, scenes, step);
@@ -599,7 +628,7 @@ fn train_step(
                     .collect::<Result<Vec<_>>>()?,
                 _ => depths,
             };
-            (s.cameras, s.truth, depths, preds, t1, t2)
+            (s.cameras, s.truth, depths, preds, s.object, t1, t2)
         }
     };
     let t3 = Instant::now();
@@ -624,7 +653,17 @@ fn train_step(
         }
         let d_model = to_vec(p.depth.clone().detach());
         let conf = to_vec(p.confidence.clone().detach());
-        stats.add(&prior, &d_model, &conf, &gt_depth, p.scale, preds.len());
+        // Where the confidence is judged: the whole view, or (object target) the pixels
+        // whose true or judged depth lands in the object's box, on the full view, cropped.
+        let (region, tolerance) = match cfg.confidence_target {
+            ConfidenceTarget::View => (None, loss::TAU_REL * p.scale),
+            ConfidenceTarget::Object => {
+                let object = object.ok_or_else(|| fail("--confidence-target object: a scene without gt.obj"))?;
+                let judged = if cfg.keep_target == KeepTarget::Refined { &d_model } else { &prior };
+                (Some(object.region(c, &gt_depth, judged)), OBJECT_KEEP_TOLERANCE * object.size)
+            }
+        };
+        stats.add(&prior, &d_model, &conf, &gt_depth, tolerance, region.as_deref(), preds.len());
         let keep = p.confidence.clone().detach().greater_equal_elem(crate::model::KEEP_CONFIDENCE).float();
         lviews.push(LossView {
             camera: c,
@@ -635,6 +674,7 @@ fn train_step(
             gt_normal: float(normal, [3, h, w], &dev),
             scale: p.scale,
             prior: matches!(cfg.keep_target, KeepTarget::Prior | KeepTarget::Swept).then(|| float(prior.clone(), [h, w], &dev)),
+            judging: loss::ConfidenceJudging { region: region.map(|r| float(r, [h, w], &dev)), tolerance },
         });
     }
     let l = total_loss(&lviews, cfg.losses);
@@ -721,11 +761,12 @@ struct PixelStats {
 }
 
 impl PixelStats {
-    fn add(&mut self, prior: &[f32], model: &[f32], conf: &[f32], gt: &[f32], scale: f32, views: usize) {
-        let tau = loss::TAU_REL * scale;
+    /// Adds one view: pixels with ground truth inside `region` (all when `None`), an
+    /// outlier off by more than `tau` (scene units).
+    fn add(&mut self, prior: &[f32], model: &[f32], conf: &[f32], gt: &[f32], tau: f32, region: Option<&[f32]>, views: usize) {
         let (mut rho, mut n, mut kept, mut kout, mut pkept, mut pout) = (0f64, 0usize, 0usize, 0usize, 0usize, 0usize);
         for k in 0..gt.len() {
-            if gt[k] <= 0.0 {
+            if gt[k] <= 0.0 || region.is_some_and(|r| r[k] == 0.0) {
                 continue;
             }
             n += 1;
