@@ -5,7 +5,7 @@
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
 # only computes what is missing (delete $OUT/eval/*/net-* to redo).
-#   [SPLIT=val] [MODEL_ROWS=rules|prior] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
+#   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
 # rows, DEPTH@W meshing with --min-weight W)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
@@ -20,7 +20,10 @@ BIN=${BIN:-$CARGO_TARGET_DIR/release/anygs2mesh}
 [ -x "$BIN" ] || cargo build --release -q
 MESH_OPTS=(--voxel-size 0.005 --depth-max 2.7 --max-blocks 400000)
 tag=$(basename "$WEIGHTS" .safetensors)
-runs=(median expected consistent photometric ${BASELINES:-})
+# NONLEARNED: the non-learned rows (default: median expected consistent photometric; empty
+# runs only BASELINES and the model rows, when those numbers are known: the generator is
+# deterministic).
+runs=(${NONLEARNED-median expected consistent photometric} ${BASELINES:-})
 # model runs: weights, ablation, the depth fused (prior = the network as a filter, or its
 # refined D*), the confidence threshold and the multi-view check of the kept pixels
 # (none, or consistent); the product default is prior at 0.5 with the consistent check.
