@@ -1042,6 +1042,8 @@ fn run_mesh(a: MeshArgs) -> Result<()> {
     let scene = load(&a.scene)?;
     let cams = cameras(&a.cameras, &scene)?;
     let cfg = session_config(&a.fusion, &scene, &cams)?;
+    // Invalid settings are rejected before they are described.
+    cfg.validate()?;
     eprintln!("{}", describe_settings(&cfg));
     let (render, device) = (cfg.render, cfg.device);
     announce_device(device)?;

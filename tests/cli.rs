@@ -119,7 +119,8 @@ fn errors_are_clear_and_fail_the_command() {
         a.extend(args.iter());
         let o = run(&a);
         let err = String::from_utf8_lossy(&o.stderr);
-        assert!(!o.status.success() && err.contains(needle) && !err.contains("TsdfConfig"), "{args:?}: {err}");
+        // Rejected before the settings line ("... block budget ...") describes them.
+        assert!(!o.status.success() && err.contains(needle) && !err.contains("TsdfConfig") && !err.contains("block budget"), "{args:?}: {err}");
     }
     // Generated scenes: no empty scene, no silent single camera, no allocation abort.
     let gen_out = dir.path().join("gen");

@@ -407,6 +407,7 @@ fn fusion_stage(
                             c
                         }
                     };
+                    c.validate()?;
                     tracing::info!("{}", super::describe_settings(&c));
                     tracker = new_tracker(&c);
                     let mut sess = Reconstructor::new(c)?;

@@ -107,6 +107,14 @@ const GROWTH_HEADROOM: f32 = 1.05;
 pub const MAX_GROWTH: f32 = 8.0;
 
 impl SessionConfig {
+    /// Checks the fusion settings (the TSDF's and the mesh's weight threshold) as
+    /// [`Reconstructor::new`] does, so a caller can reject a configuration before it
+    /// describes or uses it; the error names the flag and the value.
+    pub fn validate(&self) -> Result<()> {
+        self.tsdf.validate()?;
+        self.min_weight.validate(self.tsdf.max_weight)
+    }
+
     /// Defaults for a batch of known cameras: the region of interest where they look
     /// ([`RegionOfInterest::choose`] with the default policy) and a contracted
     /// background; see [`SessionConfig::for_region`].
@@ -292,8 +300,8 @@ fn region_cube(space: &GridSpace) -> Option<(Vec3, f32)> {
 impl Reconstructor {
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
+        config.validate()?;
         let tsdf = Tsdf::new(config.tsdf)?;
-        config.min_weight.validate(config.tsdf.max_weight)?;
         let first_half_side = region_cube(&config.tsdf.space).map_or(0.0, |(_, h)| h);
         config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight);
         let model = match &config.depth {
