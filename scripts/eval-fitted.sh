@@ -4,7 +4,7 @@
 # depth source, everything else equal, scored cropped to the object (box + 5 %) with
 # Chamfer and F-score at 0.005 and 0.01 (object units: longest side 1), plus seconds per
 # view of the whole `mesh` run. Meshes and scores are cached beside the scenes; a rerun
-# only computes what is missing (delete $OUT/eval/*/net-* to redo).
+# only computes what is missing (delete $OUT/eval/*/eval-net-* to redo).
 #   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
 # rows, DEPTH@W meshing with --min-weight W)
