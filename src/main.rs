@@ -168,10 +168,16 @@ struct TrainArgs {
     cues: anygs2mesh::model::config::ShdrCues,
     /// Where the confidence is judged: `view` (every pixel, a keep within 1 % of the
     /// view's mean depth), or `object` (with `--scenes`: only pixels whose true or judged
-    /// depth lies in the object's box + 5 %, what the evaluation scores, a keep within 1 %
-    /// of the object's size).
+    /// depth lies in the object's box + 5 %, what the evaluation scores, a keep within
+    /// `--keep-tolerance` of the object's size).
     #[arg(long, value_enum, default_value_t = anygs2mesh::train::ConfidenceTarget::View)]
     confidence_target: anygs2mesh::train::ConfidenceTarget,
+    /// With `--confidence-target object`: how close to the truth a pixel's judged depth
+    /// must be to count as "keep", as a fraction of the object's longest side (0.01: the
+    /// evaluation's wider F-score threshold; 0.02: four voxels at the fitted scenes'
+    /// voxel size 0.005, the TSDF's truncation band).
+    #[arg(long, default_value_t = anygs2mesh::train::OBJECT_KEEP_TOLERANCE)]
+    keep_tolerance: f32,
 }
 
 /// Parses `MIN..MAX` (or a single number) as an inclusive range of at least `lo`.
@@ -1221,6 +1227,7 @@ fn run_train(a: TrainArgs) -> Result<()> {
     cfg.scope = a.scope;
     cfg.keep_target = a.keep_target;
     cfg.confidence_target = a.confidence_target;
+    cfg.object_keep_tolerance = a.keep_tolerance;
     cfg.trunk = a.trunk;
     cfg.ablation = a.ablation;
     cfg.model.trained_without = a.ablation;

@@ -217,6 +217,9 @@ fn settings_that_train_nothing_are_refused_before_the_run_folder_is_made() {
         (Box::new(|c: &mut TrainConfig| c.steps = 0) as Box<dyn Fn(&mut TrainConfig)>, "--steps 0"),
         (Box::new(|c: &mut TrainConfig| c.lr = -1e-3), "--lr -0.001"),
         (Box::new(|c: &mut TrainConfig| c.lr = f64::NAN), "--lr NaN"),
+        (Box::new(|c: &mut TrainConfig| c.object_keep_tolerance = 0.0), "--keep-tolerance 0"),
+        (Box::new(|c: &mut TrainConfig| c.object_keep_tolerance = f32::NAN), "--keep-tolerance NaN"),
+        (Box::new(|c: &mut TrainConfig| c.object_keep_tolerance = 0.6), "--keep-tolerance 0.6"),
     ] {
         let mut c = cfg(1);
         change(&mut c);

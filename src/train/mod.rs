@@ -42,6 +42,10 @@ fn check_settings(cfg: &TrainConfig) -> Result<()> {
     if cfg.confidence_target == ConfidenceTarget::Object && cfg.scenes.is_empty() {
         return Err(fail("--confidence-target object judges against the object's box of fitted scenes: give --scenes"));
     }
+    let t = cfg.object_keep_tolerance;
+    if !(t.is_finite() && t > 0.0 && t <= 0.5) {
+        return Err(fail(format!("--keep-tolerance {t}: a fraction of the object's size in (0, 0.5]")));
+    }
     if cfg.model.trained_without != cfg.ablation {
         return Err(fail(format!(
             "the model config's trained_without ({:?}) must equal the training ablation ({:?})",
@@ -119,6 +123,15 @@ pub struct TrainConfig {
     /// On which pixels, and how strictly, the confidence's keep target judges.
     #[serde(default)]
     pub confidence_target: ConfidenceTarget,
+    /// The keep tolerance of [`ConfidenceTarget::Object`], as a fraction of the object's
+    /// longest side (a pixel is "keep" when its judged depth is within this of the truth).
+    #[serde(default = "default_object_keep_tolerance")]
+    pub object_keep_tolerance: f32,
+}
+
+/// Serde default of [`TrainConfig::object_keep_tolerance`] (configs written before it).
+fn default_object_keep_tolerance() -> f32 {
+    OBJECT_KEEP_TOLERANCE
 }
 
 /// Where the confidence is judged and with what tolerance.
@@ -130,14 +143,15 @@ pub enum ConfidenceTarget {
     View,
     /// What the fitted-scene evaluation scores: only the pixels whose true or judged depth
     /// lies in the object's box grown by 5 % ([`fitted::ObjectBox::region`]: the object and
-    /// the floaters hanging in the box), a keep within 1 % of the object's longest side
-    /// ([`OBJECT_KEEP_TOLERANCE`], the F-score's wider threshold). Needs fitted scenes
+    /// the floaters hanging in the box), a keep within a fraction of the object's longest
+    /// side ([`TrainConfig::object_keep_tolerance`], by default [`OBJECT_KEEP_TOLERANCE`],
+    /// the F-score's wider threshold). Needs fitted scenes
     /// with their `gt.obj`.
     Object,
 }
 
-/// The keep tolerance of [`ConfidenceTarget::Object`], as a fraction of the object's
-/// longest side (`eval --thresholds 0.005,0.01` in object units: the wider one).
+/// The default keep tolerance of [`ConfidenceTarget::Object`], as a fraction of the
+/// object's longest side (`eval --thresholds 0.005,0.01` in object units: the wider one).
 pub const OBJECT_KEEP_TOLERANCE: f32 = 0.01;
 
 /// How samples get through the network before SHDR.
@@ -246,6 +260,7 @@ impl TrainConfig {
             keep_target: KeepTarget::Refined,
             trunk: TrunkPass::PerStep,
             confidence_target: ConfidenceTarget::View,
+            object_keep_tolerance: OBJECT_KEEP_TOLERANCE,
         }
     }
 
@@ -660,7 +675,7 @@ fn train_step(
             ConfidenceTarget::Object => {
                 let object = object.ok_or_else(|| fail("--confidence-target object: a scene without gt.obj"))?;
                 let judged = if cfg.keep_target == KeepTarget::Refined { &d_model } else { &prior };
-                (Some(object.region(c, &gt_depth, judged)), OBJECT_KEEP_TOLERANCE * object.size)
+                (Some(object.region(c, &gt_depth, judged)), cfg.object_keep_tolerance * object.size)
             }
         };
         stats.add(&prior, &d_model, &conf, &gt_depth, tolerance, region.as_deref(), preds.len());
