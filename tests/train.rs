@@ -65,6 +65,12 @@ fn same_seed_same_run_and_resume_equals_uninterrupted() {
     let mut other = cfg(3);
     other.seed = 5;
     assert!(train(&other, c.path(), None, false, &stop).is_err());
+    // so is another objective (here the object target's tolerance), and nothing trains
+    let mut other = cfg(3);
+    other.object_keep_tolerance = 0.02;
+    let e = train(&other, c.path(), None, false, &stop).unwrap_err().to_string();
+    assert!(e.contains("another objective"), "{e}");
+    assert_eq!(params(&c.path().join("weights.safetensors")), pc, "a refused resume changed the weights");
 }
 
 #[test]

@@ -353,6 +353,15 @@ pub struct TrainSummary {
     pub weights: PathBuf,
 }
 
+/// What a resumed run must share with the run in its folder, besides the model and the
+/// seed: the data and what the losses judge. The schedule (steps, learning rates,
+/// checkpoint interval) and `--init` (read only at the start) may change on a resume.
+fn objective(c: &TrainConfig) -> Result<String> {
+    let data = (c.views, c.side, c.gaussians, &c.meshes, &c.scenes, c.crop);
+    let judged = (c.scope, c.ablation, c.keep_target, c.trunk, c.confidence_target, c.object_keep_tolerance, &c.losses);
+    to_json(&(data, judged), false)
+}
+
 /// Runs (or resumes) training into `out`; stops after `cfg.steps` or when `stop` is set.
 pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, stop: &std::sync::atomic::AtomicBool) -> Result<TrainSummary> {
     check_settings(cfg)?;
@@ -362,6 +371,13 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         let old: TrainConfig = read_json(&cfg_path)?;
         if to_json(&old.model, false)? != to_json(&cfg.model, false)? || old.seed != cfg.seed {
             return Err(fail(format!("{} holds a run with another model config or seed; use a new --out", out.display())));
+        }
+        if objective(&old)? != objective(cfg)? {
+            return Err(fail(format!(
+                "{} holds a run with another objective (data, scope, targets, tolerance or loss weights than these settings); \
+                 resume with the same settings (only the schedule: --steps, --lr, --warmup may change) or use a new --out",
+                out.display()
+            )));
         }
     }
     crate::error::write_atomic(&cfg_path, to_json(cfg, true)?.as_bytes())?;
