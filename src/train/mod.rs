@@ -374,7 +374,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
         }
         if objective(&old)? != objective(cfg)? {
             return Err(fail(format!(
-                "{} holds a run with another objective (data, scope, targets, tolerance or loss weights than these settings); \
+                "{} holds a run with another objective: other data, scope, targets, keep tolerance or loss weights than these settings; \
                  resume with the same settings (only the schedule: --steps, --lr, --warmup may change) or use a new --out",
                 out.display()
             )));
