@@ -32,9 +32,10 @@ runs=(${NONLEARNED-median expected consistent photometric} ${BASELINES:-})
 # MODEL_ROWS=rules runs only the four fuse rules (no ablations), MODEL_ROWS=prior only the
 # two that fuse the prior (the `--depth model` default and it without the check): quicker
 # looks at new weights.
-# ROWS="fuse:conf:check[:agreement[:weight]] ..." runs exactly those model rows (full
+# ROWS="fuse:conf:check[:agreement[:weight[:rejected]]] ..." runs exactly those model rows (full
 # network), e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02
-# prior:0.5:consistent::confidence" (weight: --model-weight, uniform when empty). A row
+# prior:0.5:consistent::confidence swept:0.5:consistent-keep-unseen::relative:discounted"
+# (weight: --model-weight, uniform when empty; rejected: --model-rejected, dropped when empty). A row
 # "ABLATION/fuse:..." runs the network with that part off (without3d, without-shdr).
 if [ "$WEIGHTS" != none ] && [ -n "${ROWS:-}" ]; then
   for r in $ROWS; do
@@ -57,7 +58,7 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    IFS=: read -r depth w abl fuse conf check agree weight <<< "$run"
+    IFS=: read -r depth w abl fuse conf check agree weight rejected <<< "$run"
     if [ "$depth" = model ]; then
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
       [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
@@ -66,6 +67,9 @@ for d in "$OUT"/"$SPLIT"/*/; do
       weight=${weight:-uniform}
       extra+=(--model-weight "$weight")
       [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; }
+      rejected=${rejected:-dropped}
+      extra+=(--model-rejected "$rejected")
+      [ "$rejected" = dropped ] || { label+=", rejected pixels as $rejected"; key+="-r$rejected"; }
     else
       # "DEPTH@W": the depth source with the mesh's weight threshold at W (--min-weight),
       # the fair baseline for confidence weights (up to 2 a pixel).

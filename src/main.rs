@@ -451,6 +451,14 @@ struct FusionArgs {
     /// uniform one does and the confidence only redistributes it, capped at 2).
     #[arg(long, value_enum, default_value = "confidence")]
     model_weight: anygs2mesh::model::FuseWeight,
+    /// `--depth model`: the pixels under `--min-confidence` are `dropped`, or
+    /// `discounted` (gated fusion): they still count in the voxel weights the mesh's
+    /// threshold reads, but the surface's distances come from the kept pixels, which also
+    /// carve free space in front of them, and the rejected ones only at a tenth of their
+    /// weight (a floater a kept view saw through is emptied, a surface only rejected
+    /// pixels saw stays; CPU fusion only, three volumes' memory).
+    #[arg(long, value_enum, default_value = "dropped")]
+    model_rejected: anygs2mesh::model::RejectedPixels,
     /// `--depth consistent`: pixels no previous view could see (outside their images, or
     /// more than 5 % behind the surface they saw) are kept (`keep`: surfaces seen for the
     /// first time need no confirmation; chosen on the fitted training and validation
@@ -691,6 +699,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         check: f.model_check,
         agreement: f.model_agreement,
         weight: f.model_weight,
+        rejected: f.model_rejected,
     };
     cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
     if let anygs2mesh::depth::DepthMode::Consistent(c) = &mut cfg.depth {

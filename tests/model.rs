@@ -497,6 +497,66 @@ fn through_a_reconstructor_the_confidence_weighs_the_fused_pixels() {
 }
 
 #[test]
+fn through_a_reconstructor_gated_fusion_with_every_pixel_rejected_is_the_uncut_volume() {
+    // `--model-rejected discounted` with a cut no pixel passes: every pixel is rejected, so
+    // the distances are the rejected pixels' alone (their tenth of the weight cancels out
+    // of the running average) and the weights are every pixel's: the volume fusing every
+    // pixel (no cut, the same relative weights) gives, to rounding.
+    use anygs2mesh::model::{FuseRule, FuseWeight, ModelCheck, RejectedPixels};
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    let rule = |min_confidence, rejected| FuseRule {
+        min_confidence,
+        rejected,
+        weight: FuseWeight::Relative,
+        check: ModelCheck::ConsistentKeepUnseen,
+        ..FuseRule::default()
+    };
+    let mut gated = micro_session_rule(dir.path(), &s, &cams, rule(1.0, RejectedPixels::Discounted));
+    let mut uncut = micro_session_rule(dir.path(), &s, &cams, rule(0.0, RejectedPixels::Dropped));
+    let mut dropped = micro_session_rule(dir.path(), &s, &cams, rule(1.0, RejectedPixels::Dropped));
+    for i in 0..3 {
+        gated.push_view(frame(i)).unwrap();
+        uncut.push_view(frame(i)).unwrap();
+        assert_eq!(gated.last_fused_depth(), uncut.last_fused_depth(), "view {i}");
+        assert!(dropped.push_view(frame(i)).is_err() || dropped.last_fused_depth().iter().all(|&d| d == 0.0), "view {i}: a pixel passed the cut");
+    }
+    let (a, b) = (gated.tsdf().unwrap().clone(), uncut.tsdf().unwrap());
+    assert!(a.block_count() > 10);
+    assert_eq!(a.block_keys(), b.block_keys());
+    let trunc = a.config().truncation;
+    for k in a.block_keys() {
+        let (x, y) = (a.block(k).unwrap(), b.block(k).unwrap());
+        assert_eq!(x.weight, y.weight, "block {k}");
+        for i in 0..512 {
+            assert!((x.sdf[i] - y.sdf[i]).abs() <= 1e-5 * trunc, "block {k} voxel {i}: {} vs {}", x.sdf[i], y.sdf[i]);
+        }
+    }
+    let (m, n) = (gated.mesh().triangles.len(), uncut.mesh().triangles.len());
+    assert!(m > 100 && m.abs_diff(n) * 100 <= n, "{m} vs {n} triangles");
+}
+
+#[test]
+fn gated_fusion_is_refused_on_the_gpu_before_anything_runs() {
+    use anygs2mesh::model::{FuseRule, RejectedPixels};
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 1]);
+    let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(&s, &cams);
+    let fuse = FuseRule { rejected: RejectedPixels::Discounted, ..FuseRule::default() };
+    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
+        weights: anygs2mesh::model::default_weights(),
+        device: Default::default(),
+        ablation: Default::default(),
+        fuse,
+    });
+    cfg.device = anygs2mesh::gpu::ComputeDevice::Wgpu;
+    let e = anygs2mesh::stream::Reconstructor::new(cfg).err().expect("refused").to_string();
+    assert!(e.contains("--model-rejected discounted") && e.contains("CPU only"), "{e}");
+}
+
+#[test]
 fn the_consistent_check_filters_the_network_output_against_the_previous_views_output() {
     // A session with `--model-check consistent` fuses exactly what the consistency filter
     // makes of the unchecked session's fused depth, view by view (its history holds the

@@ -1,6 +1,7 @@
 //! Fusion: a persistent sparse block TSDF, incremental marching cubes over dirty blocks,
 //! and the triangle mesh with its readers and writers.
 
+pub mod gated;
 mod mc_table;
 mod mesh;
 mod mesher;

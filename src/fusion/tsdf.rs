@@ -267,6 +267,94 @@ impl Tsdf {
     pub fn integrate_weighted(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
         check_weights(camera, depth, weight)?;
         let view = self.prepare_view(camera, depth, color)?;
+        Ok(self.integrate_prepared(&view, camera, depth, weight, color))
+    }
+
+    /// [`Tsdf::integrate_weighted`] that also carves free space: every allocated block the
+    /// camera's frustum reaches (up to `depth_max`) is integrated, not only the blocks
+    /// within the truncation band of this view's samples, so a voxel in front of the
+    /// observed surface gets `+truncation` (free) wherever its block already exists
+    /// (voxblox's voxel carving, restricted to allocated blocks: free space allocates
+    /// nothing). Fails without changing the volume as [`Tsdf::integrate_weighted`] does.
+    pub fn integrate_carving(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
+        check_weights(camera, depth, weight)?;
+        let mut view = self.prepare_view(camera, depth, color)?;
+        let mut slots: Vec<u32> = view.slots.iter().copied().chain(self.frustum_slots(camera)).collect();
+        slots.sort_unstable();
+        slots.dedup();
+        view.touched = slots.iter().map(|&s| self.keys[s as usize]).collect();
+        view.slots = slots;
+        Ok(self.integrate_prepared(&view, camera, depth, weight, color))
+    }
+
+    /// Slots of the allocated blocks whose box may project into `camera`'s image within
+    /// its depth range (conservative: the bounding box of the projected corners; a block
+    /// straddling the camera plane counts).
+    fn frustum_slots(&self, camera: &Camera) -> Vec<u32> {
+        let cfg = &self.config;
+        let (w, h) = (camera.width as f32, camera.height as f32);
+        let side = (BLOCK as f32) * cfg.voxel_size;
+        self.keys
+            .par_iter()
+            .enumerate()
+            .filter_map(|(slot, key)| {
+                let q0 = key.as_vec3() * side;
+                let (mut zmin, mut zmax) = (f32::INFINITY, f32::NEG_INFINITY);
+                let (mut umin, mut umax, mut vmin, mut vmax) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
+                let mut behind = false;
+                for c in 0..8 {
+                    let corner = q0 + Vec3::new((c & 1) as f32, ((c >> 1) & 1) as f32, ((c >> 2) & 1) as f32) * side;
+                    let p = camera.to_camera(cfg.space.to_world(corner));
+                    zmin = zmin.min(p.z);
+                    zmax = zmax.max(p.z);
+                    if p.z <= 1e-6 {
+                        behind = true;
+                        continue;
+                    }
+                    let (u, v) = (camera.fx * p.x / p.z + camera.cx, camera.fy * p.y / p.z + camera.cy);
+                    (umin, umax, vmin, vmax) = (umin.min(u), umax.max(u), vmin.min(v), vmax.max(v));
+                }
+                let in_range = zmax > cfg.depth_min.max(1e-6) && zmin <= cfg.depth_max;
+                let on_image = behind || (umax >= 0.0 && umin < w && vmax >= 0.0 && vmin < h);
+                (in_range && on_image).then_some(slot as u32)
+            })
+            .collect()
+    }
+
+    /// Allocates empty blocks at `keys` where none is (a volume mirroring another's
+    /// layout). Fails past the block budget without changing anything.
+    pub fn allocate(&mut self, keys: &[BlockKey]) -> Result<()> {
+        let new: Vec<BlockKey> = keys.iter().filter(|k| !self.index.contains_key(k)).copied().collect();
+        if self.blocks.len() + new.len() > self.config.max_blocks {
+            let budget = self.config.max_blocks;
+            return Err(Error::BlockBudget {
+                needed: self.blocks.len() + new.len(),
+                budget,
+                budget_mib: (budget * VoxelBlock::BYTES) as f64 / (1 << 20) as f64,
+            });
+        }
+        for k in new {
+            if self.index.contains_key(&k) {
+                continue;
+            }
+            self.index.insert(k, self.blocks.len() as u32);
+            self.keys.push(k);
+            self.blocks.push(VoxelBlock::new());
+        }
+        self.generation = next_generation();
+        Ok(())
+    }
+
+    /// The block at `key`, allocated (empty) if absent, for writing. Fails past the block
+    /// budget without changing anything.
+    pub fn block_mut_or_insert(&mut self, key: BlockKey) -> Result<&mut VoxelBlock> {
+        self.allocate(&[key])?;
+        let slot = self.index[&key];
+        Ok(self.block_in_slot_mut(slot))
+    }
+
+    /// Integrates the blocks of a prepared view (allocated, their slots in `view`).
+    fn integrate_prepared(&mut self, view: &PreparedView, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> IntegrationReport {
         let cfg = self.config;
         // Disjoint mutable access to the touched blocks.
         let mut mark = vec![false; self.blocks.len()];
@@ -283,7 +371,7 @@ impl Tsdf {
                 (key, n, m)
             })
             .collect();
-        Ok(self.finish_view(&view, results))
+        self.finish_view(view, results)
     }
 
     /// The first half of [`Tsdf::integrate`]: checks the sizes, finds the blocks the view
@@ -968,6 +1056,41 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn carving_empties_existing_voxels_in_front_of_the_surface_and_allocates_nothing() {
+        // A patch at z = 1 makes its blocks; a later view of a wall at z = 3 sees through
+        // it. Plain integration leaves the patch (outside the wall's band); carving moves
+        // its voxels towards free space. Everywhere else the two agree bit for bit.
+        let c = cam();
+        let patch = vec![1.0f32; 32 * 32];
+        let wall = vec![3.0f32; 32 * 32];
+        let mut plain = Tsdf::new(small(1 << 16, GridSpace::Uniform)).unwrap();
+        plain.integrate(&c, &patch, None).unwrap();
+        let mut carved = plain.clone();
+        let patch_keys = plain.block_keys();
+        let a = plain.integrate(&c, &wall, None).unwrap();
+        let b = carved.integrate_carving(&c, &wall, None, None).unwrap();
+        assert_eq!(plain.block_keys(), carved.block_keys(), "carving allocated blocks");
+        assert!(b.voxels_updated > a.voxels_updated && b.dirty.len() > a.dirty.len());
+        let (g, _) = Tsdf::split((Vec3::new(0.0, 0.0, 1.0) / 0.05).floor().as_ivec3());
+        let mut moved = 0;
+        for k in plain.block_keys() {
+            let (p, q) = (plain.block(k).unwrap(), carved.block(k).unwrap());
+            if !patch_keys.contains(&k) || k.z > g.z + 1 {
+                assert_eq!((p.sdf, p.weight), (q.sdf, q.weight), "block {k} away from the patch changed");
+                continue;
+            }
+            for i in 0..BLOCK_VOXELS {
+                if p.weight[i] > 0.0 && q.weight[i] > p.weight[i] {
+                    // One more observation, at +truncation (free).
+                    assert!((q.sdf[i] - (p.sdf[i] + 0.2) * 0.5).abs() < 1e-5, "block {k} voxel {i}: {} -> {}", p.sdf[i], q.sdf[i]);
+                    moved += 1;
+                }
+            }
+        }
+        assert!(moved > 1000, "{moved} patch voxels carved");
     }
 
     #[test]

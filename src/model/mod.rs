@@ -182,6 +182,20 @@ pub enum FuseWeight {
     Relative,
 }
 
+/// What fusion does with the pixels under the confidence cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+pub enum RejectedPixels {
+    /// They are not fused (depth 0).
+    #[default]
+    Dropped,
+    /// Gated fusion ([`crate::fusion::gated`]): every pixel counts in the weights the
+    /// mesh's threshold reads; the signed distances come from the kept pixels, which also
+    /// carve free space in front of them, and from the rejected ones at a tenth of their
+    /// weight (so they decide only where no kept pixel reached). CPU fusion only; three
+    /// volumes' memory.
+    Discounted,
+}
+
 /// The most a pixel counts under [`FuseWeight::Relative`] (twice the view's mean).
 pub const RELATIVE_WEIGHT_CAP: f32 = 2.0;
 
@@ -200,6 +214,9 @@ pub struct FuseRule {
     /// How much each kept pixel counts in fusion.
     #[serde(default)]
     pub weight: FuseWeight,
+    /// What becomes of the pixels under `min_confidence`.
+    #[serde(default)]
+    pub rejected: RejectedPixels,
 }
 
 impl Default for FuseRule {
@@ -213,7 +230,14 @@ impl Default for FuseRule {
     /// scale (about 2 per view against the mesh's weight threshold), not the confidence:
     /// without SHDR, and `consistent --min-weight 1.5`, it is the same.
     fn default() -> Self {
-        FuseRule { depth: FusedDepth::Prior, min_confidence: 0.3, check: ModelCheck::Consistent, agreement: AGREEMENT, weight: FuseWeight::Confidence }
+        FuseRule {
+            depth: FusedDepth::Prior,
+            min_confidence: 0.3,
+            check: ModelCheck::Consistent,
+            agreement: AGREEMENT,
+            weight: FuseWeight::Confidence,
+            rejected: RejectedPixels::Dropped,
+        }
     }
 }
 
@@ -284,6 +308,9 @@ pub struct FusedView {
     pub depth: Vec<f32>,
     /// `H x W` integration weights (`None`: 1 per fused pixel), see [`fusion_weights`].
     pub weight: Option<Vec<f32>>,
+    /// Under [`RejectedPixels::Discounted`]: the depth before the confidence cut (every
+    /// positive finite pixel of the chosen depth) and its weights.
+    pub uncut: Option<(Vec<f32>, Option<Vec<f32>>)>,
 }
 
 /// The network inside a reconstruction session.
@@ -347,7 +374,12 @@ impl DepthModel {
         let confidence = util::try_to_vec(pred.confidence)?;
         let depth = fusion_depth_at(&fused, &confidence, self.fuse.min_confidence);
         let weight = fusion_weights(self.fuse.weight, &depth, &confidence);
-        Ok(FusedView { depth, weight })
+        let uncut = (self.fuse.rejected == RejectedPixels::Discounted).then(|| {
+            let all = fusion_depth_at(&fused, &confidence, f32::NEG_INFINITY);
+            let w = fusion_weights(self.fuse.weight, &all, &confidence);
+            (all, w)
+        });
+        Ok(FusedView { depth, weight, uncut })
     }
 
     /// KV-cache memory, per layer.

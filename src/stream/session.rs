@@ -268,6 +268,9 @@ pub struct Reconstructor {
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
     /// The previous views' renders, for `--depth photometric`.
     photometric: Option<crate::depth::photometric::PhotometricRefiner>,
+    /// Under `--model-rejected discounted`: the volumes of every pixel and of the kept ones,
+    /// whose gate `tsdf` holds ([`crate::fusion::gated`]).
+    gated: Option<crate::fusion::gated::GatedFusion>,
     /// Which block meshes the last `push_view` (or reset) may have changed.
     remeshed: Remeshed,
     /// For [`RegionGrowth::FromViews`]: the box of what the views so far see near their
@@ -338,6 +341,17 @@ impl Reconstructor {
             DepthMode::Consistent(c) => c.photometric.map(crate::depth::photometric::PhotometricRefiner::new),
             _ => None,
         };
+        let gated = match &config.depth {
+            DepthMode::Model(m) if m.fuse.rejected == crate::model::RejectedPixels::Discounted => {
+                if config.device != crate::gpu::ComputeDevice::Cpu {
+                    return Err(Error::Config(
+                        "--model-rejected discounted: gated fusion runs on the CPU only (use --device cpu, or --model-rejected dropped)".into(),
+                    ));
+                }
+                Some(crate::fusion::gated::GatedFusion::new(config.tsdf)?)
+            }
+            _ => None,
+        };
         let renderer = crate::gpu::SceneRenderer::new(config.device)?;
         let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
@@ -352,6 +366,7 @@ impl Reconstructor {
             last_depth: vec![],
             consistency,
             photometric,
+            gated,
             remeshed: Remeshed::All,
             seen: None,
             first_half_side,
@@ -388,6 +403,9 @@ impl Reconstructor {
         }
         if let Some(p) = self.photometric.as_mut() {
             p.clear();
+        }
+        if let Some(g) = self.gated.as_mut() {
+            g.clear();
         }
         Ok(())
     }
@@ -458,7 +476,9 @@ impl Reconstructor {
             self.grow_region(&frame.camera, &priors);
         }
         let t1 = Instant::now();
-        // The depth to fuse and, from the network, per-pixel weights (`None`: 1 each).
+        // The depth to fuse and, from the network, per-pixel weights (`None`: 1 each);
+        // under gated fusion also every pixel's depth and weights.
+        let mut all_pixels: Option<(Vec<f32>, Option<Vec<f32>>)> = None;
         let (depth, weight) = match (&self.config.depth, self.consistency.as_mut()) {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median(), self.photometric.as_mut()) {
                 (_, _, Some(sweep)) => {
@@ -474,18 +494,45 @@ impl Reconstructor {
                 Some(d) => (d, None),
                 None => {
                     let v = self.model_depth(frame.sequence, &frame.camera, &priors)?;
-                    // (A pixel the check drops gets depth 0: its weight no longer matters.)
-                    let d = match self.consistency.as_mut() {
-                        Some(filter) => filter.filter(&frame.camera, &v.depth),
-                        None => v.depth,
-                    };
-                    (d, v.weight)
+                    match (v.uncut, self.gated.is_some()) {
+                        (Some((all, all_weight)), true) => {
+                            // The check runs on (and remembers) every pixel; the kept ones
+                            // are those of them above the cut.
+                            let all = match self.consistency.as_mut() {
+                                Some(filter) => filter.filter(&frame.camera, &all),
+                                None => all,
+                            };
+                            let kept = all.iter().zip(&v.depth).map(|(&a, &k)| if k > 0.0 { a } else { 0.0 }).collect();
+                            all_pixels = Some((all, all_weight));
+                            (kept, v.weight)
+                        }
+                        _ => {
+                            // (A pixel the check drops gets depth 0: its weight no longer matters.)
+                            let d = match self.consistency.as_mut() {
+                                Some(filter) => filter.filter(&frame.camera, &v.depth),
+                                None => v.depth,
+                            };
+                            (d, v.weight)
+                        }
+                    }
                 }
             },
         };
-        let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t2 = Instant::now();
-        let ir = self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?;
+        let (ir, depth) = match (self.gated.as_mut(), all_pixels) {
+            (Some(g), Some((all, all_weight))) => {
+                let view = crate::fusion::gated::GatedView {
+                    all: &all,
+                    all_weight: all_weight.as_deref(),
+                    kept: &depth,
+                    kept_weight: weight.as_deref(),
+                    color: Some(&priors.rgb),
+                };
+                (g.integrate(&mut self.tsdf, &frame.camera, &view)?, all)
+            }
+            _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?, depth),
+        };
+        let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
@@ -549,7 +596,16 @@ impl Reconstructor {
             self.growth_stopped = true;
             return;
         }
-        match self.tsdf.regrid(space) {
+        // Gated fusion: its two volumes first (together or not at all), then the gate.
+        if let Some(g) = self.gated.as_mut()
+            && let Err(e) = g.regrid(space)
+        {
+            tracing::warn!("the region of interest stays at half side {half:.4} (it would grow to {new_half:.4}): {e}");
+            self.growth_stopped = true;
+            return;
+        }
+        let regridded = self.tsdf.regrid(space).and_then(|()| self.gated.as_ref().map_or(Ok(()), |g| g.rebuild(&mut self.tsdf)));
+        match regridded {
             Ok(()) => {
                 self.config.tsdf.space = space;
                 let from = Box::new(match &self.config.roi.source {
