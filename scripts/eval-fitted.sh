@@ -7,7 +7,7 @@
 # only computes what is missing (delete $OUT/eval/*/eval-net-* to redo).
 #   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
-# rows, DEPTH@W meshing with --min-weight W)
+# rows, DEPTH@W meshing with --min-weight W, DEPTH[@W]+carve with --free-space carve)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -72,11 +72,15 @@ for d in "$OUT"/"$SPLIT"/*/; do
       [ "$rejected" = dropped ] || { label+=", rejected pixels as $rejected"; key+="-r$rejected"; }
     else
       # "DEPTH@W": the depth source with the mesh's weight threshold at W (--min-weight),
-      # the fair baseline for confidence weights (up to 2 a pixel).
+      # the fair baseline for confidence weights (up to 2 a pixel); a "+carve" suffix
+      # fuses with --free-space carve.
+      carve=
+      case $depth in *+carve) depth=${depth%+carve}; carve=1 ;; esac
       case $depth in
         *@*) label="$depth (--min-weight ${depth#*@})"; key="${depth%@*}-mw${depth#*@}"; extra=(--depth "${depth%@*}" --min-weight "${depth#*@}") ;;
         *) label=$depth; key=$depth; extra=(--depth "$depth") ;;
       esac
+      [ -z "$carve" ] || { label+=", free space carved"; key+="-carve"; extra+=(--free-space carve); }
     fi
     m="$d/eval-$key.ply"; s="$d/eval-$key.json"
     if [ ! -f "$s" ]; then

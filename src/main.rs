@@ -497,6 +497,11 @@ struct FusionArgs {
     /// Read depth at the nearest pixel instead of bilinearly.
     #[arg(long)]
     nearest_depth: bool,
+    /// Which voxels a view updates: those near what it sees (`band`), or also every
+    /// existing voxel in front of it within its frustum (`carve`: a view that sees through
+    /// a floater empties it; a pass over the frustum's blocks per view).
+    #[arg(long, value_enum, default_value = "band")]
+    free_space: anygs2mesh::fusion::FreeSpace,
     /// When a new scene version arrives mid-stream (a live trainer): keep what was
     /// integrated, or reset the volume and mesh.
     #[arg(long, value_enum, default_value = "keep")]
@@ -689,6 +694,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
     if f.nearest_depth {
         cfg.tsdf.sampling = DepthSampling::Nearest;
     }
+    cfg.free_space = f.free_space;
     cfg.scene_update = match f.scene_update {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,

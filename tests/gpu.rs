@@ -9,7 +9,7 @@
 mod common;
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
-use anygs2mesh::fusion::{GridSpace, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
+use anygs2mesh::fusion::{FreeSpace, GridSpace, IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};
 use anygs2mesh::gpu::{GpuContext, GpuIntegrator, GpuRasterizer};
 use anygs2mesh::render::{GaussianDepth, RenderOutput, RenderSettings, render};
 use anygs2mesh::scene::{GaussianScene, LoadOptions, load_scene};
@@ -173,13 +173,29 @@ fn integrate_both_weighted(
     colors: &[Vec<f32>],
     mid: impl Fn(&mut Tsdf, &mut Tsdf, usize),
 ) -> (Tsdf, Tsdf) {
+    integrate_both_as(cfg, cams, depths, weights, colors, FreeSpace::Band, mid)
+}
+
+/// [`integrate_both_weighted`] with the voxels a view updates chosen by `free_space`.
+fn integrate_both_as(
+    cfg: TsdfConfig,
+    cams: &[Camera],
+    depths: &[Vec<f32>],
+    weights: Option<&[Vec<f32>]>,
+    colors: &[Vec<f32>],
+    free_space: FreeSpace,
+    mid: impl Fn(&mut Tsdf, &mut Tsdf, usize),
+) -> (Tsdf, Tsdf) {
     let mut integrator = GpuIntegrator::new(gpu()).unwrap();
     let (mut cpu, mut gpu_t) = (Tsdf::new(cfg).unwrap(), Tsdf::new(cfg).unwrap());
     for (i, cam) in cams.iter().enumerate() {
         mid(&mut cpu, &mut gpu_t, i);
         let w = weights.map(|w| w[i].as_slice());
-        let a = cpu.integrate_weighted(cam, &depths[i], w, Some(&colors[i])).unwrap();
-        let b = integrator.integrate_weighted(&mut gpu_t, cam, &depths[i], w, Some(&colors[i])).unwrap();
+        let a = match free_space {
+            FreeSpace::Band => cpu.integrate_weighted(cam, &depths[i], w, Some(&colors[i])).unwrap(),
+            FreeSpace::Carve => cpu.integrate_carving(cam, &depths[i], w, Some(&colors[i])).unwrap(),
+        };
+        let b = integrator.integrate_view(&mut gpu_t, cam, &depths[i], w, Some(&colors[i]), free_space).unwrap();
         assert_eq!((a.blocks_touched, a.blocks_allocated), (b.blocks_touched, b.blocks_allocated), "view {i}");
         let rel = (a.voxels_updated as f64 - b.voxels_updated as f64).abs() / a.voxels_updated.max(1) as f64;
         assert!(a.voxels_updated > 1000 && rel < 1e-4, "view {i}: voxel updates {} vs {}", a.voxels_updated, b.voxels_updated);
@@ -266,6 +282,28 @@ fn weighted_tsdf_integration_matches_the_cpu() {
     let k = cpu.block_keys()[cpu.block_keys().len() / 2];
     let (a, b) = (cpu.block(k).unwrap(), plain.block(k).unwrap());
     assert!((0..512).any(|i| a.weight[i] != b.weight[i]), "the weights changed nothing in block {k}");
+}
+
+#[test]
+fn carving_integration_matches_the_cpu_and_carves() {
+    // A floater patch in front of the sample's objects in the first view; the later views
+    // see through it. Carving on the GPU gives the CPU's voxels, and differs from the band.
+    let scene = sample_scene().splats(&SplatParams { count: 20_000, ..Default::default() });
+    let (cams, mut depths, colors) = views(&scene, 4);
+    let (w, h) = (cams[0].width as usize, cams[0].height as usize);
+    let near = depths[0].iter().copied().filter(|&d| d > 0.0).fold(f32::INFINITY, f32::min);
+    for y in h / 3..h / 2 {
+        for x in w / 3..w / 2 {
+            depths[0][y * w + x] = 0.6 * near;
+        }
+    }
+    let cfg = TsdfConfig::for_extent(4.0, 10.0);
+    let (carved, _) = integrate_both_as(cfg, &cams, &depths, None, &colors, FreeSpace::Carve, |_, _, _| {});
+    let (band, _) = integrate_both(cfg, &cams, &depths, &colors, |_, _, _| {});
+    assert_eq!(carved.block_keys(), band.block_keys(), "carving allocates nothing");
+    let changed: usize =
+        band.block_keys().iter().map(|&k| (0..512).filter(|&i| carved.block(k).unwrap().weight[i] != band.block(k).unwrap().weight[i]).count()).sum();
+    assert!(changed > 1000, "carving changed only {changed} voxels");
 }
 
 #[test]

@@ -41,6 +41,21 @@ pub enum DepthSampling {
     Bilinear,
 }
 
+/// Which voxels a view updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum FreeSpace {
+    /// The voxels of the blocks within the truncation band of the view's samples (as
+    /// voxblox without voxel carving and Open3D do): a view changes nothing far in front
+    /// of what it sees.
+    #[default]
+    Band,
+    /// Also every allocated block in the view's frustum: voxels in front of the observed
+    /// surface move towards free space, so a view that sees through a floater empties it
+    /// ([`Tsdf::integrate_carving`], on the GPU too). Costs a pass over the frustum's
+    /// blocks per view.
+    Carve,
+}
+
 /// TSDF parameters, in scene units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TsdfConfig {
@@ -279,12 +294,19 @@ impl Tsdf {
     pub fn integrate_carving(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
         check_weights(camera, depth, weight)?;
         let mut view = self.prepare_view(camera, depth, color)?;
+        self.add_frustum_blocks(&mut view, camera);
+        Ok(self.integrate_prepared(&view, camera, depth, weight, color))
+    }
+
+    /// Adds to a prepared view every allocated block `camera`'s frustum may reach (what
+    /// [`FreeSpace::Carve`] integrates; on any device). Keeps `touched` and `slots` in
+    /// step, ordered by slot.
+    pub fn add_frustum_blocks(&self, view: &mut PreparedView, camera: &Camera) {
         let mut slots: Vec<u32> = view.slots.iter().copied().chain(self.frustum_slots(camera)).collect();
         slots.sort_unstable();
         slots.dedup();
         view.touched = slots.iter().map(|&s| self.keys[s as usize]).collect();
         view.slots = slots;
-        Ok(self.integrate_prepared(&view, camera, depth, weight, color))
     }
 
     /// Slots of the allocated blocks whose box may project into `camera`'s image within

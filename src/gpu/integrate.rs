@@ -134,9 +134,27 @@ impl GpuIntegrator {
         weight: Option<&[f32]>,
         color: Option<&[f32]>,
     ) -> Result<IntegrationReport> {
+        self.integrate_view(tsdf, camera, depth, weight, color, crate::fusion::FreeSpace::Band)
+    }
+
+    /// [`GpuIntegrator::integrate_weighted`] that, with [`crate::fusion::FreeSpace::Carve`],
+    /// also carves every allocated block in the frustum, as [`Tsdf::integrate_carving`]
+    /// does on the CPU.
+    pub fn integrate_view(
+        &mut self,
+        tsdf: &mut Tsdf,
+        camera: &Camera,
+        depth: &[f32],
+        weight: Option<&[f32]>,
+        color: Option<&[f32]>,
+        free_space: crate::fusion::FreeSpace,
+    ) -> Result<IntegrationReport> {
         crate::fusion::check_weights(camera, depth, weight)?;
         let in_sync = self.synced == Some(tsdf.generation()) && self.mirrored <= tsdf.block_count();
-        let view = tsdf.prepare_view(camera, depth, color)?;
+        let mut view = tsdf.prepare_view(camera, depth, color)?;
+        if free_space == crate::fusion::FreeSpace::Carve {
+            tsdf.add_frustum_blocks(&mut view, camera);
+        }
         // From here on the pool no longer matches until the write-back below completes.
         self.synced = None;
         self.mirror(tsdf, in_sync)?;

@@ -90,10 +90,19 @@ impl VolumeIntegrator {
 
     /// Integrates one view with optional per-pixel weights (see [`Tsdf::integrate_weighted`]:
     /// same checks, same report; `None` is [`Tsdf::integrate`]).
-    pub fn integrate(&mut self, tsdf: &mut Tsdf, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
-        match self {
-            VolumeIntegrator::Cpu => tsdf.integrate_weighted(camera, depth, weight, color),
-            VolumeIntegrator::Wgpu(g) => g.0.integrate_weighted(tsdf, camera, depth, weight, color),
+    pub fn integrate(
+        &mut self,
+        tsdf: &mut Tsdf,
+        camera: &Camera,
+        depth: &[f32],
+        weight: Option<&[f32]>,
+        color: Option<&[f32]>,
+        free_space: crate::fusion::FreeSpace,
+    ) -> Result<IntegrationReport> {
+        match (self, free_space) {
+            (VolumeIntegrator::Cpu, crate::fusion::FreeSpace::Band) => tsdf.integrate_weighted(camera, depth, weight, color),
+            (VolumeIntegrator::Cpu, crate::fusion::FreeSpace::Carve) => tsdf.integrate_carving(camera, depth, weight, color),
+            (VolumeIntegrator::Wgpu(g), _) => g.0.integrate_view(tsdf, camera, depth, weight, color, free_space),
         }
     }
 

@@ -82,6 +82,9 @@ pub struct SessionConfig {
     /// Where priors are rendered and views integrated (`--device`); the network's device
     /// is part of [`DepthMode::Model`].
     pub device: crate::gpu::ComputeDevice,
+    /// Whether a view also carves the existing voxels in front of what it sees (CPU
+    /// fusion only).
+    pub free_space: crate::fusion::FreeSpace,
 }
 
 /// Whether a session's region of interest follows the views.
@@ -155,6 +158,7 @@ impl SessionConfig {
             roi,
             background,
             region_growth: RegionGrowth::Fixed,
+            free_space: Default::default(),
         }
     }
 
@@ -530,7 +534,7 @@ impl Reconstructor {
                 };
                 (g.integrate(&mut self.tsdf, &frame.camera, &view)?, all)
             }
-            _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb))?, depth),
+            _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb), self.config.free_space)?, depth),
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t3 = Instant::now();
@@ -665,7 +669,7 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
     };
     format!(
         "{}\nbackground {background}; voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
-         block budget {} ({:.0} MiB)",
+         block budget {} ({:.0} MiB){}",
         cfg.roi.describe(),
         t.voxel_size,
         t.truncation,
@@ -674,7 +678,8 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
         t.max_weight,
         cfg.min_weight,
         t.max_blocks,
-        (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64
+        (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64,
+        if cfg.free_space == crate::fusion::FreeSpace::Carve { "; views carve free space in front of what they see" } else { "" }
     )
 }
 
