@@ -7,7 +7,8 @@
 # only computes what is missing (delete $OUT/eval/*/eval-net-* to redo).
 #   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
-# rows, DEPTH@W meshing with --min-weight W, DEPTH[@W]+carve with --free-space carve)
+# rows, DEPTH@W meshing with --min-weight W; any row with a "+carve" suffix, here or in
+# ROWS, fuses with --free-space carve)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -35,7 +36,8 @@ runs=(${NONLEARNED-median expected consistent photometric} ${BASELINES:-})
 # ROWS="fuse:conf:check[:agreement[:weight[:rejected]]] ..." runs exactly those model rows (full
 # network), e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02
 # prior:0.5:consistent::confidence swept:0.5:consistent-keep-unseen::relative:discounted"
-# (weight: --model-weight, uniform when empty; rejected: --model-rejected, dropped when empty). A row
+# (weight: --model-weight, uniform when empty; rejected: --model-rejected, dropped when empty;
+# a row ending "@W" meshes with --min-weight W, "+carve" after that with --free-space carve). A row
 # "ABLATION/fuse:..." runs the network with that part off (without3d, without-shdr).
 if [ "$WEIGHTS" != none ] && [ -n "${ROWS:-}" ]; then
   for r in $ROWS; do
@@ -58,6 +60,12 @@ for d in "$OUT"/"$SPLIT"/*/; do
   [ -f "$d/scene.ply" ] || continue
   name=$(basename "$d")
   for run in "${runs[@]}"; do
+    # A "+carve" suffix (any row) fuses with --free-space carve.
+    carve=
+    case $run in *+carve) run=${run%+carve}; carve=1 ;; esac
+    # A model row with an "@W" suffix meshes with --min-weight W.
+    mw=
+    case $run in model:*@*) mw=${run##*@}; run=${run%@*} ;; esac
     IFS=: read -r depth w abl fuse conf check agree weight rejected <<< "$run"
     if [ "$depth" = model ]; then
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
@@ -72,16 +80,14 @@ for d in "$OUT"/"$SPLIT"/*/; do
       [ "$rejected" = dropped ] || { label+=", rejected pixels as $rejected"; key+="-r$rejected"; }
     else
       # "DEPTH@W": the depth source with the mesh's weight threshold at W (--min-weight),
-      # the fair baseline for confidence weights (up to 2 a pixel); a "+carve" suffix
-      # fuses with --free-space carve.
-      carve=
-      case $depth in *+carve) depth=${depth%+carve}; carve=1 ;; esac
+      # the fair baseline for confidence weights (up to 2 a pixel).
       case $depth in
         *@*) label="$depth (--min-weight ${depth#*@})"; key="${depth%@*}-mw${depth#*@}"; extra=(--depth "${depth%@*}" --min-weight "${depth#*@}") ;;
         *) label=$depth; key=$depth; extra=(--depth "$depth") ;;
       esac
-      [ -z "$carve" ] || { label+=", free space carved"; key+="-carve"; extra+=(--free-space carve); }
     fi
+    [ -z "$mw" ] || { label+=", --min-weight $mw"; key+="-mw$mw"; extra+=(--min-weight "$mw"); }
+    [ -z "$carve" ] || { label+=", free space carved"; key+="-carve"; extra+=(--free-space carve); }
     m="$d/eval-$key.ply"; s="$d/eval-$key.json"
     if [ ! -f "$s" ]; then
       t0=$(date +%s.%N)
