@@ -69,7 +69,20 @@ fn sample_render_mesh_eval() {
     assert!(v["fscore"].as_f64().unwrap() > 0.8, "{v}");
     // The same with free-space carving: said in the settings line, a mesh as good.
     let m = d.join("carved.obj");
-    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "16", "--resolution", "160x160", "--depth", "expected", "--free-space", "carve", "-o", m.to_str().unwrap()]);
+    let o = ok(&[
+        "mesh",
+        scene.to_str().unwrap(),
+        "--orbit",
+        "16",
+        "--resolution",
+        "160x160",
+        "--depth",
+        "expected",
+        "--free-space",
+        "carve",
+        "-o",
+        m.to_str().unwrap(),
+    ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("views carve free space"), "{err}");
     let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
