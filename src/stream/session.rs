@@ -82,8 +82,7 @@ pub struct SessionConfig {
     /// Where priors are rendered and views integrated (`--device`); the network's device
     /// is part of [`DepthMode::Model`].
     pub device: crate::gpu::ComputeDevice,
-    /// Whether a view also carves the existing voxels in front of what it sees (CPU
-    /// fusion only).
+    /// Whether a view also carves the existing voxels in front of what it sees.
     pub free_space: crate::fusion::FreeSpace,
 }
 
@@ -608,7 +607,15 @@ impl Reconstructor {
             self.growth_stopped = true;
             return;
         }
-        let regridded = self.tsdf.regrid(space).and_then(|()| self.gated.as_ref().map_or(Ok(()), |g| g.rebuild(&mut self.tsdf)));
+        let regridded = match self.gated.as_ref() {
+            // The gate is rebuilt in the new space from the two volumes (the same blocks as
+            // the evidence volume, which fit the budget).
+            Some(g) => {
+                let cfg = TsdfConfig { space, ..*self.tsdf.config() };
+                Tsdf::new(cfg).and_then(|mut merged| g.rebuild(&mut merged).map(|()| self.tsdf = merged))
+            }
+            None => self.tsdf.regrid(space),
+        };
         match regridded {
             Ok(()) => {
                 self.config.tsdf.space = space;
