@@ -72,6 +72,12 @@ fn bench_fusion(c: &mut Criterion) {
         });
         let mut warm = tsdf.clone();
         g.bench_function(BenchmarkId::new("integrate_view_cache_warm", format!("{w}x{h}")), |b| b.iter(|| warm.integrate(&cam, &depth, Some(&rgb)).unwrap()));
+        // `--free-space carve`: the same view also integrating every allocated block in its
+        // frustum (the volume's twelve views around the scene), beside the band.
+        let mut carving = tsdf.clone();
+        g.bench_function(BenchmarkId::new("integrate_view_carving_cache_warm", format!("{w}x{h}")), |b| {
+            b.iter(|| carving.integrate_carving(&cam, &depth, None, Some(&rgb)).unwrap())
+        });
         let mut t2 = tsdf.clone();
         let rep = t2.integrate(&cam, &depth, Some(&rgb)).unwrap();
         g.bench_function(BenchmarkId::new("remesh_dirty_blocks", format!("{w}x{h}")), |b| {
