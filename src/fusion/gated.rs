@@ -92,7 +92,9 @@ impl GatedFusion {
         // rejected pixels together are `all`, so the distance volume (a mirror of the
         // evidence volume's blocks) and the merged one stay within the same budget.
         let mut report = self.evidence.integrate_weighted(camera, view.all, view.all_weight, view.color)?;
-        let keys = self.evidence.block_keys();
+        // New blocks take the last slots ([`Tsdf::prepare_view`]): only those are mirrored.
+        let n = self.evidence.block_count();
+        let keys: Vec<BlockKey> = (n - report.blocks_allocated..n).map(|s| self.evidence.block_in_slot(s as u32).0).collect();
         self.distance.allocate(&keys)?;
         merged.allocate(&keys)?;
         let kept = self.distance.integrate_carving(camera, view.kept, view.kept_weight, None)?;
