@@ -8,7 +8,9 @@
 #   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
 # rows, DEPTH@W meshing with --min-weight W; any row with a "+carve" suffix, here or in
-# ROWS, fuses with --free-space carve)
+# ROWS, fuses with --free-space carve; SPLAT=mesh2splat meshes each scene's mesh-to-splat
+# version, mesh2splat.ply beside scene.ply: the same object and cameras as surface disks,
+# cached under eval-m2s-*)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
 # INIT_WEIGHTS: the untrained initialisation of the same config (`weights init`).
 set -euo pipefail
@@ -57,7 +59,9 @@ rows=()
 SPLIT=${SPLIT:-eval}
 for d in "$OUT"/"$SPLIT"/*/; do
   d=${d%/}
-  [ -f "$d/scene.ply" ] || continue
+  splat=$d/${SPLAT:-scene}.ply
+  [ -f "$splat" ] || continue
+  prefix=; [ "${SPLAT:-scene}" = scene ] || prefix="m2s-"
   name=$(basename "$d")
   for run in "${runs[@]}"; do
     # A "+carve" suffix (any row) fuses with --free-space carve.
@@ -88,11 +92,11 @@ for d in "$OUT"/"$SPLIT"/*/; do
     fi
     [ -z "$mw" ] || { label+=", --min-weight $mw"; key+="-mw$mw"; extra+=(--min-weight "$mw"); }
     [ -z "$carve" ] || { label+=", free space carved"; key+="-carve"; extra+=(--free-space carve); }
-    m="$d/eval-$key.ply"; s="$d/eval-$key.json"
+    m="$d/eval-$prefix$key.ply"; s="$d/eval-$prefix$key.json"
     if [ ! -f "$s" ]; then
       t0=$(date +%s.%N)
-      "$BIN" mesh "$d/scene.ply" --cameras "$d/cameras.json" "${extra[@]}" "${MESH_OPTS[@]}" -o "$m" > "$d/eval-$key.log" 2>&1 \
-        || { echo "mesh $name $label failed: see $d/eval-$key.log" >&2; exit 1; }
+      "$BIN" mesh "$splat" --cameras "$d/cameras.json" "${extra[@]}" "${MESH_OPTS[@]}" -o "$m" > "$d/eval-$prefix$key.log" 2>&1 \
+        || { echo "mesh $name $label failed: see $d/eval-$prefix$key.log" >&2; exit 1; }
       t1=$(date +%s.%N)
       views=$(python3 -c "import json; print(len(json.load(open('$d/cameras.json'))))" 2>/dev/null || echo 64)
       a=$("$BIN" eval "$m" --gt "$d/gt.obj" --crop-to-gt 0.05 --thresholds 0.005,0.01 --samples 100000 --json 2>/dev/null)

@@ -304,6 +304,14 @@ fn carving_integration_matches_the_cpu_and_carves() {
     let changed: usize =
         band.block_keys().iter().map(|&k| (0..512).filter(|&i| carved.block(k).unwrap().weight[i] != band.block(k).unwrap().weight[i]).count()).sum();
     assert!(changed > 1000, "carving changed only {changed} voxels");
+    // With a mesh weight bound (weight-only updates above it leave a block clean) the GPU
+    // reports the CPU's dirty blocks (checked view by view inside), and the voxels are
+    // those of the unbounded volume.
+    let (bounded, _) = integrate_both_as(TsdfConfig { mesh_weight_bound: 1.0, ..cfg }, &cams, &depths, None, &colors, FreeSpace::Carve, |_, _, _| {});
+    for k in carved.block_keys() {
+        let (p, q) = (carved.block(k).unwrap(), bounded.block(k).unwrap());
+        assert!(p.sdf == q.sdf && p.weight == q.weight && p.rgbw == q.rgbw, "block {k}: the bound changed voxels");
+    }
 }
 
 #[test]

@@ -46,6 +46,8 @@ proptest! {
         voxel_div in 48f32..96.0,
         nearest in any::<bool>(),
         contracted in any::<bool>(),
+        carve in any::<bool>(),
+        min_weight in 1f32..3.0,
     ) {
         let v = views();
         let voxel = v.extent / voxel_div;
@@ -60,8 +62,11 @@ proptest! {
             max_blocks: 1 << 20,
             sampling: if nearest { DepthSampling::Nearest } else { DepthSampling::Bilinear },
             space,
+            mesh_weight_bound: min_weight,
         };
-        let ms = MeshSettings::for_truncation(cfg.truncation);
+        // Meshed at `min_weight`, which the volume knows as its bound: updates that only
+        // raise a free voxel's weight above it leave the block clean.
+        let ms = MeshSettings { min_weight, ..MeshSettings::for_truncation(cfg.truncation) };
         let mut tsdf = Tsdf::new(cfg).unwrap();
         let mut inc = IncrementalMesher::new();
         for (step, &i) in order.iter().enumerate() {
@@ -80,7 +85,11 @@ proptest! {
                     }
                 }
             }
-            let rep = tsdf.integrate(&v.cams[i], &depth, Some(&r.rgb)).unwrap();
+            let rep = if carve {
+                tsdf.integrate_carving(&v.cams[i], &depth, None, Some(&r.rgb)).unwrap()
+            } else {
+                tsdf.integrate(&v.cams[i], &depth, Some(&r.rgb)).unwrap()
+            };
             inc.update(&tsdf, &rep.dirty, &ms);
             assert_incremental_equals_full(&inc, &tsdf, &ms);
         }
@@ -115,6 +124,7 @@ fn sphere_meshes_watertight(space: GridSpace, tolerance: f32) {
         max_blocks: 1 << 20,
         sampling: DepthSampling::Bilinear,
         space,
+        mesh_weight_bound: f32::MAX,
     };
     let mut tsdf = Tsdf::new(cfg).unwrap();
     let radius = 0.4f32;

@@ -169,6 +169,7 @@ mod tests {
             max_blocks: 1 << 16,
             sampling: DepthSampling::Nearest,
             space: GridSpace::Uniform,
+            mesh_weight_bound: f32::MAX,
         }
     }
 

@@ -75,6 +75,13 @@ pub struct TsdfConfig {
     /// Where the grid lies in the world (uniform, contracted outside a region of
     /// interest, or cropped to it); sizes above are in grid units.
     pub space: GridSpace,
+    /// The highest weight threshold the volume is meshed with (`MeshSettings::min_weight`;
+    /// a session sets it from its `MinWeight`). An update that leaves a voxel's distance and
+    /// colour exactly as they were (a free-space voxel observed free again) and raises a
+    /// weight already at least this cannot change the mesh, so it does not make the block
+    /// dirty; it still counts in `voxels_updated`. With carving most of the frustum's
+    /// blocks get only such updates. Default `f32::MAX`: every update makes its block dirty.
+    pub mesh_weight_bound: f32,
 }
 
 impl TsdfConfig {
@@ -92,6 +99,7 @@ impl TsdfConfig {
             max_blocks: (4usize << 30) / VoxelBlock::BYTES,
             sampling: DepthSampling::Bilinear,
             space: GridSpace::Uniform,
+            mesh_weight_bound: f32::MAX,
         }
     }
 
@@ -113,6 +121,9 @@ impl TsdfConfig {
         }
         if !(self.depth_max > self.depth_min) {
             return bad("--depth-max", self.depth_max.to_string(), &format!("must be above the near limit {}", self.depth_min));
+        }
+        if !(self.mesh_weight_bound > 0.0) {
+            return bad("--min-weight", self.mesh_weight_bound.to_string(), "the mesh's weight threshold must be above 0");
         }
         if self.max_blocks == 0 {
             return bad("--max-blocks", "0".into(), "at least one block is needed");
@@ -432,14 +443,15 @@ impl Tsdf {
     }
 
     /// The second half of [`Tsdf::integrate`]: the report with the dirty blocks, from each
-    /// touched block's `(key, voxels updated, mask)`, where bit `d` (`d = x | 2y | 4z`,
-    /// `1..8`) of the mask is set when a changed voxel lies at local 0 on the axes of `d`
-    /// (so the backward neighbour `key - d` reads it).
+    /// touched block's `(key, voxels updated, mask)`. Bit 0 of the mask says that a voxel
+    /// changed in a way the mesh may read (see [`TsdfConfig::mesh_weight_bound`]); the
+    /// block is dirty then. Bit `d` (`d = x | 2y | 4z`, `1..8`) is set when such a voxel
+    /// lies at local 0 on the axes of `d` (so the backward neighbour `key - d` reads it).
     pub fn finish_view(&self, view: &PreparedView, results: Vec<(BlockKey, usize, u8)>) -> IntegrationReport {
         let updated = results.iter().map(|r| r.1).sum();
         let mut dirty: Vec<BlockKey> = results
             .par_iter()
-            .filter(|r| r.1 > 0)
+            .filter(|r| r.2 & 1 != 0)
             .flat_map_iter(|&(key, _, neg_mask)| {
                 let backward = (1..8u8)
                     .filter(move |d| neg_mask & (1 << d) != 0)
@@ -753,8 +765,8 @@ impl<'a> ProjectCtx<'a> {
 }
 
 /// Integrates the view into one block. Returns the voxels updated and the mask of
-/// backward neighbour directions `d` (bit `d`, d = x | 2y | 4z) whose cubes read changed
-/// voxels.
+/// [`Tsdf::finish_view`]: bit 0 when a voxel changed as the mesh may see it, bit `d`
+/// (`d = x | 2y | 4z`) for the backward neighbours whose cubes read such a voxel.
 fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (usize, u8) {
     let cam = ctx.cam;
     let cfg = ctx.cfg;
@@ -868,7 +880,10 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
             // with the new sample's share w_p / (w0 + w_p) (saturating).
             let i0 = VoxelBlock::index(0, ly, lz);
             let (sdf_row, weight_row) = (&mut block.sdf[i0..i0 + ROW], &mut block.weight[i0..i0 + ROW]);
-            let mut row_mask = 0u32;
+            // `seen`: the updates the mesh may see. A voxel that was free (+trunc) and is
+            // observed free again keeps its distance bit for bit and gets no colour; only
+            // its weight grows, which the mesh cannot see once it is at the bound.
+            let (mut row_mask, mut seen) = (0u32, 0u32);
             for lx in 0..ROW {
                 let w0 = weight_row[lx];
                 let w1 = (w0 + wp[lx]).min(cfg.max_weight);
@@ -878,6 +893,8 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 sdf_row[lx] = if upd[lx] { s1 } else { s0 };
                 weight_row[lx] = if upd[lx] { w1 } else { w0 };
                 row_mask |= (upd[lx] as u32) << lx;
+                let unseen = !in_band[lx] & (s0 == trunc) & (w0 >= cfg.mesh_weight_bound);
+                seen |= ((upd[lx] & !unseen) as u32) << lx;
             }
             if row_mask == 0 {
                 continue;
@@ -902,10 +919,14 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
                 }
             }
             updated += row_mask.count_ones() as usize;
+            if seen == 0 {
+                continue;
+            }
+            neg_mask |= 1;
             // Every non-empty subset of the axes at local 0, for the row's changed voxels
             // (local x 0 adds the x axis).
             let m_row = (((ly == 0) as u8) << 1) | (((lz == 0) as u8) << 2);
-            for m in [m_row, if row_mask & 1 != 0 { m_row | 1 } else { 0 }] {
+            for m in [m_row, if seen & 1 != 0 { m_row | 1 } else { 0 }] {
                 let mut d = m;
                 while d != 0 {
                     neg_mask |= 1 << d;
@@ -927,7 +948,17 @@ mod tests {
 
     /// Voxel 0.05, truncation 0.2, nearest-pixel depth, depths up to 5.
     fn small(max_blocks: usize, space: GridSpace) -> TsdfConfig {
-        TsdfConfig { voxel_size: 0.05, truncation: 0.2, max_weight: 10.0, depth_min: 0.0, depth_max: 5.0, max_blocks, sampling: DepthSampling::Nearest, space }
+        TsdfConfig {
+            voxel_size: 0.05,
+            truncation: 0.2,
+            max_weight: 10.0,
+            depth_min: 0.0,
+            depth_max: 5.0,
+            max_blocks,
+            sampling: DepthSampling::Nearest,
+            space,
+            mesh_weight_bound: f32::MAX,
+        }
     }
 
     /// The per-voxel update written plainly (one voxel at a time, the definitions of
@@ -1046,6 +1077,7 @@ mod tests {
                 max_blocks: 1 << 20,
                 sampling,
                 space: GridSpace::Uniform,
+                mesh_weight_bound: f32::MAX,
             };
             let mut fast = Tsdf::new(cfg).unwrap();
             let mut plain = Tsdf::new(cfg).unwrap();
@@ -1113,6 +1145,40 @@ mod tests {
             }
         }
         assert!(moved > 1000, "{moved} patch voxels carved");
+    }
+
+    #[test]
+    fn updates_the_mesh_cannot_see_leave_blocks_clean_and_change_voxels_alike() {
+        // A block of free space (every voxel +truncation, weight 3) at z = 1 in front of a
+        // wall at z = 3, carved by views of the wall: its voxels only gain weight. With a
+        // mesh weight bound of 2 (the weights are above it) the block stays clean; without
+        // one it is dirty. The wall's blocks are dirty either way, and the voxels are the
+        // same bit for bit.
+        let c = cam();
+        let wall = vec![3.0f32; 32 * 32];
+        let rgb = vec![0.5f32; 32 * 32 * 3];
+        let (free_key, _) = Tsdf::split((Vec3::new(0.0, 0.0, 1.0) / 0.05).floor().as_ivec3());
+        let mut every = Tsdf::new(small(1 << 16, GridSpace::Uniform)).unwrap();
+        let b = every.block_mut_or_insert(free_key).unwrap();
+        b.sdf = [0.2; BLOCK_VOXELS];
+        b.weight = [3.0; BLOCK_VOXELS];
+        let mut bounded = every.clone();
+        bounded.config.mesh_weight_bound = 2.0;
+        for _ in 0..2 {
+            let a = every.integrate_carving(&c, &wall, None, Some(&rgb)).unwrap();
+            let b = bounded.integrate_carving(&c, &wall, None, Some(&rgb)).unwrap();
+            assert_eq!(a.voxels_updated, b.voxels_updated);
+            assert!(a.dirty.contains(&free_key), "without a bound the carved block is dirty");
+            assert!(!b.dirty.contains(&free_key), "the carved block is dirty under the bound");
+            let wall_blocks: Vec<BlockKey> = a.dirty.iter().copied().filter(|k| *k != free_key).collect();
+            assert!(!wall_blocks.is_empty());
+            assert_eq!(b.dirty, wall_blocks, "the wall's blocks are dirty either way");
+        }
+        assert!(every.block(free_key).unwrap().weight[0] > 3.0, "the free block was carved");
+        for k in every.block_keys() {
+            let (p, q) = (every.block(k).unwrap(), bounded.block(k).unwrap());
+            assert!(p.sdf == q.sdf && p.weight == q.weight && p.rgbw == q.rgbw, "block {k} differs");
+        }
     }
 
     #[test]

@@ -10,7 +10,7 @@ struct View {
     intr: vec4<f32>,     // fx, fy, cx, cy (pixels)
     size: vec4<u32>,     // width, height, flags (1: colour, 2: bilinear, 4: pixel weights), space (0 identity, 1 contracted)
     band: vec4<f32>,     // voxel size, truncation, max weight, depth_min
-    band2: vec4<f32>,    // depth_max, contracted radius, -, -
+    band2: vec4<f32>,    // depth_max, contracted radius, mesh weight bound, -
     centre: vec4<f32>,   // contracted centre
     work: vec4<u32>,     // number of work items, -, -, -
 }
@@ -160,6 +160,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let fv = floor(v);
         let inside = front && fu >= 0.0 && fv >= 0.0 && fu < f32(w) && fv < f32(h);
         var changed = false;
+        var seen = false;
         if (inside) {
             let pix = u32(fv) * w + u32(fu);
             let d_near = depth[pix];
@@ -182,6 +183,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                     s = min(sd, trunc);
                 }
                 if (keep) {
+                    // As on the CPU: a free voxel observed free again, its weight at the
+                    // mesh weight bound, changes nothing the mesh reads.
+                    seen = s < trunc || sdf != trunc || wt < view.band2.z;
                     let w1 = min(wt + wp, max_weight);
                     let a = wp / w1;
                     sdf = sdf + (s - sdf) * a;
@@ -204,6 +208,10 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
             pool[rgbw + 2u] = col.z;
             pool[rgbw + 3u] = cw;
             count += 1u;
+        }
+        if (seen) {
+            // Bit 0: the block changed as the mesh sees it; bit d: neighbour d reads it.
+            mask |= 1u;
             let m = select(0u, 1u, lx == 0) | select(0u, 2u, ly == 0) | select(0u, 4u, lz == 0);
             for (var d = 1u; d < 8u; d++) {
                 if ((d & ~m) == 0u) {

@@ -35,6 +35,15 @@ impl MinWeight {
         }
     }
 
+    /// The highest threshold [`MinWeight::after`] can give, for voxel weights capped at
+    /// `max_weight` ([`crate::fusion::TsdfConfig::mesh_weight_bound`]).
+    pub fn bound(self, max_weight: f32) -> f32 {
+        match self {
+            MinWeight::Fixed(w) => w,
+            MinWeight::Auto => 3f32.min(max_weight),
+        }
+    }
+
     /// Checks a fixed threshold against the voxel weight cap `max_weight`: finite, above
     /// 0 (a voxel never observed has weight 0) and reachable (at most the cap).
     pub fn validate(self, max_weight: f32) -> Result<()> {
@@ -307,6 +316,9 @@ impl Reconstructor {
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         config.validate()?;
+        // Updates that only raise weights above every threshold this session meshes with
+        // leave the blocks clean (re-meshing them would give the same triangles).
+        config.tsdf.mesh_weight_bound = config.min_weight.bound(config.tsdf.max_weight);
         let tsdf = Tsdf::new(config.tsdf)?;
         let first_half_side = region_cube(&config.tsdf.space).map_or(0.0, |(_, h)| h);
         config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight);
@@ -701,6 +713,12 @@ mod min_weight_tests {
         assert_eq!(MinWeight::Auto.after(400, 64.0), 3.0);
         // With a cap of 2 a threshold of 3 could never be met: the mesh would vanish.
         assert_eq!(MinWeight::Auto.after(400, 2.0), 2.0);
+        // The bound is what `after` reaches and never exceeds.
+        for max_weight in [2.0, 64.0] {
+            let top = (0..1000).map(|v| MinWeight::Auto.after(v, max_weight)).fold(0f32, f32::max);
+            assert_eq!(MinWeight::Auto.bound(max_weight), top);
+        }
+        assert_eq!(MinWeight::Fixed(1.5).bound(64.0), 1.5);
         assert_eq!(MinWeight::Fixed(1.5).after(400, 2.0), 1.5);
     }
 
