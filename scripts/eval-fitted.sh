@@ -8,7 +8,10 @@
 #   [SPLIT=val] [MODEL_ROWS=rules|prior] [NONLEARNED="median ..."] [BASELINES="consistent@1.5 ..."] scripts/eval-fitted.sh WEIGHTS [INIT_WEIGHTS]
 # (SPLIT: eval (default) or val, the model-selection scenes; BASELINES: more non-learned
 # rows, DEPTH@W meshing with --min-weight W; any row with a "+carve" suffix, here or in
-# ROWS, fuses with --free-space carve; SPLAT=mesh2splat meshes each scene's mesh-to-splat
+# ROWS, fuses with --free-space carve; every row runs with --splat surface, the fusion
+# settings as they were before they adapted to the splat, unless it ends with "+auto":
+# the product's automatic settings, e.g. "consistent+auto" is the default `mesh`;
+# SPLAT=mesh2splat meshes each scene's mesh-to-splat
 # version, mesh2splat.ply beside scene.ply: the same object and cameras as surface disks,
 # cached under eval-m2s-*)
 # WEIGHTS: trained weights (run whole and ablated), or "none" for the non-learned rows only;
@@ -64,7 +67,10 @@ for d in "$OUT"/"$SPLIT"/*/; do
   prefix=; [ "${SPLAT:-scene}" = scene ] || prefix="m2s-"
   name=$(basename "$d")
   for run in "${runs[@]}"; do
-    # A "+carve" suffix (any row) fuses with --free-space carve.
+    # A "+auto" suffix (any row) keeps the automatic settings (no --splat surface); a
+    # "+carve" suffix fuses with --free-space carve.
+    auto=
+    case $run in *+auto) run=${run%+auto}; auto=1 ;; esac
     carve=
     case $run in *+carve) run=${run%+carve}; carve=1 ;; esac
     # A model row with an "@W" suffix meshes with --min-weight W.
@@ -92,6 +98,7 @@ for d in "$OUT"/"$SPLIT"/*/; do
     fi
     [ -z "$mw" ] || { label+=", --min-weight $mw"; key+="-mw$mw"; extra+=(--min-weight "$mw"); }
     [ -z "$carve" ] || { label+=", free space carved"; key+="-carve"; extra+=(--free-space carve); }
+    if [ -n "$auto" ]; then label+=", automatic settings"; key+="-auto"; else extra+=(--splat surface); fi
     m="$d/eval-$prefix$key.ply"; s="$d/eval-$prefix$key.json"
     if [ ! -f "$s" ]; then
       t0=$(date +%s.%N)

@@ -488,7 +488,8 @@ struct FusionArgs {
     #[arg(long)]
     max_weight: Option<f32>,
     /// Minimum voxel weight for a cube to be meshed; default grows with the views
-    /// integrated: clamp(views / 8, 1, 3).
+    /// integrated: clamp(views / 8, 1, 3), at most 1.5 on a rendering-oriented splat (see
+    /// --free-space auto).
     #[arg(long)]
     min_weight: Option<f32>,
     /// Block budget (each 8^3-voxel block takes 12 KiB).
@@ -499,9 +500,17 @@ struct FusionArgs {
     nearest_depth: bool,
     /// Which voxels a view updates: those near what it sees (`band`), or also every
     /// existing voxel in front of it within its frustum (`carve`: a view that sees through
-    /// a floater empties it; a pass over the frustum's blocks per view).
-    #[arg(long, value_enum, default_value = "band")]
-    free_space: anygs2mesh::fusion::FreeSpace,
+    /// a floater empties it; a pass over the frustum's blocks per view), or `auto`: `band`
+    /// until the multi-view check finds a rendering-oriented splat (it keeps under 50 %
+    /// of the pixels of views 9-16: haze, floaters), then `carve`.
+    #[arg(long, value_enum, default_value = "auto")]
+    free_space: anygs2mesh::stream::FreeSpaceRule,
+    /// What kind of splat the automatic settings (`--free-space auto`, the default
+    /// `--min-weight`) adapt to: `detect` it from the multi-view check, or take it as given:
+    /// `surface` (mesh-to-splat disks; never adapt, the behaviour before they could) or
+    /// `rendering` (a photometric fit; adapt from the first view).
+    #[arg(long, value_enum, default_value = "detect")]
+    splat: anygs2mesh::stream::SplatKind,
     /// When a new scene version arrives mid-stream (a live trainer): keep what was
     /// integrated, or reset the volume and mesh.
     #[arg(long, value_enum, default_value = "keep")]
@@ -695,6 +704,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         cfg.tsdf.sampling = DepthSampling::Nearest;
     }
     cfg.free_space = f.free_space;
+    cfg.splat = f.splat;
     cfg.scene_update = match f.scene_update {
         SceneUpdateArg::Keep => anygs2mesh::stream::SceneUpdate::Keep,
         SceneUpdateArg::Reset => anygs2mesh::stream::SceneUpdate::Reset,
@@ -754,6 +764,8 @@ struct Progress {
     bar: ProgressBar,
     json: bool,
     start: Instant,
+    /// The session's verdict on the splat, announced once when it is reached.
+    agreement: anygs2mesh::stream::Agreement,
 }
 
 impl Progress {
@@ -771,7 +783,7 @@ impl Progress {
                 b
             }
         };
-        Progress { bar, json, start: Instant::now() }
+        Progress { bar, json, start: Instant::now(), agreement: Default::default() }
     }
 }
 
@@ -782,6 +794,22 @@ impl Sink for Progress {
     fn on_step(&mut self, s: &Step) -> anygs2mesh::Result<()> {
         self.bar.inc(1);
         self.bar.set_message(format!("{} blocks, {} triangles", s.report.blocks_total, s.report.mesh_triangles));
+        if s.report.measured_agreement != self.agreement {
+            use anygs2mesh::stream::Agreement;
+            self.agreement = s.report.measured_agreement;
+            let followed = s.report.agreement == s.report.measured_agreement;
+            let what = match (s.report.measured_agreement, followed) {
+                (Agreement::Low, true) => {
+                    "kept under 50 % of the pixels: a rendering-oriented splat (the automatic settings now carve free space and mesh from weight 1.5)"
+                }
+                (Agreement::Low, false) => "kept under 50 % of the pixels: a rendering-oriented splat (--splat says otherwise and is followed)",
+                (_, true) => "kept most pixels: a surface-like splat (the automatic settings stay as they are)",
+                (_, false) => "kept most pixels: a surface-like splat (--splat says otherwise and is followed)",
+            };
+            // (`println` would print nothing where the bar is hidden: a log, a pipe.)
+            let n = self.bar.position();
+            self.bar.suspend(|| eprintln!("after {n} views: the multi-view check of views 9-16 {what}"));
+        }
         if self.json {
             println!("{}", serde_json::to_string(&s.report).unwrap_or_default());
         }

@@ -62,6 +62,10 @@ fn sample_render_mesh_eval() {
     let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "16", "--resolution", "160x160", "--depth", "expected", "-o", m.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("voxel") && err.contains("region of interest") && err.contains("from the cameras"), "settings are printed: {err}");
+    // The automatic settings are said; `--depth expected` runs no multi-view check, so no
+    // verdict is announced.
+    assert!(err.contains("a rendering-oriented splat (the multi-view check keeps under 50 %"), "{err}");
+    assert!(!err.contains("the multi-view check of views 9-16"), "{err}");
     let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
     let line = String::from_utf8_lossy(&e.stdout);
     let v: serde_json::Value = serde_json::from_str(line.trim()).unwrap();
@@ -88,6 +92,17 @@ fn sample_render_mesh_eval() {
     let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
     let c: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&e.stdout).trim()).unwrap();
     assert!(c["chamfer"].as_f64().unwrap() < 0.01 && c["fscore"].as_f64().unwrap() > 0.8, "{c}");
+    // The default depth (`consistent`) checks every view against the previous ones: after
+    // 16 views the sample's disks are found surface-like and nothing adapts, so the mesh
+    // is the one of `--splat surface`, byte for byte.
+    let (auto, surface) = (d.join("auto.ply"), d.join("surface.ply"));
+    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "-o", auto.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("after 16 views: the multi-view check of views 9-16 kept most pixels: a surface-like splat"), "{err}");
+    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "--splat", "surface", "-o", surface.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("kept most pixels: a surface-like splat (the automatic settings stay") && !err.contains("carving"), "{err}");
+    assert_eq!(std::fs::read(&auto).unwrap(), std::fs::read(&surface).unwrap());
 }
 
 #[test]

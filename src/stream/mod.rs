@@ -4,11 +4,13 @@
 //! feed it or consume it (iceoryx2, MCAP) are adapters in [`crate::transport`], and
 //! every sink is listed in [`crate::sinks`].
 
+pub mod agreement;
 pub mod pipeline;
 pub mod roi;
 mod session;
 pub mod sources;
 
+pub use agreement::{Agreement, FreeSpaceRule, SplatKind};
 pub use roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 pub use session::{
     GROWTH_TRIGGER, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame,

@@ -2,6 +2,7 @@
 //! integrates one view at a time. Every source (internal renderer, replay, live stream)
 //! goes through [`Reconstructor::push_view`].
 
+use super::agreement::{Agreement, AgreementMeter, FreeSpaceRule, SplatKind};
 use super::roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 use crate::camera::Camera;
 use crate::depth::DepthMode;
@@ -21,17 +22,23 @@ pub enum MinWeight {
     /// Grows with the evidence: `clamp(floor(views / 8), 1, 3)`. Few views keep every
     /// observed surface; many views drop thinly observed voxels (the inside of open
     /// shells seen through holes, single-view noise) as Open3D's default weight 3 does.
-    /// When the threshold steps up, the whole volume is re-meshed once.
+    /// On a rendering-oriented splat ([`Agreement::Low`]: the multi-view check keeps under
+    /// 50 % of the pixels) at most 1.5, two fused observations: the check has dropped
+    /// the single-view noise already and much of the true surface with it, so 3 would
+    /// leave holes. When the threshold changes, the whole volume is re-meshed once.
     Auto,
 }
 
 impl MinWeight {
-    /// The threshold after `views` integrated views, for voxel weights capped at
-    /// `max_weight` (an automatic threshold never exceeds the cap).
-    pub fn after(self, views: u64, max_weight: f32) -> f32 {
+    /// The threshold after `views` integrated views under the session's `agreement`, for
+    /// voxel weights capped at `max_weight` (an automatic threshold never exceeds the cap).
+    pub fn after(self, views: u64, max_weight: f32, agreement: Agreement) -> f32 {
         match self {
             MinWeight::Fixed(w) => w,
-            MinWeight::Auto => ((views / 8) as f32).clamp(1.0, 3.0).min(max_weight),
+            MinWeight::Auto => {
+                let cap = if agreement == Agreement::Low { LOW_AGREEMENT_MIN_WEIGHT } else { 3.0 };
+                ((views / 8) as f32).clamp(1.0, cap).min(max_weight)
+            }
         }
     }
 
@@ -56,6 +63,9 @@ impl MinWeight {
         }
     }
 }
+
+/// [`MinWeight::Auto`]'s highest threshold on a rendering-oriented splat.
+pub const LOW_AGREEMENT_MIN_WEIGHT: f32 = 1.5;
 
 /// What a session does with the volume when a new scene version arrives mid-stream
 /// (a live trainer publishing refined Gaussians).
@@ -91,8 +101,11 @@ pub struct SessionConfig {
     /// Where priors are rendered and views integrated (`--device`); the network's device
     /// is part of [`DepthMode::Model`].
     pub device: crate::gpu::ComputeDevice,
-    /// Whether a view also carves the existing voxels in front of what it sees.
-    pub free_space: crate::fusion::FreeSpace,
+    /// Whether a view also carves the existing voxels in front of what it sees (`Auto`:
+    /// once the splat is found rendering-oriented).
+    pub free_space: FreeSpaceRule,
+    /// Whether the splat's kind, which the automatic settings follow, is measured or given.
+    pub splat: SplatKind,
 }
 
 /// Whether a session's region of interest follows the views.
@@ -167,6 +180,7 @@ impl SessionConfig {
             background,
             region_growth: RegionGrowth::Fixed,
             free_space: Default::default(),
+            splat: Default::default(),
         }
     }
 
@@ -261,6 +275,12 @@ pub struct StepReport {
     pub mesh_triangles: usize,
     /// Valid depth pixels fused.
     pub depth_pixels: usize,
+    /// The verdict on the splat the automatic settings follow after this view
+    /// ([`Reconstructor::verdict`]: measured, or given by `--splat`).
+    pub agreement: Agreement,
+    /// The multi-view check's own verdict ([`Agreement::Undecided`] until view 16, and
+    /// where no check runs).
+    pub measured_agreement: Agreement,
 }
 
 /// The persistent reconstruction session.
@@ -272,6 +292,8 @@ pub struct Reconstructor {
     integrator: crate::gpu::VolumeIntegrator,
     mesher: IncrementalMesher,
     views: u64,
+    /// What the multi-view check keeps: the verdict the `auto` fusion settings follow.
+    agreement: AgreementMeter,
     /// The network, for `DepthMode::Model`; its 3-D tokens follow `scene`.
     model: Option<crate::model::DepthModel>,
     model_scene_stale: bool,
@@ -313,6 +335,12 @@ fn region_cube(space: &GridSpace) -> Option<(Vec3, f32)> {
 }
 
 impl Reconstructor {
+    /// The verdict on the splat the automatic settings follow: measured, or given by
+    /// [`SessionConfig::splat`].
+    pub fn verdict(&self) -> Agreement {
+        self.config.splat.verdict(self.agreement.verdict())
+    }
+
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         config.validate()?;
@@ -321,7 +349,7 @@ impl Reconstructor {
         config.tsdf.mesh_weight_bound = config.min_weight.bound(config.tsdf.max_weight);
         let tsdf = Tsdf::new(config.tsdf)?;
         let first_half_side = region_cube(&config.tsdf.space).map_or(0.0, |(_, h)| h);
-        config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight);
+        config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight, config.splat.verdict(Agreement::Undecided));
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
                 let mut m = crate::model::DepthModel::load(&spec.weights, spec.device)?;
@@ -376,6 +404,7 @@ impl Reconstructor {
             integrator,
             mesher: IncrementalMesher::new(),
             views: 0,
+            agreement: AgreementMeter::default(),
             model,
             model_scene_stale: true,
             last_depth: vec![],
@@ -408,7 +437,8 @@ impl Reconstructor {
         self.mesher = IncrementalMesher::new();
         self.remeshed = Remeshed::All;
         self.views = 0;
-        self.config.mesh.min_weight = self.config.min_weight.after(0, self.config.tsdf.max_weight);
+        self.agreement = AgreementMeter::default();
+        self.config.mesh.min_weight = self.config.min_weight.after(0, self.config.tsdf.max_weight, self.verdict());
         self.last_depth.clear();
         if let Some(m) = self.model.as_mut() {
             m.reset_stream();
@@ -494,16 +524,28 @@ impl Reconstructor {
         // The depth to fuse and, from the network, per-pixel weights (`None`: 1 each);
         // under gated fusion also every pixel's depth and weights.
         let mut all_pixels: Option<(Vec<f32>, Option<Vec<f32>>)> = None;
+        // The valid pixels that went into the multi-view check, where it ran.
+        let mut checked: Option<usize> = None;
+        let valid = |d: &[f32]| d.iter().filter(|&&x| x > 0.0).count();
         let (depth, weight) = match (&self.config.depth, self.consistency.as_mut()) {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median(), self.photometric.as_mut()) {
                 (_, _, Some(sweep)) => {
                     let prior = priors.masked_depth(spec.choice);
                     let (refined, _) = sweep.refine(&frame.camera, &priors.rgb, &prior, priors.known_expected_depth());
                     // The check runs on (and remembers) the refined depth.
+                    checked = Some(valid(&refined));
                     (filter.filter(&frame.camera, &refined), None)
                 }
-                (crate::render::DepthChoice::Median, Some(alt), None) => (filter.filter_choosing(&frame.camera, &priors.masked_depth(spec.choice), &alt), None),
-                _ => (filter.filter(&frame.camera, &priors.masked_depth(spec.choice)), None),
+                (crate::render::DepthChoice::Median, Some(alt), None) => {
+                    let prior = priors.masked_depth(spec.choice);
+                    checked = Some(valid(&prior));
+                    (filter.filter_choosing(&frame.camera, &prior, &alt), None)
+                }
+                _ => {
+                    let prior = priors.masked_depth(spec.choice);
+                    checked = Some(valid(&prior));
+                    (filter.filter(&frame.camera, &prior), None)
+                }
             },
             _ => match self.config.depth.select_prior(&priors) {
                 Some(d) => (d, None),
@@ -514,7 +556,10 @@ impl Reconstructor {
                             // The check runs on (and remembers) every pixel; the kept ones
                             // are those of them above the cut.
                             let all = match self.consistency.as_mut() {
-                                Some(filter) => filter.filter(&frame.camera, &all),
+                                Some(filter) => {
+                                    checked = Some(valid(&all));
+                                    filter.filter(&frame.camera, &all)
+                                }
                                 None => all,
                             };
                             let kept = all.iter().zip(&v.depth).map(|(&a, &k)| if k > 0.0 { a } else { 0.0 }).collect();
@@ -524,7 +569,10 @@ impl Reconstructor {
                         _ => {
                             // (A pixel the check drops gets depth 0: its weight no longer matters.)
                             let d = match self.consistency.as_mut() {
-                                Some(filter) => filter.filter(&frame.camera, &v.depth),
+                                Some(filter) => {
+                                    checked = Some(valid(&v.depth));
+                                    filter.filter(&frame.camera, &v.depth)
+                                }
                                 None => v.depth,
                             };
                             (d, v.weight)
@@ -534,6 +582,7 @@ impl Reconstructor {
             },
         };
         let t2 = Instant::now();
+        let free_space = self.config.free_space.resolve(self.verdict());
         let (ir, depth) = match (self.gated.as_mut(), all_pixels) {
             (Some(g), Some((all, all_weight))) => {
                 let view = crate::fusion::gated::GatedView {
@@ -545,13 +594,31 @@ impl Reconstructor {
                 };
                 (g.integrate(&mut self.tsdf, &frame.camera, &view)?, all)
             }
-            _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb), self.config.free_space)?, depth),
+            _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb), free_space)?, depth),
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
         let t3 = Instant::now();
         self.last_depth = depth;
         self.views += 1;
-        let w = self.config.min_weight.after(self.views, self.config.tsdf.max_weight);
+        // Only a view that was integrated counts towards the verdict (on error above
+        // nothing changed).
+        if let Some(n) = checked {
+            let before = self.agreement.verdict();
+            let now = self.agreement.record(n, depth_pixels);
+            if now != before && self.config.splat == SplatKind::Detect {
+                tracing::info!(
+                    "the multi-view check kept {:.0} % of the pixels of views {}-{}: {}",
+                    100.0 * self.agreement.share().unwrap_or(1.0),
+                    super::agreement::WARM_UP_VIEWS + 1,
+                    super::agreement::DECIDE_AFTER,
+                    match now {
+                        Agreement::Low => "a rendering-oriented splat (the automatic settings carve free space and mesh from weight 1.5)",
+                        _ => "a surface-like splat (the automatic settings stay)",
+                    }
+                );
+            }
+        }
+        let w = self.config.min_weight.after(self.views, self.config.tsdf.max_weight, self.verdict());
         if w != self.config.mesh.min_weight {
             // The threshold changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
@@ -574,6 +641,8 @@ impl Reconstructor {
             voxels_updated: ir.voxels_updated,
             mesh_triangles: self.mesher.triangle_count(),
             depth_pixels,
+            agreement: self.verdict(),
+            measured_agreement: self.agreement.verdict(),
         })
     }
 
@@ -698,28 +767,41 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
         cfg.min_weight,
         t.max_blocks,
         (t.max_blocks * crate::fusion::VoxelBlock::BYTES) as f64 / (1 << 20) as f64,
-        if cfg.free_space == crate::fusion::FreeSpace::Carve { "; views carve free space in front of what they see" } else { "" }
+        match (cfg.free_space, cfg.splat) {
+            (FreeSpaceRule::Carve, _) => "; views carve free space in front of what they see",
+            (FreeSpaceRule::Auto, SplatKind::Rendering) => "; views carve free space in front of what they see (a rendering-oriented splat, as given)",
+            (FreeSpaceRule::Auto, SplatKind::Detect) => {
+                "; a rendering-oriented splat (the multi-view check keeps under 50 % of views 9-16) is fused with carving and meshed from weight 1.5"
+            }
+            (FreeSpaceRule::Band, _) | (FreeSpaceRule::Auto, SplatKind::Surface) => "",
+        }
     )
 }
 
 #[cfg(test)]
 mod min_weight_tests {
-    use super::MinWeight;
+    use super::{Agreement, MinWeight};
 
     #[test]
     fn the_automatic_threshold_grows_with_the_views_and_stays_under_the_cap() {
-        assert_eq!(MinWeight::Auto.after(0, 64.0), 1.0);
-        assert_eq!(MinWeight::Auto.after(16, 64.0), 2.0);
-        assert_eq!(MinWeight::Auto.after(400, 64.0), 3.0);
+        assert_eq!(MinWeight::Auto.after(0, 64.0, Agreement::High), 1.0);
+        assert_eq!(MinWeight::Auto.after(16, 64.0, Agreement::High), 2.0);
+        assert_eq!(MinWeight::Auto.after(400, 64.0, Agreement::High), 3.0);
         // With a cap of 2 a threshold of 3 could never be met: the mesh would vanish.
-        assert_eq!(MinWeight::Auto.after(400, 2.0), 2.0);
+        assert_eq!(MinWeight::Auto.after(400, 2.0, Agreement::High), 2.0);
         // The bound is what `after` reaches and never exceeds.
         for max_weight in [2.0, 64.0] {
-            let top = (0..1000).map(|v| MinWeight::Auto.after(v, max_weight)).fold(0f32, f32::max);
+            let top = (0..1000).map(|v| MinWeight::Auto.after(v, max_weight, Agreement::High)).fold(0f32, f32::max);
             assert_eq!(MinWeight::Auto.bound(max_weight), top);
         }
         assert_eq!(MinWeight::Fixed(1.5).bound(64.0), 1.5);
-        assert_eq!(MinWeight::Fixed(1.5).after(400, 2.0), 1.5);
+        assert_eq!(MinWeight::Fixed(1.5).after(400, 2.0, Agreement::Low), 1.5);
+        // A rendering-oriented splat meshes from two observations on; before the verdict
+        // the rule is the surface-like one.
+        assert_eq!(MinWeight::Auto.after(400, 64.0, Agreement::Low), 1.5);
+        assert_eq!(MinWeight::Auto.after(8, 64.0, Agreement::Low), 1.0);
+        assert_eq!(MinWeight::Auto.after(400, 64.0, Agreement::Undecided), 3.0);
+        assert!(MinWeight::Auto.after(400, 64.0, Agreement::Low) <= MinWeight::Auto.bound(64.0));
     }
 
     #[test]

@@ -1,0 +1,104 @@
+//! The automatic fusion settings follow what the multi-view check keeps (`--free-space
+//! auto`, `MinWeight::Auto`). A surface-like splat (the sample as mesh-to-splat disks)
+//! keeps the band and the threshold of 3, and meshes exactly as with `--free-space band`.
+//! The same object in a fog is found rendering-oriented after 16 views. The fog is
+//! thousands of faint, large Gaussians through its box, so where a pixel's transmittance
+//! crosses one half depends on the ray, and the previous views do not agree. From then on
+//! that session is fused with carving and meshed from weight 1.5.
+
+use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
+use anygs2mesh::fusion::Mesh;
+use anygs2mesh::scene::GaussianScene;
+use anygs2mesh::stream::agreement::DECIDE_AFTER;
+use anygs2mesh::stream::{Agreement, FreeSpaceRule, Reconstructor, SessionConfig, StepReport, ViewFrame};
+use glam::{Quat, Vec3};
+
+fn object() -> GaussianScene {
+    anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 20_000, ..Default::default() })
+}
+
+/// `object` with `n` faint isotropic Gaussians (opacity 0.12, sigma 4 % of its extent)
+/// spread uniformly through its bounds, grey (SH DC only). Deterministic.
+fn in_fog(object: &GaussianScene, n: usize) -> GaussianScene {
+    let (lo, hi) = object.robust_bounds(0.005);
+    let extent = (hi - lo).max_element();
+    let k = object.sh_coeffs();
+    let mut fog = GaussianScene { sh_degree: object.sh_degree, ..Default::default() };
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut unit = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    for _ in 0..n {
+        let t = Vec3::new(unit(), unit(), unit());
+        fog.means.push(lo + (hi - lo) * t);
+        fog.scales.push(Vec3::splat(0.04 * extent));
+        fog.rotations.push(Quat::IDENTITY);
+        fog.opacities.push(0.12);
+        fog.sh.push([0.3, 0.3, 0.3]);
+        fog.sh.extend(std::iter::repeat_n([0.0; 3], k - 1));
+    }
+    let mut s = object.clone();
+    s.append(&fog).unwrap();
+    s
+}
+
+fn cameras(scene: &GaussianScene) -> Vec<Camera> {
+    let (lo, hi) = scene.robust_bounds(0.005);
+    orbit_cameras(lo, hi, &OrbitSpec { count: 24, width: 128, height: 128, ..Default::default() })
+}
+
+/// Streams every camera through a session of `scene` with `free_space`; the step reports
+/// and the final mesh.
+fn run(scene: &GaussianScene, cams: &[Camera], free_space: FreeSpaceRule) -> (Vec<StepReport>, Mesh, f32) {
+    let mut cfg = SessionConfig::for_scene(scene, cams);
+    cfg.free_space = free_space;
+    let mut s = Reconstructor::new(cfg).unwrap();
+    s.set_scene(scene.clone());
+    let reports = cams
+        .iter()
+        .enumerate()
+        .map(|(i, c)| s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap_or_else(|e| panic!("view {i}: {e}")))
+        .collect();
+    (reports, s.mesh(), s.config().mesh.min_weight)
+}
+
+#[test]
+fn a_surface_like_splat_keeps_the_band_and_meshes_as_before() {
+    let scene = object();
+    let cams = cameras(&scene);
+    let (auto, mesh, min_weight) = run(&scene, &cams, FreeSpaceRule::Auto);
+    let (_, band_mesh, band_min_weight) = run(&scene, &cams, FreeSpaceRule::Band);
+    let n = DECIDE_AFTER as usize;
+    assert!(auto[..n - 1].iter().all(|r| r.agreement == Agreement::Undecided));
+    assert!(auto[n - 1..].iter().all(|r| r.agreement == Agreement::High), "{:?}", auto.iter().map(|r| r.agreement).collect::<Vec<_>>());
+    assert_eq!((min_weight, band_min_weight), (3.0, 3.0));
+    assert_eq!(mesh.positions, band_mesh.positions);
+    assert_eq!(mesh.triangles, band_mesh.triangles);
+}
+
+#[test]
+fn a_rendering_oriented_splat_is_fused_with_carving_and_meshed_from_weight_one_and_a_half() {
+    let scene = in_fog(&object(), 6000);
+    let cams = cameras(&scene);
+    let (auto, _, min_weight) = run(&scene, &cams, FreeSpaceRule::Auto);
+    let (band, _, band_min_weight) = run(&scene, &cams, FreeSpaceRule::Band);
+    let n = DECIDE_AFTER as usize;
+    assert!(auto[..n - 1].iter().all(|r| r.agreement == Agreement::Undecided));
+    assert!(auto[n - 1..].iter().all(|r| r.agreement == Agreement::Low), "{:?}", auto.iter().map(|r| r.agreement).collect::<Vec<_>>());
+    // `band` reaches the same verdict (the check does not depend on the fusion) but keeps
+    // its free space; the threshold follows the verdict under either.
+    assert!(band[n - 1..].iter().all(|r| r.agreement == Agreement::Low));
+    assert_eq!((min_weight, band_min_weight), (1.5, 1.5));
+    // Up to the verdict the two sessions are the same; after it the automatic one carves:
+    // each view also updates the frustum's other blocks.
+    for (i, (a, b)) in auto.iter().zip(&band).enumerate() {
+        if i < n {
+            assert_eq!((a.blocks_touched, a.voxels_updated), (b.blocks_touched, b.voxels_updated), "view {i}");
+        } else {
+            assert!(a.blocks_touched > b.blocks_touched, "view {i}: {} blocks touched, band {}", a.blocks_touched, b.blocks_touched);
+        }
+    }
+}
