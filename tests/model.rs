@@ -203,9 +203,13 @@ impl ModuleVisitor for GradCheck<'_> {
 
 #[test]
 fn gradients_reach_every_trainable_parameter() {
+    // Seeded: at the micro width (a few channels per layer) an unseeded init drawn after
+    // other tests can, rarely, start with the fusion decoder's last ReLU off at every
+    // pixel of these two small views, and then nothing before it gets a gradient (seen
+    // once in a full run; the shipped widths have too many channels for that).
     let s = scene();
     let dev = Device::flex().autodiff();
-    let net = new_net(micro(), dev, None);
+    let net = new_net(micro(), dev, Some(5));
     let ctx = net.encode_scene(&s, 1).unwrap();
     let p = priors(&s, &cameras(&s, &[(42, 42), (56, 42)]));
     let views = inputs(&p);

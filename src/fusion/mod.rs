@@ -15,4 +15,4 @@ pub use mesh::{Mesh, read_mesh, write_mesh};
 pub use mesher::{BlockMesh, EdgeKey, IncrementalMesher, MeshSettings, MeshSnapshot};
 pub use regions::{DeltaKind, DeltaTolerance, DeltaTracker, MeshDelta, RegionKey, RegionUpdate};
 pub use space::GridSpace;
-pub use tsdf::{BLOCK, BlockKey, DepthSampling, FreeSpace, IntegrationReport, PreparedView, Tsdf, TsdfConfig, VoxelBlock, check_weights};
+pub use tsdf::{BLOCK, BlockKey, DepthSampling, DepthTiles, FreeSpace, IntegrationReport, PreparedView, Tsdf, TsdfConfig, VoxelBlock, check_weights};

@@ -305,15 +305,24 @@ impl Tsdf {
     pub fn integrate_carving(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, color: Option<&[f32]>) -> Result<IntegrationReport> {
         check_weights(camera, depth, weight)?;
         let mut view = self.prepare_view(camera, depth, color)?;
-        self.add_frustum_blocks(&mut view, camera);
+        self.add_frustum_blocks(&mut view, camera, depth);
         Ok(self.integrate_prepared(&view, camera, depth, weight, color))
     }
 
     /// Adds to a prepared view every allocated block `camera`'s frustum may reach (what
-    /// [`FreeSpace::Carve`] integrates; on any device). Keeps `touched` and `slots` in
-    /// step, ordered by slot.
-    pub fn add_frustum_blocks(&self, view: &mut PreparedView, camera: &Camera) {
-        let mut slots: Vec<u32> = view.slots.iter().copied().chain(self.frustum_slots(camera)).collect();
+    /// [`FreeSpace::Carve`] integrates; on any device), less the blocks that lie wholly
+    /// behind what `depth` sees (more than two truncation distances behind the deepest
+    /// sample over the block's footprint: no voxel there would take the view, see
+    /// [`DepthTiles`]). Keeps `touched` and `slots` in step, ordered by slot.
+    pub fn add_frustum_blocks(&self, view: &mut PreparedView, camera: &Camera, depth: &[f32]) {
+        let tiles = DepthTiles::new(depth, camera, &self.config);
+        let frustum = self.frustum_slots(camera, tiles.as_ref());
+        self.merge_slots(view, frustum);
+    }
+
+    /// Adds `extra` slots to a prepared view (sorted, unique; `touched` in step).
+    fn merge_slots(&self, view: &mut PreparedView, extra: Vec<u32>) {
+        let mut slots: Vec<u32> = view.slots.iter().copied().chain(extra).collect();
         slots.sort_unstable();
         slots.dedup();
         view.touched = slots.iter().map(|&s| self.keys[s as usize]).collect();
@@ -322,11 +331,15 @@ impl Tsdf {
 
     /// Slots of the allocated blocks whose box may project into `camera`'s image within
     /// its depth range (conservative: the bounding box of the projected corners; a block
-    /// straddling the camera plane counts).
-    fn frustum_slots(&self, camera: &Camera) -> Vec<u32> {
+    /// straddling the camera plane counts). With `hidden_behind`, a block where grid =
+    /// world whose nearest corner is more than [`DepthTiles::HIDDEN_MARGIN`] truncation
+    /// distances behind the deepest sample of every tile its footprint (grown by a pixel)
+    /// meets is left out: `integrate_block` would update none of its voxels.
+    fn frustum_slots(&self, camera: &Camera, hidden_behind: Option<&DepthTiles>) -> Vec<u32> {
         let cfg = &self.config;
         let (w, h) = (camera.width as f32, camera.height as f32);
         let side = (BLOCK as f32) * cfg.voxel_size;
+        let hidden_margin = DepthTiles::HIDDEN_MARGIN * cfg.truncation;
         self.keys
             .par_iter()
             .enumerate()
@@ -349,7 +362,12 @@ impl Tsdf {
                 }
                 let in_range = zmax > cfg.depth_min.max(1e-6) && zmin <= cfg.depth_max;
                 let on_image = behind || (umax >= 0.0 && umin < w && vmax >= 0.0 && vmin < h);
-                (in_range && on_image).then_some(slot as u32)
+                let hidden = !behind
+                    && hidden_behind.is_some_and(|tiles| {
+                        cfg.space.is_identity_on(q0, q0 + Vec3::splat(side))
+                            && tiles.deepest_in(umin - 1.0, umax + 1.0, vmin - 1.0, vmax + 1.0) < zmin - hidden_margin
+                    });
+                (in_range && on_image && !hidden).then_some(slot as u32)
             })
             .collect()
     }
@@ -715,6 +733,81 @@ pub fn check_weights(camera: &Camera, depth: &[f32], weight: Option<&[f32]>) -> 
         return Err(Error::Config(format!("weight map of camera '{}' has {} at pixel ({x}, {y}); weights must be finite and >= 0", camera.name, wt[i])));
     }
     Ok(())
+}
+
+/// The deepest valid sample (camera z, scene units) in each [`DepthTiles::TILE`]-pixel
+/// square tile of a view's depth map: what carving needs to skip the blocks that lie
+/// wholly behind the view's surface. A tile without a depth in `(depth_min, depth_max]`
+/// holds `-inf` (no pixel there updates anything).
+///
+/// Why a block behind every tile's deepest sample by more than `2 * truncation` takes
+/// nothing (where grid = world, so a voxel's ray length `r = |p| / z >= 1`): a voxel at
+/// camera depth `z` updates from its nearest pixel's depth `d` only if
+/// `(d - z) * r >= -truncation * (1 + r)`, i.e. `d - z >= -truncation * (1 + 1 / r) >=
+/// -2 * truncation`. The nearest pixel lies in the bounding box of the projected block
+/// corners (perspective keeps a box in front of the camera inside their convex hull),
+/// and `z` is at least the corners' smallest.
+pub struct DepthTiles {
+    /// Tiles across and down.
+    nx: usize,
+    ny: usize,
+    /// Row-major, `nx * ny`.
+    deepest: Vec<f32>,
+}
+
+impl DepthTiles {
+    /// Tile edge, pixels.
+    pub const TILE: usize = 16;
+    /// How far behind the deepest sample a block must lie to be skipped, in truncation
+    /// distances: the bound 2 of the type's doc, with room for rounding.
+    pub const HIDDEN_MARGIN: f32 = 2.5;
+
+    /// The tiles of `depth` (row-major, `camera.width * camera.height`); `None` when the
+    /// sizes do not match (then nothing is skipped).
+    pub fn new(depth: &[f32], camera: &Camera, cfg: &TsdfConfig) -> Option<Self> {
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        if w == 0 || h == 0 || depth.len() != w * h {
+            return None;
+        }
+        let (near, far) = (cfg.depth_min, cfg.depth_max);
+        let t = Self::TILE;
+        let (nx, ny) = (w.div_ceil(t), h.div_ceil(t));
+        let deepest: Vec<f32> = depth
+            .par_chunks(t * w)
+            .flat_map_iter(|band| {
+                let mut row = vec![f32::NEG_INFINITY; nx];
+                for line in band.chunks_exact(w) {
+                    for (m, px) in row.iter_mut().zip(line.chunks(t)) {
+                        for &d in px {
+                            // (NaN fails both comparisons.)
+                            if d > near && d <= far && d > *m {
+                                *m = d;
+                            }
+                        }
+                    }
+                }
+                row
+            })
+            .collect();
+        Some(DepthTiles { nx, ny, deepest })
+    }
+
+    /// The deepest sample over the tiles that meet the pixel box `[u0, u1] x [v0, v1]`
+    /// (pixel coordinates; clamped to the image, so a box off the image reads its edge
+    /// tiles: callers test `on_image` first).
+    pub fn deepest_in(&self, u0: f32, u1: f32, v0: f32, v1: f32) -> f32 {
+        let t = Self::TILE as f32;
+        let tile = |x: f32, n: usize| -> usize { ((x / t).floor().max(0.0) as usize).min(n - 1) };
+        let (x0, x1) = (tile(u0, self.nx), tile(u1, self.nx));
+        let (y0, y1) = (tile(v0, self.ny), tile(v1, self.ny));
+        let mut m = f32::NEG_INFINITY;
+        for y in y0..=y1 {
+            for &d in &self.deepest[y * self.nx + x0..=y * self.nx + x1] {
+                m = m.max(d);
+            }
+        }
+        m
+    }
 }
 
 /// Per-view constants for voxel projection.
@@ -1145,6 +1238,66 @@ mod tests {
             }
         }
         assert!(moved > 1000, "{moved} patch voxels carved");
+    }
+
+    #[test]
+    fn carving_skips_blocks_wholly_behind_the_surface_and_changes_nothing() {
+        // A patch at z = 1 in front of a wall at z = 3 (carved), a surface at z = 4.3 behind
+        // the wall (its blocks skipped), and the image's upper half without depth (blocks
+        // seen only there take nothing either: its tiles are empty). Skipping must change nothing: the voxels, the
+        // updates and the dirty blocks equal those of carving every frustum block.
+        let c = cam();
+        let cfg = small(1 << 16, GridSpace::Uniform);
+        let mut t = Tsdf::new(cfg).unwrap();
+        t.integrate(&c, &vec![1.0f32; 32 * 32], None).unwrap();
+        t.fill_sdf(Vec3::new(-1.5, -1.5, 4.0), Vec3::new(1.5, 1.5, 4.6), |p| p.z - 4.3, 2.0).unwrap();
+        let mut wall = vec![3.0f32; 32 * 32];
+        wall[..32 * 16].fill(0.0);
+        let rgb = vec![0.5f32; 32 * 32 * 3];
+        let mut reference = t.clone();
+        let a = t.integrate_carving(&c, &wall, None, Some(&rgb)).unwrap();
+
+        let mut view = reference.prepare_view(&c, &wall, Some(&rgb)).unwrap();
+        let every = reference.frustum_slots(&c, None);
+        let tiles = DepthTiles::new(&wall, &c, &cfg).unwrap();
+        let kept = reference.frustum_slots(&c, Some(&tiles));
+        let skipped: Vec<BlockKey> = every.iter().filter(|s| !kept.contains(s)).map(|&s| reference.keys[s as usize]).collect();
+        let (hidden, _) = Tsdf::split((Vec3::new(0.0, 0.0, 4.0) / 0.05).floor().as_ivec3());
+        let (patch, _) = Tsdf::split((Vec3::new(0.0, 0.0, 1.0) / 0.05).floor().as_ivec3());
+        assert!(skipped.iter().filter(|k| k.z >= hidden.z && k.y >= 0).count() > 20, "hidden blocks skipped: {skipped:?}");
+        assert!(skipped.iter().all(|k| k.z >= hidden.z || k.y < 0), "only hidden blocks or the half without depth: {skipped:?}");
+        assert!(kept.iter().any(|&s| reference.keys[s as usize].z == patch.z), "the patch in front is carved");
+        assert!(kept.iter().all(|&s| reference.keys[s as usize].z < hidden.z), "a hidden block was kept");
+        reference.merge_slots(&mut view, every);
+        let b = reference.integrate_prepared(&view, &c, &wall, None, Some(&rgb));
+
+        assert_eq!(a.voxels_updated, b.voxels_updated);
+        assert_eq!(a.dirty, b.dirty);
+        assert_eq!(a.blocks_touched + skipped.len(), b.blocks_touched);
+        for k in reference.block_keys() {
+            let (p, q) = (t.block(k).unwrap(), reference.block(k).unwrap());
+            let bits = |b: &VoxelBlock| (b.sdf.map(f32::to_bits), b.weight.map(f32::to_bits), b.rgbw.map(|v| v.map(f32::to_bits)));
+            assert!(bits(p) == bits(q), "block {k} differs");
+        }
+    }
+
+    #[test]
+    fn depth_tiles_hold_each_tiles_deepest_valid_sample() {
+        let c = crate::camera::Camera::from_cam_to_world("t".into(), 40, 20, [32.0, 32.0, 20.0, 10.0], glam::Mat3::IDENTITY, Vec3::ZERO);
+        let cfg = small(16, GridSpace::Uniform);
+        let mut depth = vec![1.0f32; 40 * 20];
+        depth[3 * 40 + 5] = 2.0; // tile (0, 0)
+        depth[19 * 40 + 39] = 4.5; // tile (2, 1), the partial corner tile
+        depth[19 * 40 + 38] = 9.0; // beyond depth_max: ignored
+        depth[2 * 40 + 20] = f32::NAN; // ignored
+        let t = DepthTiles::new(&depth, &c, &cfg).unwrap();
+        assert_eq!((t.nx, t.ny), (3, 2));
+        assert_eq!(t.deepest, vec![2.0, 1.0, 1.0, 1.0, 1.0, 4.5]);
+        assert_eq!(t.deepest_in(17.0, 30.0, 0.0, 15.0), 1.0);
+        assert_eq!(t.deepest_in(-5.0, 100.0, 12.0, 100.0), 4.5);
+        assert!(DepthTiles::new(&depth[1..], &c, &cfg).is_none(), "a wrong size skips nothing");
+        let empty = DepthTiles::new(&vec![0.0; 40 * 20], &c, &cfg).unwrap();
+        assert_eq!(empty.deepest_in(0.0, 40.0, 0.0, 20.0), f32::NEG_INFINITY);
     }
 
     #[test]

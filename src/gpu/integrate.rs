@@ -153,7 +153,7 @@ impl GpuIntegrator {
         let in_sync = self.synced == Some(tsdf.generation()) && self.mirrored <= tsdf.block_count();
         let mut view = tsdf.prepare_view(camera, depth, color)?;
         if free_space == crate::fusion::FreeSpace::Carve {
-            tsdf.add_frustum_blocks(&mut view, camera);
+            tsdf.add_frustum_blocks(&mut view, camera, depth);
         }
         // From here on the pool no longer matches until the write-back below completes.
         self.synced = None;
