@@ -1,5 +1,5 @@
 //! Criterion benchmarks of the core stages: render (100k Gaussians at 640x480 and
-//! 1600x1200), TSDF integration per view, incremental meshing per view.
+//! 1600x1200), TSDF integration per view, incremental meshing per view, full extraction.
 //!
 //! Scene: `../shared/data/splats/stanford_bunny_100k.ply` when present, else the
 //! generated sample at 100k Gaussians. Peers (Open3D, scikit-image) are compared side by
@@ -83,6 +83,9 @@ fn bench_fusion(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("remesh_dirty_blocks", format!("{w}x{h}")), |b| {
             b.iter_batched_ref(|| mesher.clone(), |m| m.update(&t2, &rep.dirty, &ms), criterion::BatchSize::LargeInput)
         });
+        // Marching cubes over the whole volume (what Open3D's extraction and scikit-image
+        // do; `scripts/bench-peers.sh` compares them side by side).
+        g.bench_function(BenchmarkId::new("full_mesh", format!("{w}x{h}")), |b| b.iter(|| IncrementalMesher::full(&t2, &ms)));
     }
     g.finish();
 }

@@ -207,11 +207,23 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     if !(lo < 0.0 && hi >= 0.0) {
         return out;
     }
-    // Colour of the voxel at padded coordinates (x, y, z).
-    let color_at = |x: i32, y: i32, z: i32| -> [f32; 3] {
-        let d = ((x >= BLOCK) as usize) | (((y >= BLOCK) as usize) << 1) | (((z >= BLOCK) as usize) << 2);
-        nb[d].map(|b| b.color(VoxelBlock::index(x % BLOCK, y % BLOCK, z % BLOCK))).unwrap_or([0.0; 3])
-    };
+    // The padded colours too (black where no block is), gathered in memory order: a
+    // block's colours are usually cold, and the vertices would read them in scattered
+    // order, so a sequential copy is cheaper than the misses it saves.
+    let mut rgb = [[0f32; 3]; (P * P * P) as usize];
+    for (d, b) in nb.iter().enumerate() {
+        let Some(b) = b else { continue };
+        let off = IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1);
+        let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
+        for z in r(off.z) {
+            for y in r(off.y) {
+                for x in r(off.x) {
+                    rgb[pidx(x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK)] = b.color(VoxelBlock::index(x, y, z));
+                }
+            }
+        }
+    }
+    let color_at = |x: i32, y: i32, z: i32| -> [f32; 3] { rgb[pidx(x, y, z)] };
     let vs = tsdf.config().voxel_size;
     let space = tsdf.config().space;
     let base = key * BLOCK;
@@ -234,6 +246,8 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     }
     let pair = |m: u16| m & (m >> 1); // bit x: voxels x and x+1 both set
     let either = |m: u16| m | (m >> 1);
+    // Per cube row (y, z): bit x set when cube x is observed and crossed.
+    let mut cube_rows = [0u16; (BLOCK * BLOCK) as usize];
     for z in 0..BLOCK {
         for y in 0..BLOCK {
             let r = |dy: i32, dz: i32| ((y + dy) + P * (z + dz)) as usize;
@@ -241,7 +255,20 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
             let observed = pair(obs_row[r00]) & pair(obs_row[r10]) & pair(obs_row[r01]) & pair(obs_row[r11]);
             let some_neg = either(neg_row[r00]) | either(neg_row[r10]) | either(neg_row[r01]) | either(neg_row[r11]);
             let all_neg = pair(neg_row[r00]) & pair(neg_row[r10]) & pair(neg_row[r01]) & pair(neg_row[r11]);
-            let mut cubes = observed & some_neg & !all_neg & ((1u16 << BLOCK) - 1);
+            cube_rows[(y + BLOCK * z) as usize] = observed & some_neg & !all_neg & ((1u16 << BLOCK) - 1);
+        }
+    }
+    // Room for what a crossed cube typically makes (about two triangles and one new vertex
+    // each), trimmed at the end: growing four vectors one doubling at a time cost more
+    // than the marching itself.
+    let crossed: usize = cube_rows.iter().map(|m| m.count_ones() as usize).sum();
+    out.triangles.reserve(3 * crossed);
+    out.keys.reserve(2 * crossed);
+    out.positions.reserve(2 * crossed);
+    out.colors.reserve(2 * crossed);
+    for z in 0..BLOCK {
+        for y in 0..BLOCK {
+            let mut cubes = cube_rows[(y + BLOCK * z) as usize];
             while cubes != 0 {
                 let x = cubes.trailing_zeros() as i32;
                 cubes &= cubes - 1;
@@ -291,5 +318,9 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
             }
         }
     }
+    out.triangles.shrink_to_fit();
+    out.keys.shrink_to_fit();
+    out.positions.shrink_to_fit();
+    out.colors.shrink_to_fit();
     out
 }
