@@ -170,6 +170,27 @@ impl IncrementalMesher {
     }
 }
 
+/// Calls `f(padded index, block, local index)` for every voxel of a block's padded 9^3
+/// field that exists: the block's own 8^3 (`nb[0]`) and the `+1` layers from its positive
+/// neighbours (`nb[d]`, offset bits `d = x | 2y | 4z`), in memory order within each block.
+/// The padded index is `x + 9 (y + 9 z)`.
+#[inline]
+fn for_each_padded_voxel(nb: &[Option<&VoxelBlock>; 8], mut f: impl FnMut(usize, &VoxelBlock, usize)) {
+    for (d, b) in nb.iter().enumerate() {
+        let Some(b) = b else { continue };
+        let off = IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1);
+        let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
+        for z in r(off.z) {
+            for y in r(off.y) {
+                for x in r(off.x) {
+                    let (px, py, pz) = (x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK);
+                    f((px + P * (py + P * pz)) as usize, b, VoxelBlock::index(x, y, z));
+                }
+            }
+        }
+    }
+}
+
 /// Meshes the cubes owned by block `key`.
 pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     let mut out = BlockMesh::default();
@@ -183,26 +204,15 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     let mut wgt = [0f32; (P * P * P) as usize];
     let pidx = |x: i32, y: i32, z: i32| (x + P * (y + P * z)) as usize;
     let (mut lo, mut hi) = (f32::MAX, f32::MIN);
-    for (d, b) in nb.iter().enumerate() {
-        let Some(b) = b else { continue };
-        let off = IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1);
-        let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
-        for z in r(off.z) {
-            for y in r(off.y) {
-                for x in r(off.x) {
-                    let i = VoxelBlock::index(x, y, z);
-                    let p = pidx(x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK);
-                    let w = b.weight[i];
-                    if w >= s.min_weight && w > 0.0 {
-                        sdf[p] = b.sdf[i];
-                        wgt[p] = w;
-                        lo = lo.min(b.sdf[i]);
-                        hi = hi.max(b.sdf[i]);
-                    }
-                }
-            }
+    for_each_padded_voxel(&nb, |p, b, i| {
+        let w = b.weight[i];
+        if w >= s.min_weight && w > 0.0 {
+            sdf[p] = b.sdf[i];
+            wgt[p] = w;
+            lo = lo.min(b.sdf[i]);
+            hi = hi.max(b.sdf[i]);
         }
-    }
+    });
     // No observed sign change anywhere in reach: no surface.
     if !(lo < 0.0 && hi >= 0.0) {
         return out;
@@ -211,18 +221,7 @@ pub fn mesh_block(tsdf: &Tsdf, key: BlockKey, s: &MeshSettings) -> BlockMesh {
     // block's colours are usually cold, and the vertices would read them in scattered
     // order, so a sequential copy is cheaper than the misses it saves.
     let mut rgb = [[0f32; 3]; (P * P * P) as usize];
-    for (d, b) in nb.iter().enumerate() {
-        let Some(b) = b else { continue };
-        let off = IVec3::new(d as i32 & 1, (d as i32 >> 1) & 1, (d as i32 >> 2) & 1);
-        let r = |o: i32| if o == 0 { 0..BLOCK } else { 0..1 };
-        for z in r(off.z) {
-            for y in r(off.y) {
-                for x in r(off.x) {
-                    rgb[pidx(x + off.x * BLOCK, y + off.y * BLOCK, z + off.z * BLOCK)] = b.color(VoxelBlock::index(x, y, z));
-                }
-            }
-        }
-    }
+    for_each_padded_voxel(&nb, |p, b, i| rgb[p] = b.color(i));
     let color_at = |x: i32, y: i32, z: i32| -> [f32; 3] { rgb[pidx(x, y, z)] };
     let vs = tsdf.config().voxel_size;
     let space = tsdf.config().space;
