@@ -9,12 +9,12 @@
 //! mode beside it. The GPU render is also
 //! broken down per stage (projection + scan, sort, compositing, readback).
 //!
-//! In a `--features gpu` build the network (the shipped weights) runs on the same views on
-//! burn's CPU backend and on its wgpu backend, one after the other: ms per view over three
+//! In a default build (the `gpu` feature) the network (the shipped weights) runs on the
+//! same views on burn's CPU backend and on its wgpu backend, one after the other: ms per view over three
 //! streamed views after a first one (which compiles the wgpu kernels), `D*` read back.
 //!
 //! Run: `cargo bench --bench gpu` (`cargo test` runs a smoke version: 2 views at 160x120;
-//! `cargo bench --features gpu --bench gpu` adds the network).
+//! a `--no-default-features` build leaves the network out).
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::fusion::{IncrementalMesher, MeshSettings, Tsdf, TsdfConfig};

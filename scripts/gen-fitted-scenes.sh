@@ -11,7 +11,9 @@
 #          zero-thickness sheet and a closed solid, since the two kinds of shape
 #          reward opposite depth rules)
 #   train: alligator, beetle, cheburashka, homer, rocker-arm, sample (seeds 0+)
-#   scripts/gen-fitted-scenes.sh train|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
+#   [BIN=path/to/anygs2mesh] scripts/gen-fitted-scenes.sh train|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
+# (BIN: a binary to use instead of building this checkout's, e.g. a copy that a build
+# running beside it cannot replace)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$HOME/.cache/anygs2mesh-target}"
@@ -26,8 +28,8 @@ case "$SPLIT" in
   eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
   *) echo "split must be train, val or eval" >&2; exit 2 ;;
 esac
-[ -n "${NO_BUILD:-}" ] || cargo build --release -q
-BIN="$CARGO_TARGET_DIR/release/anygs2mesh"
+[ -n "${NO_BUILD:-}${BIN:-}" ] || cargo build --release -q
+BIN=${BIN:-$CARGO_TARGET_DIR/release/anygs2mesh}
 mkdir -p "$OUT/$SPLIT"
 for k in $(seq 0 $((PER - 1))); do
   for i in "${!SHAPES[@]}"; do

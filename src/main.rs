@@ -468,7 +468,7 @@ struct FusionArgs {
     /// Where the rasterizer, the TSDF integration, marching cubes and the network run. `wgpu`: WGSL
     /// compute shaders on the wgpu adapter (Vulkan/Metal/DX12; Mesa's lavapipe on a
     /// machine without a GPU; `WGPU_ADAPTER_NAME` picks one), the same results as the CPU
-    /// up to float rounding; the network on wgpu needs a `--features gpu` build.
+    /// up to float rounding; the network on wgpu needs the `gpu` feature (on by default).
     #[arg(long, value_enum, default_value = "cpu")]
     device: ComputeDevice,
     /// Per-Gaussian depth model of the rasterizer.
@@ -977,13 +977,15 @@ fn depth_mode(
 }
 
 /// The device the network runs on for `--device`: wgpu when this build has burn's wgpu
-/// backend (`--features gpu`), else the CPU, said once on stderr (rendering and fusion
+/// backend (the `gpu` feature, on by default), else the CPU, said once on stderr (rendering and fusion
 /// still run on wgpu; the network gives the same depth on either).
 fn network_device(asked: anygs2mesh::model::ModelDevice) -> anygs2mesh::model::ModelDevice {
     use anygs2mesh::model::ModelDevice;
     if asked == ModelDevice::Wgpu && !ModelDevice::Wgpu.compiled_in() {
         static NOTE: std::sync::Once = std::sync::Once::new();
-        NOTE.call_once(|| eprintln!("note: the network runs on the CPU: this build has no wgpu backend for it (build with --features gpu)"));
+        NOTE.call_once(|| {
+            eprintln!("note: the network runs on the CPU: this build has no wgpu backend for it (a --no-default-features build: build with --features gpu)")
+        });
         return ModelDevice::Cpu;
     }
     asked

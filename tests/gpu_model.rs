@@ -5,8 +5,8 @@
 //! `ANYGS2MESH_PAPER_FULL=1`). `ANYGS2MESH_GPU_MODEL_VIEWS=5@640x480` streams more views at
 //! the product's size (default `3@128x96`; minutes per view on lavapipe).
 //!
-//! Only in `--features gpu` builds (burn's wgpu backend); the test command runs it on
-//! lavapipe where there is no GPU.
+//! In every default build (the `gpu` feature: burn's wgpu backend); the test command runs
+//! it on lavapipe where there is no GPU.
 #![cfg(feature = "gpu")]
 
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};

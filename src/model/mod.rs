@@ -53,12 +53,13 @@ pub enum ModelDevice {
     /// burn's `flex` CPU backend (default).
     #[default]
     Cpu,
-    /// burn's wgpu backend (Vulkan/Metal/DX12); needs `--features gpu`.
+    /// burn's wgpu backend (Vulkan/Metal/DX12); in default builds (the `gpu` feature).
     Wgpu,
 }
 
 impl ModelDevice {
-    /// Whether this build can run the network on the device (wgpu needs `--features gpu`).
+    /// Whether this build can run the network on the device (wgpu needs the `gpu` feature,
+    /// on by default; `--no-default-features` builds lack it).
     pub const fn compiled_in(self) -> bool {
         match self {
             ModelDevice::Cpu => true,
@@ -75,7 +76,9 @@ impl ModelDevice {
                 Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
             }
             #[cfg(not(feature = "gpu"))]
-            ModelDevice::Wgpu => Err(ModelError::Device("wgpu is not compiled in (build with --features gpu)".into())),
+            ModelDevice::Wgpu => {
+                Err(ModelError::Device("wgpu is not compiled in for the network (this build has --no-default-features; build with --features gpu)".into()))
+            }
         }
     }
 }
