@@ -11,7 +11,9 @@
 #          zero-thickness sheet and a closed solid, since the two kinds of shape
 #          reward opposite depth rules)
 #   train: alligator, beetle, cheburashka, homer, rocker-arm, sample (seeds 0+)
-#   [BIN=path/to/anygs2mesh] scripts/gen-fitted-scenes.sh train|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
+#   sheets: sheet0, sheet1, sheet2 (seeds 3000+; training only): procedural open sheets
+#          (`photo-scene --mesh sheet:K`), the thin shapes the solids above lack
+#   [BIN=path/to/anygs2mesh] scripts/gen-fitted-scenes.sh train|sheets|val|eval [SCENES_PER_SHAPE] [ITERATIONS (default 1500, as in the README table)]
 # (BIN: a binary to use instead of building this checkout's, e.g. a copy that a build
 # running beside it cannot replace)
 set -euo pipefail
@@ -26,7 +28,8 @@ case "$SPLIT" in
   train) SHAPES=(alligator beetle cheburashka homer rocker-arm sample); BASE=0 ;;
   val) SHAPES=(woody teapot); BASE=2000 ;;
   eval) SHAPES=(cow suzanne fandisk); BASE=1000 ;;
-  *) echo "split must be train, val or eval" >&2; exit 2 ;;
+  sheets) SHAPES=(sheet0 sheet1 sheet2); BASE=3000 ;;
+  *) echo "split must be train, sheets, val or eval" >&2; exit 2 ;;
 esac
 [ -n "${NO_BUILD:-}${BIN:-}" ] || cargo build --release -q
 BIN=${BIN:-$CARGO_TARGET_DIR/release/anygs2mesh}
@@ -37,7 +40,11 @@ for k in $(seq 0 $((PER - 1))); do
     seed=$((BASE + k * 100 + i))
     d="$OUT/$SPLIT/$shape-$seed"
     [ -f "$d/scene.ply" ] && continue
-    mesh=$shape; [ "$shape" = sample ] || mesh="$DATA/$shape.obj"
+    case $shape in
+      sample) mesh=sample ;;
+      sheet*) mesh="sheet:$seed" ;;
+      *) mesh="$DATA/$shape.obj" ;;
+    esac
     echo "== $SPLIT $shape seed $seed -> $d"
     "$BIN" photo-scene --mesh "$mesh" -o "$d" --views 64 --resolution 320x240 --iterations "$ITERS" --seed "$seed" --json > "$d.log" 2>&1 \
       || { echo "failed: see $d.log" >&2; exit 1; }

@@ -442,7 +442,8 @@ struct FusionArgs {
     /// consistent` checks the median; chosen on the validation scenes).
     #[arg(long, value_enum, default_value = "consistent")]
     model_check: anygs2mesh::model::ModelCheck,
-    /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0.
+    /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0;
+    /// `--model-fuse refined-near-prior`: D* moves at most this fraction of D0 from the prior.
     #[arg(long, default_value_t = anygs2mesh::model::AGREEMENT, value_parser = parse_unit)]
     model_agreement: f32,
     /// `--depth model`: how much a kept pixel counts in the TSDF's running average

@@ -90,8 +90,9 @@ pub struct FitArgs {
 
 #[derive(Args)]
 pub struct PhotoSceneArgs {
-    /// The object: an OBJ/PLY mesh (any units and pose; it is normalised), or "sample"
-    /// for the shipped sphere/box/torus.
+    /// The object: an OBJ/PLY mesh (any units and pose; it is normalised), "sample"
+    /// for the shipped sphere/box/torus, or "sheet:SEED" for a procedural open sheet
+    /// (zero thickness, bent and rippled; `synth::sheet`).
     #[arg(long)]
     pub mesh: String,
     /// Output folder: images/, depth/, cameras.json, gt.obj, mesh2splat.ply (the object as
@@ -373,7 +374,11 @@ pub fn run_photo_scene(a: &PhotoSceneArgs) -> Result<()> {
     if a.views < 2 {
         bail!("--views must be at least 2");
     }
-    let mut object = if a.mesh == "sample" { anygs2mesh::synth::sample_scene().ground_truth(96) } else { read_mesh(Path::new(&a.mesh))? };
+    let mut object = match anygs2mesh::synth::sheet::parse_sheet(&a.mesh) {
+        Some(seed) => anygs2mesh::synth::sheet::sheet_mesh(seed.map_err(anyhow::Error::msg)?, 128),
+        None if a.mesh == "sample" => anygs2mesh::synth::sample_scene().ground_truth(96),
+        None => read_mesh(Path::new(&a.mesh))?,
+    };
     photo::normalize_mesh(&mut object);
     let spec = PhotoSpec { views: a.views, width, height, seed: a.train.seed, backdrop: !a.no_backdrop, ..Default::default() };
     let cams = photo::photo_cameras(&spec);

@@ -139,6 +139,10 @@ pub enum FusedDepth {
     /// The prior `D0` where `D*` agrees with it within [`FuseRule::agreement`] (relative):
     /// a pixel the network would move far is dropped as suspect.
     PriorWhereAgreeing,
+    /// `D*` held within [`FuseRule::agreement`] x `D0` of the prior (a trust region: the
+    /// network moves a pixel by at most that fraction of its depth, further moves are
+    /// clamped to it), only where the prior has a depth.
+    RefinedNearPrior,
     /// The prior after the photometric sweep (what `--depth photometric` fuses before its
     /// check); needs weights that read the sweep's cues ([`config::ShdrCues`]).
     Swept,
@@ -268,6 +272,18 @@ pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: 
         FusedDepth::PriorWhereAgreeing => {
             prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
         }
+        FusedDepth::RefinedNearPrior => prior
+            .iter()
+            .zip(&refined)
+            .map(|(&p, &r)| {
+                let reach = rule.agreement * p;
+                match (has(p), r.is_finite()) {
+                    (true, true) => p + (r - p).clamp(-reach, reach),
+                    (true, false) => p,
+                    (false, _) => 0.0,
+                }
+            })
+            .collect(),
     })
 }
 
@@ -408,6 +424,12 @@ mod tests {
         assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 0.0, 0.0]);
         let loose = FuseRule { depth: FusedDepth::PriorWhereAgreeing, agreement: 0.2, ..Default::default() };
         assert_eq!(chosen_depth(&loose, prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 2.0, 0.0]);
+        // The trust region: pixel 0 moves freely (0.5 % < 2 %), pixel 1 stops at 2 % of its
+        // depth, a non-finite D* keeps the prior, the hole stays a hole.
+        let near = chosen_depth(&rule(FusedDepth::RefinedNearPrior), vec![2.0, 2.0, 2.0, 0.0], vec![2.01, 2.2, f32::NAN, 1.5], None).unwrap();
+        for (got, want) in near.iter().zip([2.01, 2.04, 2.0, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{near:?}");
+        }
         // The swept prior, where there is one; an error naming the config where not.
         let swept = vec![2.04, 2.0, 0.0];
         assert_eq!(chosen_depth(&rule(FusedDepth::Swept), prior.clone(), refined.clone(), Some(swept.clone())).unwrap(), swept);

@@ -6,6 +6,7 @@
 //! is [`sample_scene`]: a sphere, a box and a torus with checker textures.
 
 pub mod photo;
+pub mod sheet;
 pub mod surface;
 
 use crate::fusion::Mesh;
