@@ -429,28 +429,34 @@ struct FusionArgs {
     /// Switch a part of the network off (`--depth model`; for measuring what it is worth).
     #[arg(long, value_enum, default_value = "full")]
     ablation: anygs2mesh::model::Ablation,
-    /// `--depth model`: the depth fused where the network keeps a pixel: the prior (the
-    /// network as a learned filter) or its refined D*.
-    #[arg(long, value_enum, default_value = "prior")]
+    /// `--depth model`: the depth fused where the network keeps a pixel: its refined D*
+    /// within `--model-reach` of the prior except on surfaces earlier views saw from behind
+    /// (`refined-one-sided`, chosen on the validation scenes), the prior (the network as a
+    /// learned filter), or D* with other limits.
+    #[arg(long, value_enum, default_value = "refined-one-sided")]
     model_fuse: anygs2mesh::model::FusedDepth,
     /// `--depth model`: pixels with a lower confidence are not fused (0..1; the default
-    /// 0.3 cuts nothing, the confidence weighs instead: `--model-weight`).
+    /// 0.3 cuts nothing with the shipped weights).
     #[arg(long, default_value_t = 0.3, value_parser = parse_unit)]
     min_confidence: f32,
-    /// `--depth model`: a multi-view check of the pixels the network keeps (`consistent`:
-    /// they must also agree with the previous views' network output, as `--depth
-    /// consistent` checks the median; chosen on the validation scenes).
-    #[arg(long, value_enum, default_value = "consistent")]
+    /// `--depth model`: a multi-view check of the pixels the network keeps
+    /// (`consistent-keep-unseen`: they must also agree with the previous views' network
+    /// output, as `--depth consistent` checks the median, unless no previous view could see
+    /// them; `consistent` drops those too).
+    #[arg(long, value_enum, default_value = "consistent-keep-unseen")]
     model_check: anygs2mesh::model::ModelCheck,
-    /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0;
-    /// `--model-fuse refined-near-prior`: D* moves at most this fraction of D0 from the prior.
+    /// `--model-fuse prior-where-agreeing`: a pixel is kept when |D* - D0| <= this fraction of D0.
     #[arg(long, default_value_t = anygs2mesh::model::AGREEMENT, value_parser = parse_unit)]
     model_agreement: f32,
+    /// `--model-fuse refined-near-prior|refined-where-doubted|refined-one-sided`: D* moves at
+    /// most this fraction of D0 from the prior (a trust region; larger moves are clamped).
+    #[arg(long, default_value_t = anygs2mesh::model::REACH, value_parser = parse_unit)]
+    model_reach: f32,
     /// `--depth model`: how much a kept pixel counts in the TSDF's running average
     /// (`uniform`: 1; `confidence`: its confidence / 0.5, so 1 at the decision boundary, 2 when
     /// sure; `relative`: its confidence over the view's mean, so the view adds the weight a
     /// uniform one does and the confidence only redistributes it, capped at 2).
-    #[arg(long, value_enum, default_value = "confidence")]
+    #[arg(long, value_enum, default_value = "uniform")]
     model_weight: anygs2mesh::model::FuseWeight,
     /// `--depth model`: the pixels under `--min-confidence` are `dropped`, or
     /// `discounted` (gated fusion): they still count in the voxel weights the mesh's
@@ -715,6 +721,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         min_confidence: f.min_confidence,
         check: f.model_check,
         agreement: f.model_agreement,
+        reach: f.model_reach,
         weight: f.model_weight,
         rejected: f.model_rejected,
     };

@@ -467,6 +467,34 @@ fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_view
 }
 
 #[test]
+fn through_a_reconstructor_refined_one_sided_moves_the_prior_only_within_its_trust_region() {
+    use anygs2mesh::model::{FuseRule, FusedDepth, ModelCheck};
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    // Every pixel fused, no multi-view check: the fused depth is the rule's choice itself.
+    let rule = |depth| FuseRule { depth, min_confidence: 0.0, check: ModelCheck::None, reach: 0.01, ..FuseRule::default() };
+    let mut prior = micro_session_rule(dir.path(), &s, &cams, rule(FusedDepth::Prior));
+    let mut one_sided = micro_session_rule(dir.path(), &s, &cams, rule(FusedDepth::RefinedOneSided));
+    let mut moved = 0usize;
+    for i in 0..3 {
+        prior.push_view(frame(i)).unwrap();
+        one_sided.push_view(frame(i)).unwrap();
+        let (d0, d) = (prior.last_fused_depth(), one_sided.last_fused_depth());
+        assert_eq!(d0.len(), d.len());
+        for (&p, &q) in d0.iter().zip(d) {
+            // The same pixels, each within 1 % of its prior depth.
+            assert_eq!(p > 0.0, q > 0.0, "view {i}: a pixel gained or lost its depth");
+            assert!((q - p).abs() <= 0.01 * p + 1e-5, "view {i}: {q} is more than 1 % from the prior {p}");
+            moved += usize::from((q - p).abs() > 1e-4 * p);
+        }
+    }
+    // The responsive micro network moves pixels (the rule is not the prior in disguise).
+    assert!(moved > 100, "only {moved} pixels moved");
+}
+
+#[test]
 fn through_a_reconstructor_the_confidence_weighs_the_fused_pixels() {
     // The default rule (prior depth, confidence weights, no cut) and the same rule with
     // uniform weights fuse the same depth; only the voxels' weights differ, and with
@@ -476,7 +504,7 @@ fn through_a_reconstructor_the_confidence_weighs_the_fused_pixels() {
     let cams = cameras(&s, &[(56, 42); 3]);
     let dir = tempfile::tempdir().unwrap();
     let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
-    let mut weighted = micro_session_rule(dir.path(), &s, &cams, FuseRule::default());
+    let mut weighted = micro_session_rule(dir.path(), &s, &cams, FuseRule { weight: FuseWeight::Confidence, ..FuseRule::default() });
     let mut uniform = micro_session_rule(dir.path(), &s, &cams, FuseRule { weight: FuseWeight::Uniform, ..FuseRule::default() });
     for i in 0..3 {
         weighted.push_view(frame(i)).unwrap();

@@ -171,7 +171,7 @@ impl ConsistencyFilter {
 
 /// Where world point `p` falls in view `cj`: its camera-frame position (z > 0) and the
 /// pixel `(x, y)` it lands in; `None` behind the camera or outside the image.
-fn pixel_in(p: Vec3, cj: &Camera) -> Option<(Vec3, usize, usize)> {
+pub(crate) fn pixel_in(p: Vec3, cj: &Camera) -> Option<(Vec3, usize, usize)> {
     let q = cj.to_camera(p);
     if q.z <= 1e-6 {
         return None;

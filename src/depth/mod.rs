@@ -4,6 +4,7 @@ pub mod consistency;
 pub mod normals;
 pub mod photometric;
 pub mod recent;
+pub mod two_sided;
 
 use crate::model::ModelDevice;
 use crate::render::{DepthChoice, RenderOutput};

@@ -128,8 +128,6 @@ pub const KEEP_CONFIDENCE: f32 = 0.5;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 pub enum FusedDepth {
     /// The prior `D0` (the Gaussians' median depth): the network acts as a learned filter.
-    /// On the validation scene its `D*` was worse than the prior it started from (README).
-    #[default]
     Prior,
     /// The network's refined `D*`, anywhere (it may fill the prior's holes).
     Refined,
@@ -139,10 +137,20 @@ pub enum FusedDepth {
     /// The prior `D0` where `D*` agrees with it within [`FuseRule::agreement`] (relative):
     /// a pixel the network would move far is dropped as suspect.
     PriorWhereAgreeing,
-    /// `D*` held within [`FuseRule::agreement`] x `D0` of the prior (a trust region: the
+    /// `D*` held within [`FuseRule::reach`] x `D0` of the prior (a trust region: the
     /// network moves a pixel by at most that fraction of its depth, further moves are
     /// clamped to it), only where the prior has a depth.
     RefinedNearPrior,
+    /// The prior where the network vouches for it (confidence >= [`KEEP_CONFIDENCE`], the
+    /// trained decision boundary of weights trained with `--keep-target prior`), else
+    /// [`FusedDepth::RefinedNearPrior`]'s `D*`: the network moves only the pixels it doubts.
+    RefinedWhereDoubted,
+    /// [`FusedDepth::RefinedNearPrior`]'s `D*`, but the prior where a previous view saw the
+    /// pixel's point from the other side of its surface (a thin sheet:
+    /// [`crate::depth::two_sided`]), where the correction the network learnt on solids
+    /// moves the sheet off itself. The default (chosen on the validation scenes).
+    #[default]
+    RefinedOneSided,
     /// The prior after the photometric sweep (what `--depth photometric` fuses before its
     /// check); needs weights that read the sweep's cues ([`config::ShdrCues`]).
     Swept,
@@ -153,6 +161,16 @@ pub const AGREEMENT: f32 = 0.02;
 
 fn default_agreement() -> f32 {
     AGREEMENT
+}
+
+/// Default trust region of the rules that fuse `D*` near the prior ([`FuseRule::reach`]):
+/// 0.25 % of the depth, about one voxel (extent / 512) for an object seen from about two
+/// extents, as the fitted scenes are. Chosen on the validation scenes from 0.25 % and 0.5 %
+/// (README, "The network on fitted 3DGS").
+pub const REACH: f32 = 0.0025;
+
+fn default_reach() -> f32 {
+    REACH
 }
 
 /// A multi-view check applied to the network's output before fusion.
@@ -218,6 +236,10 @@ pub struct FuseRule {
     /// [`FusedDepth::PriorWhereAgreeing`]: `|D* - D0| <= agreement * D0` keeps a pixel.
     #[serde(default = "default_agreement")]
     pub agreement: f32,
+    /// [`FusedDepth::RefinedNearPrior`], [`FusedDepth::RefinedWhereDoubted`] and
+    /// [`FusedDepth::RefinedOneSided`]: `D*` moves at most `reach * D0` from the prior.
+    #[serde(default = "default_reach")]
+    pub reach: f32,
     /// How much each kept pixel counts in fusion.
     #[serde(default)]
     pub weight: FuseWeight,
@@ -227,22 +249,23 @@ pub struct FuseRule {
 }
 
 impl Default for FuseRule {
-    /// The prior depth, each pixel weighted by its confidence ([`FuseWeight::Confidence`],
-    /// no cut: at 0.3 the network keeps every pixel), where the previous views' output
-    /// agrees ([`ModelCheck::Consistent`]). Chosen on the two validation scenes (woody,
-    /// teapot): mean Chamfer 0.00958 against 0.00970 with the cut at 0.5 and weights,
-    /// 0.00988 for the cut at 0.5 with uniform weights (the rule before), 0.01122 with
-    /// weights but no check, and 0.00966 for `--depth consistent` (README, "The network on
-    /// fitted 3DGS"). Its gain over `consistent` on the evaluation scenes is the weight's
-    /// scale (about 2 per view against the mesh's weight threshold), not the confidence:
-    /// without SHDR, and `consistent --min-weight 1.5`, it is the same.
+    /// `D*` within 0.25 % of the prior ([`REACH`]), except where a previous view saw the
+    /// pixel's point from behind (a thin sheet: the prior there), every pixel with uniform
+    /// weight (no cut: at 0.3 the network keeps every pixel), where the previous views'
+    /// output agrees or none could see the point ([`ModelCheck::ConsistentKeepUnseen`]).
+    /// Chosen on the two validation scenes under the automatic fusion settings (fifteenth
+    /// session, README "The network on fitted 3DGS"): mean Chamfer 0.00901 against 0.00925
+    /// for `--depth consistent`, 0.00939 for the rule before (the prior, confidence
+    /// weights, [`ModelCheck::Consistent`]), 0.00969 for the same trust region without the
+    /// two-sided test (best on the solid, 17 % worse on the sheet).
     fn default() -> Self {
         FuseRule {
-            depth: FusedDepth::Prior,
+            depth: FusedDepth::RefinedOneSided,
             min_confidence: 0.3,
-            check: ModelCheck::Consistent,
+            check: ModelCheck::ConsistentKeepUnseen,
             agreement: AGREEMENT,
-            weight: FuseWeight::Confidence,
+            reach: REACH,
+            weight: FuseWeight::Uniform,
             rejected: RejectedPixels::Dropped,
         }
     }
@@ -259,11 +282,30 @@ pub fn fusion_depth_at(depth: &[f32], confidence: &[f32], min_confidence: f32) -
     depth.iter().zip(confidence).map(|(&d, &c)| if c >= min_confidence && d.is_finite() && d > 0.0 { d } else { 0.0 }).collect()
 }
 
-/// The depth [`FuseRule::depth`] picks from the prior `D0`, the network's `D*` and the
-/// swept prior (all `H x W`, metric z-depth, 0 = none), before the confidence threshold;
-/// an error for [`FusedDepth::Swept`] without a swept prior.
-pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: Option<Vec<f32>>) -> Result<Vec<f32>, ModelError> {
+/// What the fused depth is chosen from, all `H x W`.
+pub struct DepthCandidates<'a> {
+    /// The prior `D0` and the network's `D*` (metric z-depth, 0 = none).
+    pub prior: Vec<f32>,
+    pub refined: Vec<f32>,
+    /// The network's confidence `C`.
+    pub confidence: &'a [f32],
+    /// The prior after the photometric sweep, where the weights read its cues.
+    pub swept: Option<Vec<f32>>,
+    /// Pixels a previous view saw from behind ([`crate::depth::two_sided`]); empty = none.
+    pub two_sided: &'a [bool],
+}
+
+/// The depth [`FuseRule::depth`] picks from the candidates, before the confidence
+/// threshold; an error for [`FusedDepth::Swept`] without a swept prior, or a confidence or
+/// two-sided plane of the wrong size for the rules that read them.
+pub fn chosen_depth(rule: &FuseRule, c: DepthCandidates) -> Result<Vec<f32>, ModelError> {
+    let DepthCandidates { prior, refined, confidence, swept, two_sided } = c;
     let has = |p: f32| p > 0.0 && p.is_finite();
+    // D* moved at most `reach` x D0 from a prior depth (the prior where D* is not finite).
+    let near = |p: f32, r: f32| {
+        let reach = rule.reach * p;
+        if r.is_finite() { p + (r - p).clamp(-reach, reach) } else { p }
+    };
     Ok(match rule.depth {
         FusedDepth::Swept => swept.ok_or_else(no_swept_depth)?,
         FusedDepth::Prior => prior,
@@ -272,18 +314,37 @@ pub fn chosen_depth(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, swept: 
         FusedDepth::PriorWhereAgreeing => {
             prior.iter().zip(&refined).map(|(&p, &r)| if has(p) && (r - p).abs() <= rule.agreement * p { p } else { 0.0 }).collect()
         }
-        FusedDepth::RefinedNearPrior => prior
-            .iter()
-            .zip(&refined)
-            .map(|(&p, &r)| {
-                let reach = rule.agreement * p;
-                match (has(p), r.is_finite()) {
-                    (true, true) => p + (r - p).clamp(-reach, reach),
-                    (true, false) => p,
+        FusedDepth::RefinedNearPrior => prior.iter().zip(&refined).map(|(&p, &r)| if has(p) { near(p, r) } else { 0.0 }).collect(),
+        FusedDepth::RefinedWhereDoubted => {
+            if confidence.len() != prior.len() {
+                return Err(ModelError::Input(format!("{} confidences for {} pixels", confidence.len(), prior.len())));
+            }
+            prior
+                .iter()
+                .zip(&refined)
+                .zip(confidence)
+                .map(|((&p, &r), &c)| match (has(p), c >= KEEP_CONFIDENCE) {
                     (false, _) => 0.0,
-                }
-            })
-            .collect(),
+                    (true, true) => p,
+                    (true, false) => near(p, r),
+                })
+                .collect()
+        }
+        FusedDepth::RefinedOneSided => {
+            if !two_sided.is_empty() && two_sided.len() != prior.len() {
+                return Err(ModelError::Input(format!("{} two-sided flags for {} pixels", two_sided.len(), prior.len())));
+            }
+            prior
+                .iter()
+                .zip(&refined)
+                .enumerate()
+                .map(|(i, (&p, &r))| match (has(p), two_sided.get(i).copied().unwrap_or(false)) {
+                    (false, _) => 0.0,
+                    (true, true) => p,
+                    (true, false) => near(p, r),
+                })
+                .collect()
+        }
     })
 }
 
@@ -375,7 +436,9 @@ impl DepthModel {
     /// rejects the pixel (confidence below the rule's threshold) or the value is not a
     /// positive finite depth, with the rule's per-pixel fusion weights. The view joins the
     /// KV cache and the agreement history.
-    pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput) -> Result<FusedView, ModelError> {
+    /// `two_sided`: the pixels a previous view saw from behind (for
+    /// [`FusedDepth::RefinedOneSided`]; empty = none).
+    pub fn refine(&mut self, camera: &Camera, priors: &RenderOutput, two_sided: &[bool]) -> Result<FusedView, ModelError> {
         let scene = self.scene.as_ref().ok_or(ModelError::NoScene)?;
         if (priors.width, priors.height) != (camera.width, camera.height) {
             return Err(ModelError::Input(format!(
@@ -389,8 +452,11 @@ impl DepthModel {
         }
         let view = ViewInput { camera, rgb: &priors.rgb, depth: &depth, mask: &priors.mask, expected: priors.known_expected_depth() };
         let pred = self.network.forward_view(&view, scene, &mut self.state)?;
-        let fused = chosen_depth(&self.fuse, depth, util::try_to_vec(pred.depth)?, pred.swept)?;
         let confidence = util::try_to_vec(pred.confidence)?;
+        let fused = chosen_depth(
+            &self.fuse,
+            DepthCandidates { prior: depth, refined: util::try_to_vec(pred.depth)?, confidence: &confidence, swept: pred.swept, two_sided },
+        )?;
         let depth = fusion_depth_at(&fused, &confidence, self.fuse.min_confidence);
         let weight = fusion_weights(self.fuse.weight, &depth, &confidence);
         let uncut = (self.fuse.rejected == RejectedPixels::Discounted).then(|| {
@@ -411,29 +477,57 @@ impl DepthModel {
 mod tests {
     use super::*;
 
+    /// [`chosen_depth`] without two-sided flags.
+    fn pick(rule: &FuseRule, prior: Vec<f32>, refined: Vec<f32>, confidence: &[f32], swept: Option<Vec<f32>>) -> Result<Vec<f32>, ModelError> {
+        chosen_depth(rule, DepthCandidates { prior, refined, confidence, swept, two_sided: &[] })
+    }
+
     #[test]
     fn each_fuse_rule_picks_its_depth() {
         // Pixel 0: both agree; 1: D* moved 10 %; 2: a hole in the prior that D* fills.
         let prior = vec![2.0, 2.0, 0.0];
         let refined = vec![2.01, 2.2, 1.5];
-        let rule = |depth| FuseRule { depth, ..Default::default() };
-        assert_eq!(chosen_depth(&rule(FusedDepth::Prior), prior.clone(), refined.clone(), None).unwrap(), prior);
-        assert_eq!(chosen_depth(&rule(FusedDepth::Refined), prior.clone(), refined.clone(), None).unwrap(), refined);
-        assert_eq!(chosen_depth(&rule(FusedDepth::RefinedOnPrior), prior.clone(), refined.clone(), None).unwrap(), vec![2.01, 2.2, 0.0]);
+        // (A trust region of 2 % for the rules that read it, the default is 0.25 %.)
+        let rule = |depth| FuseRule { depth, reach: 0.02, ..Default::default() };
+        assert_eq!(pick(&rule(FusedDepth::Prior), prior.clone(), refined.clone(), &[], None).unwrap(), prior);
+        assert_eq!(pick(&rule(FusedDepth::Refined), prior.clone(), refined.clone(), &[], None).unwrap(), refined);
+        assert_eq!(pick(&rule(FusedDepth::RefinedOnPrior), prior.clone(), refined.clone(), &[], None).unwrap(), vec![2.01, 2.2, 0.0]);
         // 2 % agreement keeps pixel 0 (0.5 % apart), drops pixel 1 (10 %) and the hole.
-        assert_eq!(chosen_depth(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 0.0, 0.0]);
+        assert_eq!(pick(&rule(FusedDepth::PriorWhereAgreeing), prior.clone(), refined.clone(), &[], None).unwrap(), vec![2.0, 0.0, 0.0]);
         let loose = FuseRule { depth: FusedDepth::PriorWhereAgreeing, agreement: 0.2, ..Default::default() };
-        assert_eq!(chosen_depth(&loose, prior.clone(), refined.clone(), None).unwrap(), vec![2.0, 2.0, 0.0]);
+        assert_eq!(pick(&loose, prior.clone(), refined.clone(), &[], None).unwrap(), vec![2.0, 2.0, 0.0]);
         // The trust region: pixel 0 moves freely (0.5 % < 2 %), pixel 1 stops at 2 % of its
         // depth, a non-finite D* keeps the prior, the hole stays a hole.
-        let near = chosen_depth(&rule(FusedDepth::RefinedNearPrior), vec![2.0, 2.0, 2.0, 0.0], vec![2.01, 2.2, f32::NAN, 1.5], None).unwrap();
+        let near = pick(&rule(FusedDepth::RefinedNearPrior), vec![2.0, 2.0, 2.0, 0.0], vec![2.01, 2.2, f32::NAN, 1.5], &[], None).unwrap();
         for (got, want) in near.iter().zip([2.01, 2.04, 2.0, 0.0]) {
             assert!((got - want).abs() < 1e-6, "{near:?}");
         }
+        // Moved only where doubted: pixel 0 is vouched for (the prior), pixel 1 doubted
+        // (D* within the trust region), the hole stays a hole; confidences must match.
+        let doubted = |c: &[f32]| pick(&rule(FusedDepth::RefinedWhereDoubted), vec![2.0, 2.0, 0.0], vec![2.01, 2.2, 1.5], c, None);
+        let d = doubted(&[0.9, 0.2, 0.1]).unwrap();
+        for (got, want) in d.iter().zip([2.0, 2.04, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{d:?}");
+        }
+        assert!(doubted(&[0.9]).unwrap_err().to_string().contains("1 confidences for 3 pixels"));
+        // One-sided: D* (trust region) except where a previous view saw the point from behind.
+        let one_sided = |two_sided: &[bool]| {
+            chosen_depth(
+                &rule(FusedDepth::RefinedOneSided),
+                DepthCandidates { prior: vec![2.0, 2.0, 0.0], refined: vec![2.01, 2.2, 1.5], confidence: &[], swept: None, two_sided },
+            )
+        };
+        let d = one_sided(&[true, false, true]).unwrap();
+        for (got, want) in d.iter().zip([2.0, 2.04, 0.0]) {
+            assert!((got - want).abs() < 1e-6, "{d:?}");
+        }
+        let d = one_sided(&[]).unwrap();
+        assert!((d[0] - 2.01).abs() < 1e-6 && (d[1] - 2.04).abs() < 1e-6, "{d:?}");
+        assert!(one_sided(&[true]).unwrap_err().to_string().contains("1 two-sided flags for 3 pixels"));
         // The swept prior, where there is one; an error naming the config where not.
         let swept = vec![2.04, 2.0, 0.0];
-        assert_eq!(chosen_depth(&rule(FusedDepth::Swept), prior.clone(), refined.clone(), Some(swept.clone())).unwrap(), swept);
-        let e = chosen_depth(&rule(FusedDepth::Swept), prior, refined, None).unwrap_err().to_string();
+        assert_eq!(pick(&rule(FusedDepth::Swept), prior.clone(), refined.clone(), &[], Some(swept.clone())).unwrap(), swept);
+        let e = pick(&rule(FusedDepth::Swept), prior, refined, &[], None).unwrap_err().to_string();
         assert!(e.contains("shdr.cues"), "{e}");
     }
 

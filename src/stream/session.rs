@@ -302,6 +302,8 @@ pub struct Reconstructor {
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
     /// The previous views' renders, for `--depth photometric`.
     photometric: Option<crate::depth::photometric::PhotometricRefiner>,
+    /// The previous views' prior depths, for `--model-fuse refined-one-sided`.
+    two_sided: Option<crate::depth::two_sided::TwoSidedTest>,
     /// Under `--model-rejected discounted`: the volumes of every pixel and of the kept ones,
     /// whose gate `tsdf` holds ([`crate::fusion::gated`]).
     gated: Option<crate::fusion::gated::GatedFusion>,
@@ -395,6 +397,10 @@ impl Reconstructor {
             }
             _ => None,
         };
+        let two_sided = match &config.depth {
+            DepthMode::Model(m) if m.fuse.depth == crate::model::FusedDepth::RefinedOneSided => Some(crate::depth::two_sided::TwoSidedTest::new()),
+            _ => None,
+        };
         let renderer = crate::gpu::SceneRenderer::new(config.device)?;
         let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
@@ -410,6 +416,7 @@ impl Reconstructor {
             last_depth: vec![],
             consistency,
             photometric,
+            two_sided,
             gated,
             remeshed: Remeshed::All,
             seen: None,
@@ -448,6 +455,9 @@ impl Reconstructor {
         }
         if let Some(p) = self.photometric.as_mut() {
             p.clear();
+        }
+        if let Some(t) = self.two_sided.as_mut() {
+            t.clear();
         }
         if let Some(g) = self.gated.as_mut() {
             g.clear();
@@ -737,7 +747,18 @@ impl Reconstructor {
             model.set_scene(scene).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
             self.model_scene_stale = false;
         }
-        model.refine(camera, priors).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })
+        // Under `refined-one-sided`: which pixels earlier views saw from behind; this view's
+        // prior joins them once the network has run on it.
+        let prior = self.two_sided.as_ref().map(|_| priors.masked_depth(crate::render::DepthChoice::Median));
+        let two_sided = match (self.two_sided.as_ref(), prior.as_ref()) {
+            (Some(t), Some(d)) => t.two_sided(camera, d, &priors.normal),
+            _ => vec![],
+        };
+        let fused = model.refine(camera, priors, &two_sided).map_err(|source| Error::ModelView { sequence, camera: camera.name.clone(), source })?;
+        if let (Some(t), Some(d)) = (self.two_sided.as_mut(), prior) {
+            t.remember(camera, &d);
+        }
+        Ok(fused)
     }
 
     /// The current (partial) mesh, welded, with normals and colours.
