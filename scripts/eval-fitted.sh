@@ -38,9 +38,12 @@ runs=(${NONLEARNED-median expected consistent photometric} ${BASELINES:-})
 # MODEL_ROWS=rules runs only the four fuse rules (no ablations), MODEL_ROWS=prior only the
 # two that fuse the prior (the `--depth model` default and it without the check): quicker
 # looks at new weights.
-# ROWS="fuse:conf:check[:agreement[:weight[:rejected]]] ..." runs exactly those model rows (full
+# ROWS="fuse:conf:check[:agreement-or-reach[:weight[:rejected]]] ..." runs exactly those model rows (full
 # network), e.g. ROWS="refined-on-prior:0.5:consistent prior-where-agreeing:0.5:consistent:0.02
-# prior:0.5:consistent::confidence swept:0.5:consistent-keep-unseen::relative:discounted"
+# prior:0.5:consistent::confidence swept:0.5:consistent-keep-unseen::relative:discounted
+# refined-one-sided:0.3:consistent-keep-unseen:0.0025+auto" (the `--depth model` default rule;
+# the fourth field of refined-near-prior, refined-where-doubted and refined-one-sided is the
+# trust region, --model-reach)
 # (weight: --model-weight, uniform when empty; rejected: --model-rejected, dropped when empty;
 # a row ending "@W" meshes with --min-weight W, "+carve" after that with --free-space carve). A row
 # "ABLATION/fuse:..." runs the network with that part off (without3d, without-shdr).
@@ -81,7 +84,13 @@ for d in "$OUT"/"$SPLIT"/*/; do
       label="model $(basename "$w" .safetensors) $abl, $fuse depth, confidence >= $conf"; key="net-$(basename "$w" .safetensors)-$abl-$fuse-$conf"
       [ "$check" = none ] || { label+=", $check check"; key+="-$check"; }
       extra=(--depth model --weights "$w" --ablation "$abl" --model-fuse "$fuse" --min-confidence "$conf" --model-check "$check")
-      [ -z "${agree:-}" ] || { label+=", agreement $agree"; key+="-agree$agree"; extra+=(--model-agreement "$agree"); }
+      # The fourth field: the agreement of prior-where-agreeing, or the trust region
+      # (--model-reach) of the rules that move the prior by D*.
+      case $fuse in
+        refined-near-prior|refined-where-doubted|refined-one-sided)
+          [ -z "${agree:-}" ] || { label+=", trust region $agree"; key+="-reach$agree"; extra+=(--model-reach "$agree"); } ;;
+        *) [ -z "${agree:-}" ] || { label+=", agreement $agree"; key+="-agree$agree"; extra+=(--model-agreement "$agree"); } ;;
+      esac
       weight=${weight:-uniform}
       extra+=(--model-weight "$weight")
       [ "$weight" = uniform ] || { label+=", $weight weights"; key+="-w$weight"; }
