@@ -736,6 +736,9 @@ impl Reconstructor {
     /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
     /// changed. Errors leave the TSDF untouched.
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
+        // On a splat found surface-like the prior already lies on the surface: the rules
+        // that move it by D* keep it (every pixel counts as two-sided).
+        let surface_like = self.verdict() == Agreement::High;
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
             let scene = self.renderer.scene().ok_or_else(|| Error::View {
@@ -751,6 +754,7 @@ impl Reconstructor {
         // prior joins them once the network has run on it.
         let prior = self.two_sided.as_ref().map(|_| priors.masked_depth(crate::render::DepthChoice::Median));
         let two_sided = match (self.two_sided.as_ref(), prior.as_ref()) {
+            (Some(_), Some(d)) if surface_like => vec![true; d.len()],
             (Some(t), Some(d)) => t.two_sided(camera, d, &priors.normal),
             _ => vec![],
         };
