@@ -148,9 +148,10 @@ pub enum FusedDepth {
     /// [`FusedDepth::RefinedNearPrior`]'s `D*`, but the prior where a previous view saw the
     /// pixel's point from the other side of its surface (a thin sheet:
     /// [`crate::depth::two_sided`]), where the correction the network learnt on solids
-    /// moves the sheet off itself. In a session whose splat was found surface-like (the
-    /// automatic settings' verdict, or `--splat surface`) the prior everywhere: it already
-    /// lies on the surface there. The default (chosen on the validation scenes).
+    /// moves the sheet off itself. In a session the prior everywhere until its splat is
+    /// found rendering-oriented (the automatic settings' verdict after view 16, or
+    /// `--splat rendering`): on a surface splat it already lies on the surface. The
+    /// default (chosen on the validation scenes).
     #[default]
     RefinedOneSided,
     /// The prior after the photometric sweep (what `--depth photometric` fuses before its

@@ -736,9 +736,11 @@ impl Reconstructor {
     /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
     /// changed. Errors leave the TSDF untouched.
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
-        // On a splat found surface-like the prior already lies on the surface: the rules
-        // that move it by D* keep it (every pixel counts as two-sided).
-        let surface_like = self.verdict() == Agreement::High;
+        // Until the splat is found rendering-oriented (the automatic settings' verdict after
+        // view 16, or `--splat rendering`) the rules that move the prior by D* keep it
+        // (every pixel counts as two-sided): on a surface splat the prior already lies on
+        // the surface, and D* fused before the verdict stays in the average (README).
+        let surface_like = self.verdict() != Agreement::Low;
         let model = self.model.as_mut().expect("model depth mode has a model");
         if self.model_scene_stale {
             let scene = self.renderer.scene().ok_or_else(|| Error::View {
