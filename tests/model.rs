@@ -423,6 +423,17 @@ fn micro_session_checked(dir: &std::path::Path, s: &GaussianScene, cams: &[Camer
 
 /// [`micro_session`] with the fuse rule `fuse`.
 fn micro_session_rule(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera], fuse: anygs2mesh::model::FuseRule) -> anygs2mesh::stream::Reconstructor {
+    micro_session_splat(dir, s, cams, fuse, anygs2mesh::stream::SplatKind::Detect)
+}
+
+/// [`micro_session_rule`] with the splat kind the session assumes (`--splat`).
+fn micro_session_splat(
+    dir: &std::path::Path,
+    s: &GaussianScene,
+    cams: &[Camera],
+    fuse: anygs2mesh::model::FuseRule,
+    splat: anygs2mesh::stream::SplatKind,
+) -> anygs2mesh::stream::Reconstructor {
     let path = dir.join("micro.safetensors");
     if !path.exists() {
         let mut net = new_net(micro(), Device::flex(), Some(11));
@@ -432,6 +443,7 @@ fn micro_session_rule(dir: &std::path::Path, s: &GaussianScene, cams: &[Camera],
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
     cfg.depth =
         anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: path, device: Default::default(), ablation: Default::default(), fuse });
+    cfg.splat = splat;
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
     r
@@ -475,12 +487,18 @@ fn through_a_reconstructor_refined_one_sided_moves_the_prior_only_within_its_tru
     let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
     // Every pixel fused, no multi-view check: the fused depth is the rule's choice itself.
     let rule = |depth| FuseRule { depth, min_confidence: 0.0, check: ModelCheck::None, reach: 0.01, ..FuseRule::default() };
+    use anygs2mesh::stream::SplatKind;
     let mut prior = micro_session_rule(dir.path(), &s, &cams, rule(FusedDepth::Prior));
-    let mut one_sided = micro_session_rule(dir.path(), &s, &cams, rule(FusedDepth::RefinedOneSided));
+    // `--splat rendering`: D* from the first view (under the default `detect`, not before
+    // the verdict after view 16: below).
+    let mut one_sided = micro_session_splat(dir.path(), &s, &cams, rule(FusedDepth::RefinedOneSided), SplatKind::Rendering);
+    let mut undecided = micro_session_rule(dir.path(), &s, &cams, rule(FusedDepth::RefinedOneSided));
     let mut moved = 0usize;
     for i in 0..3 {
         prior.push_view(frame(i)).unwrap();
         one_sided.push_view(frame(i)).unwrap();
+        undecided.push_view(frame(i)).unwrap();
+        assert_eq!(undecided.last_fused_depth(), prior.last_fused_depth(), "view {i}: D* fused before the splat was found rendering-oriented");
         let (d0, d) = (prior.last_fused_depth(), one_sided.last_fused_depth());
         assert_eq!(d0.len(), d.len());
         for (&p, &q) in d0.iter().zip(d) {

@@ -257,10 +257,11 @@ impl Default for FuseRule {
     /// weight (no cut: at 0.3 the network keeps every pixel), where the previous views'
     /// output agrees or none could see the point ([`ModelCheck::ConsistentKeepUnseen`]).
     /// Chosen on the two validation scenes under the automatic fusion settings (fifteenth
-    /// session, README "The network on fitted 3DGS"): mean Chamfer 0.00901 against 0.00925
+    /// session, README "The network on fitted 3DGS"): mean Chamfer 0.00905 against 0.00925
     /// for `--depth consistent`, 0.00939 for the rule before (the prior, confidence
     /// weights, [`ModelCheck::Consistent`]), 0.00969 for the same trust region without the
-    /// two-sided test (best on the solid, 17 % worse on the sheet).
+    /// two-sided test (best on the solid, 17 % worse on the sheet). Before the splat is
+    /// found rendering-oriented the session fuses the prior ([`FusedDepth::RefinedOneSided`]).
     fn default() -> Self {
         FuseRule {
             depth: FusedDepth::RefinedOneSided,
