@@ -297,8 +297,10 @@ mod tests {
         for max in [5 * 2 * 3 * 29, 1] {
             let parts = chunked_attention(q.clone(), k.clone(), v.clone(), Some(mask.clone()), max);
             assert_eq!(parts.dims(), [2, 3, 37, 8]);
+            // (Unseeded inputs: a chunk's matmul may sum in another order, a few ulps at
+            // values of a few units, measured up to 1.1e-6; a wrong chunk is off by O(1).)
             let d: f32 = (parts - whole.clone()).abs().max().into_scalar();
-            assert!(d < 1e-6, "{max}: {d}");
+            assert!(d < 1e-5, "{max}: {d}");
         }
         let plain = attention(q, k, v, Some(mask), None, AttentionModuleOptions::default());
         let d: f32 = (plain - whole).abs().max().into_scalar();
