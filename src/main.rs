@@ -50,9 +50,9 @@ enum Command {
         #[arg(long, default_value = "recordings/sample.mcap")]
         recording: PathBuf,
         /// Which depth to fuse (as `mesh --depth`).
-        #[arg(long, value_enum, default_value = "consistent")]
+        #[arg(long, value_enum, default_value = "model")]
         depth: DepthArg,
-        /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
+        /// Weights for `--depth model` (default: the shipped models/tiny.safetensors, built into the binary).
         #[arg(long)]
         weights: Option<PathBuf>,
         /// Where rendering, fusion and the network run (as `mesh --device`).
@@ -219,8 +219,9 @@ enum WeightsCommand {
         #[arg(short, long)]
         out: PathBuf,
     },
-    /// Print a weight file's config, parameter count and KV-cache cost.
-    Info { weights: PathBuf },
+    /// Print a weight file's config, parameter count and KV-cache cost (default: the shipped
+    /// weights built into this binary).
+    Info { weights: Option<PathBuf> },
 }
 
 #[derive(Args, Clone)]
@@ -360,8 +361,13 @@ enum DepthArg {
     Median,
     /// The Gaussians' expected (alpha-blended) depth.
     Expected,
-    /// The AnyGS2Mesh network (see --weights, --model-*): by default the median depth,
-    /// each pixel weighted by the network's confidence, where the previous views' output agrees.
+    /// The AnyGS2Mesh network (the default; see --weights, --model-*). On a
+    /// rendering-oriented splat (found after view 16, or `--splat rendering`) its refined
+    /// depth D* within 0.25 % of the median, the median where an earlier view saw a thin
+    /// surface from behind, kept where the previous views' output agrees; before that
+    /// verdict the median it vouches for; on a surface-like splat, from the verdict on, the
+    /// median as `consistent` fuses it (the network stops). Views that arrive before any
+    /// Gaussian scene (the network needs its 3-D tokens) fuse as `consistent`.
     Model,
     /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %), or
     /// where none of them could see it (see --consistency-unseen).
@@ -417,13 +423,14 @@ struct FusionArgs {
     /// What happens outside the region of interest.
     #[arg(long, value_enum, default_value = "coarse")]
     background: BackgroundArg,
-    /// Which depth to fuse: a rendered prior (`consistent`, the default: the median depth
-    /// where the previous views agree; `photometric`: the same after a plane sweep over the
-    /// previous views' renders moved it to where their colours agree), or the network's
-    /// (`model`: it needs the Gaussian scene, which `serve` gets from the trainer's `N/scene`).
-    #[arg(long, value_enum, default_value = "consistent")]
+    /// Which depth to fuse: the network's (`model`, the default: it needs the Gaussian
+    /// scene, which `serve` gets from the trainer's `N/scene`), or a rendered prior
+    /// (`consistent`: the median depth where the previous views agree, 5-7x faster;
+    /// `photometric`: the same after a plane sweep over the previous views' renders moved it
+    /// to where their colours agree).
+    #[arg(long, value_enum, default_value = "model")]
     depth: DepthArg,
-    /// Weights for `--depth model` (default: the shipped models/tiny.safetensors).
+    /// Weights for `--depth model` (default: the shipped models/tiny.safetensors, built into the binary).
     #[arg(long)]
     weights: Option<PathBuf>,
     /// Switch a part of the network off (`--depth model`; for measuring what it is worth).
@@ -654,7 +661,7 @@ fn cameras(args: &CameraArgs, scene: &GaussianScene) -> Result<Vec<Camera>> {
 /// Flag combinations that would silently do nothing are errors.
 fn check_fusion_args(f: &FusionArgs) -> Result<()> {
     if matches!(f.gaussian_depth, GaussianDepthArg::Either) && !matches!(f.depth, DepthArg::Consistent) {
-        bail!("--gaussian-depth either chooses between two depths by multi-view agreement: it needs --depth consistent (the default)");
+        bail!("--gaussian-depth either chooses between two depths by multi-view agreement: it needs --depth consistent");
     }
     Ok(())
 }
@@ -774,6 +781,8 @@ struct Progress {
     start: Instant,
     /// The session's verdict on the splat, announced once when it is reached.
     agreement: anygs2mesh::stream::Agreement,
+    /// Whether the network ran on the previous view (its stop is announced once).
+    network_ran: bool,
 }
 
 impl Progress {
@@ -791,7 +800,7 @@ impl Progress {
                 b
             }
         };
-        Progress { bar, json, start: Instant::now(), agreement: Default::default() }
+        Progress { bar, json, start: Instant::now(), agreement: Default::default(), network_ran: false }
     }
 }
 
@@ -818,6 +827,15 @@ impl Sink for Progress {
             let n = self.bar.position();
             self.bar.suspend(|| eprintln!("after {n} views: the multi-view check of views 9-16 {what}"));
         }
+        if self.network_ran && !s.report.network_ran {
+            let n = self.bar.position() - 1;
+            self.bar.suspend(|| {
+                eprintln!(
+                    "after {n} views: the network stops (its rule fuses a surface-like splat's median depth): the rest cost what --depth consistent costs"
+                )
+            });
+        }
+        self.network_ran = s.report.network_ran;
         if self.json {
             println!("{}", serde_json::to_string(&s.report).unwrap_or_default());
         }
@@ -975,12 +993,9 @@ fn depth_mode(
         DepthArg::Expected => DepthMode::Prior(DepthChoice::Expected),
         DepthArg::Consistent => DepthMode::Consistent(Default::default()),
         DepthArg::Photometric => DepthMode::Consistent(anygs2mesh::depth::ConsistencySpec { photometric: Some(Default::default()), ..Default::default() }),
-        DepthArg::Model => DepthMode::Model(anygs2mesh::depth::ModelSpec {
-            weights: weights.map(Path::to_path_buf).unwrap_or_else(anygs2mesh::model::default_weights),
-            device: network_device(device),
-            ablation,
-            fuse,
-        }),
+        DepthArg::Model => {
+            DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: weights.map(Path::to_path_buf), device: network_device(device), ablation, fuse })
+        }
     }
 }
 
@@ -1411,8 +1426,10 @@ fn weights_command(w: WeightsCommand) -> Result<()> {
             println!("wrote {}", out.display());
         }
         WeightsCommand::Info { weights: path } => {
-            let c = weights::read_config(&path)?;
-            let net = weights::load(&path, dev)?;
+            let (c, net) = match &path {
+                Some(p) => (weights::read_config(p)?, weights::load(p, dev)?),
+                None => (weights::shipped_config()?, weights::load_shipped(dev)?),
+            };
             println!("{}", serde_json::to_string_pretty(&c)?);
             println!(
                 "parameters: {}\ncausal layers: {}\nKV cache: {} bytes per token, {} bytes per 640x480 view, {} per 1600x1200 view",

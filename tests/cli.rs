@@ -92,17 +92,35 @@ fn sample_render_mesh_eval() {
     let e = ok(&["eval", m.to_str().unwrap(), "--gt", sample.join("gt.obj").to_str().unwrap(), "--samples", "20000", "--json"]);
     let c: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&e.stdout).trim()).unwrap();
     assert!(c["chamfer"].as_f64().unwrap() < 0.01 && c["fscore"].as_f64().unwrap() > 0.8, "{c}");
-    // The default depth (`consistent`) checks every view against the previous ones: after
-    // 16 views the sample's disks are found surface-like and nothing adapts, so the mesh
-    // is the one of `--splat surface`, byte for byte.
+    // `consistent` checks every view against the previous ones: after 16 views the
+    // sample's disks are found surface-like and nothing adapts, so the mesh is the one of
+    // `--splat surface`, byte for byte.
     let (auto, surface) = (d.join("auto.ply"), d.join("surface.ply"));
-    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "-o", auto.to_str().unwrap()]);
+    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "--depth", "consistent", "-o", auto.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("after 16 views: the multi-view check of views 9-16 kept most pixels: a surface-like splat"), "{err}");
-    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "--splat", "surface", "-o", surface.to_str().unwrap()]);
+    let o = ok(&[
+        "mesh",
+        scene.to_str().unwrap(),
+        "--orbit",
+        "20",
+        "--resolution",
+        "96x96",
+        "--depth",
+        "consistent",
+        "--splat",
+        "surface",
+        "-o",
+        surface.to_str().unwrap(),
+    ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("kept most pixels: a surface-like splat (the automatic settings stay") && !err.contains("carving"), "{err}");
     assert_eq!(std::fs::read(&auto).unwrap(), std::fs::read(&surface).unwrap());
+    // The default depth, the network, runs until that verdict and then stops (its rule
+    // fuses a surface-like splat's median).
+    let o = ok(&["mesh", scene.to_str().unwrap(), "--orbit", "20", "--resolution", "96x96", "-o", auto.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("depth: the AnyGS2Mesh network") && err.contains("after 16 views: the network stops"), "{err}");
 }
 
 #[test]
@@ -209,17 +227,28 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     assert!(err.contains("3 views in"), "{err}");
     let m = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
     assert!(m.triangles.len() > 1000, "{} triangles", m.triangles.len());
-    // without --weights: the shipped models/tiny.safetensors
-    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "model", "-o", &s(&mesh)]);
+    // without --weights: the shipped models/tiny.safetensors, built into the binary (run
+    // from a folder with no checkout, as after `cargo install`)
+    let o = Command::new(env!("CARGO_BIN_EXE_anygs2mesh"))
+        .args(["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "model", "-o", &s(&mesh)])
+        .current_dir(d)
+        .env_remove("CARGO_MANIFEST_DIR")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("depth: the AnyGS2Mesh network (built-in models/tiny.safetensors weights"), "{err}");
     let shipped = anygs2mesh::fusion::read_mesh(&mesh).unwrap();
     assert!(shipped.triangles.len() > 500);
-    // the default is `consistent`, not the network: no --depth gives its mesh, not the network's
+    let info = String::from_utf8_lossy(&ok(&["weights", "info"]).stdout).to_string();
+    assert!(info.contains("\"preset\": \"tiny\"") && info.contains("KV cache"), "{info}");
+    // the default is the network, not `consistent`: no --depth gives its mesh
     let (dflt, cons) = (d.join("default.ply"), d.join("consistent.ply"));
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "-o", &s(&dflt)]);
     ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "consistent", "-o", &s(&cons)]);
     let default_mesh = anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles;
-    assert_eq!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
-    assert_ne!(default_mesh, shipped.triangles);
+    assert_eq!(default_mesh, shipped.triangles);
+    assert_ne!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
     // `photometric` runs from the command line and meshes (its effect: tests/reconstruction.rs)
     let photo = d.join("photometric.ply");
     ok(&["mesh", &scene, "--orbit", "4", "--resolution", "96x72", "--depth", "photometric", "-o", &s(&photo)]);

@@ -441,8 +441,12 @@ fn micro_session_splat(
         weights::save(&net, &path).unwrap();
     }
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(s, cams);
-    cfg.depth =
-        anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: path, device: Default::default(), ablation: Default::default(), fuse });
+    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
+        weights: Some(path),
+        device: Default::default(),
+        ablation: Default::default(),
+        fuse,
+    });
     cfg.splat = splat;
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
     r.set_scene(s.clone());
@@ -510,6 +514,70 @@ fn through_a_reconstructor_refined_one_sided_moves_the_prior_only_within_its_tru
     }
     // The responsive micro network moves pixels (the rule is not the prior in disguise).
     assert!(moved > 100, "only {moved} pixels moved");
+}
+
+#[test]
+fn on_a_surface_like_splat_refined_one_sided_fuses_what_consistent_fuses_without_running_the_network() {
+    // `--splat surface` (the verdict a surface splat gets after view 16): the default rule
+    // fuses the prior through its multi-view check, whatever the confidence says (a cut at
+    // 0.9 would drop most pixels of the micro network), and the network stops running.
+    use anygs2mesh::model::{FuseRule, FusedDepth, ModelCheck};
+    use anygs2mesh::stream::SplatKind;
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: cams[i].clone(), priors: None };
+    let rule = FuseRule { depth: FusedDepth::RefinedOneSided, min_confidence: 0.9, check: ModelCheck::ConsistentKeepUnseen, ..FuseRule::default() };
+    let mut model = micro_session_splat(dir.path(), &s, &cams, rule, SplatKind::Surface);
+    let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(&s, &cams);
+    cfg.depth = anygs2mesh::depth::DepthMode::Consistent(Default::default());
+    cfg.splat = SplatKind::Surface;
+    let mut consistent = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
+    consistent.set_scene(s.clone());
+    for i in 0..3 {
+        model.push_view(frame(i)).unwrap();
+        consistent.push_view(frame(i)).unwrap();
+        assert!(consistent.last_fused_depth().iter().filter(|&&d| d > 0.0).count() > 100, "view {i}: too few pixels to compare");
+        assert_eq!(model.last_fused_depth(), consistent.last_fused_depth(), "view {i}: not the consistent depth");
+        assert_eq!(model.kv_stats().expect("a model session").views_cached, 0, "view {i}: the network ran");
+    }
+    // Under the default `detect` the network runs until the verdict (view 16).
+    let mut detect = micro_session_splat(dir.path(), &s, &cams, rule, SplatKind::Detect);
+    detect.push_view(frame(0)).unwrap();
+    assert_eq!(detect.kv_stats().unwrap().views_cached, 1);
+}
+
+#[test]
+fn a_model_session_without_a_scene_fuses_the_views_priors_as_consistent_until_one_arrives() {
+    // A trainer that sends rendered priors but no scene: the network cannot run (it needs
+    // the 3-D tokens), so the views fuse as `--depth consistent` would; once the scene
+    // arrives the network runs from the next view.
+    use anygs2mesh::model::{FuseRule, FusedDepth};
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let frame = |i: usize| anygs2mesh::stream::ViewFrame {
+        sequence: i as u64,
+        camera: cams[i].clone(),
+        priors: Some(render(&s, &cams[i], &RenderSettings::default())),
+    };
+    let rule = FuseRule { depth: FusedDepth::Refined, min_confidence: 0.9, ..FuseRule::default() };
+    // (The helper gives the scene: a fresh session without one, on the same weights.)
+    let cfg = micro_session_rule(dir.path(), &s, &cams, rule).config().clone();
+    let mut model = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
+    let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(&s, &cams);
+    cfg.depth = anygs2mesh::depth::DepthMode::Consistent(Default::default());
+    let mut consistent = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
+    for i in 0..2 {
+        model.push_view(frame(i)).unwrap();
+        consistent.push_view(frame(i)).unwrap();
+        assert!(consistent.last_fused_depth().iter().filter(|&&d| d > 0.0).count() > 100, "view {i}: too few pixels to compare");
+        assert_eq!(model.last_fused_depth(), consistent.last_fused_depth(), "view {i}: not the consistent depth");
+        assert_eq!(model.kv_stats().unwrap().views_cached, 0, "view {i}: the network ran without a scene");
+    }
+    model.set_scene(s.clone());
+    model.push_view(frame(2)).unwrap();
+    assert_eq!(model.kv_stats().unwrap().views_cached, 1, "the network did not start with the scene");
 }
 
 #[test]
@@ -595,12 +663,8 @@ fn gated_fusion_is_refused_on_the_gpu_before_anything_runs() {
     let cams = cameras(&s, &[(56, 42); 1]);
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(&s, &cams);
     let fuse = FuseRule { rejected: RejectedPixels::Discounted, ..FuseRule::default() };
-    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
-        weights: anygs2mesh::model::default_weights(),
-        device: Default::default(),
-        ablation: Default::default(),
-        fuse,
-    });
+    cfg.depth =
+        anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: None, device: Default::default(), ablation: Default::default(), fuse });
     cfg.device = anygs2mesh::gpu::ComputeDevice::Wgpu;
     let e = anygs2mesh::stream::Reconstructor::new(cfg).err().expect("refused").to_string();
     assert!(e.contains("--model-rejected discounted") && e.contains("CPU only"), "{e}");

@@ -27,6 +27,37 @@ pub enum DepthMode {
     Consistent(ConsistencySpec),
 }
 
+impl DepthMode {
+    /// One line for users: which depth the session fuses (and, for the network, from
+    /// which weights, on which device, under which rule).
+    pub fn describe(&self) -> String {
+        use clap::ValueEnum;
+        let name = |v: Option<clap::builder::PossibleValue>| v.map_or_else(|| "?".to_string(), |p| p.get_name().to_string());
+        match self {
+            DepthMode::Prior(DepthChoice::Median) => "depth: the Gaussians' median depth".into(),
+            DepthMode::Prior(DepthChoice::Expected) => "depth: the Gaussians' expected (alpha-blended) depth".into(),
+            DepthMode::Consistent(c) => format!(
+                "depth: the {} depth{} where {} of the previous {} views agree",
+                match c.choice {
+                    DepthChoice::Median => "median",
+                    DepthChoice::Expected => "expected",
+                },
+                if c.photometric.is_some() { " after a photometric plane sweep" } else { "" },
+                c.min_agree,
+                c.previous
+            ),
+            DepthMode::Model(m) => format!(
+                "depth: the AnyGS2Mesh network ({} weights, {} device), fuse rule {} at confidence >= {}, check {}",
+                m.weights.as_ref().map_or_else(|| crate::model::weights::SHIPPED_NAME.to_string(), |p| p.display().to_string()),
+                name(m.device.to_possible_value()),
+                name(m.fuse.depth.to_possible_value()),
+                m.fuse.min_confidence,
+                name(m.fuse.check.to_possible_value()),
+            ),
+        }
+    }
+}
+
 /// Settings of [`DepthMode::Consistent`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ConsistencySpec {
@@ -54,7 +85,10 @@ impl Default for ConsistencySpec {
 /// Which weights the network loads and where it runs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelSpec {
-    pub weights: PathBuf,
+    /// An own weight file, or `None`: the shipped weights built into the binary
+    /// ([`crate::model::weights::SHIPPED`]).
+    #[serde(default)]
+    pub weights: Option<PathBuf>,
     pub device: ModelDevice,
     /// Parts switched off (evaluation only; `Full` in normal use).
     #[serde(default)]
@@ -64,9 +98,11 @@ pub struct ModelSpec {
     pub fuse: crate::model::FuseRule,
 }
 
-/// The default is the consistency-filtered median depth: on fitted (rendering-oriented)
-/// 3DGS it meshes with 30-44 % lower Chamfer than the raw median, on mesh-to-splat scenes
-/// about the same (README, Results).
+/// The library's default is the consistency-filtered median depth, which needs no weights:
+/// on fitted (rendering-oriented) 3DGS it meshes with 30-44 % lower Chamfer than the raw
+/// median, on mesh-to-splat scenes about the same (README, Results). The command line's
+/// default is the network ([`DepthMode::Model`] with the shipped weights and the default
+/// [`crate::model::FuseRule`]), 3 % lower still on the evaluation scenes at 5-7x the time.
 impl Default for DepthMode {
     fn default() -> Self {
         DepthMode::Consistent(ConsistencySpec::default())

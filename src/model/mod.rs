@@ -103,7 +103,9 @@ mod gpu {
     }
 }
 
-/// The weights shipped with the repository (issue 5), the default for `--depth model`.
+/// The checkout's file of the weights shipped with the repository (issue 5), for tests,
+/// benchmarks and tools that read a path; the program's `--depth model` default is the
+/// copy built into the binary ([`weights::SHIPPED`]), which needs no checkout.
 ///
 /// Looked up in the checkout that runs the program: `CARGO_MANIFEST_DIR` as cargo sets it
 /// at run time (`cargo run`, `cargo test`), else the checkout the binary was built from.
@@ -412,9 +414,13 @@ impl DepthModel {
         DepthModel { network, fuse: FuseRule::default(), scene: None, state }
     }
 
-    /// Loads an own weight file.
-    pub fn load(path: &Path, device: ModelDevice) -> Result<Self, ModelError> {
-        Ok(Self::new(weights::load(path, device.device()?)?))
+    /// Loads an own weight file, or with `None` the shipped weights built into the binary.
+    pub fn load(path: Option<&Path>, device: ModelDevice) -> Result<Self, ModelError> {
+        let device = device.device()?;
+        Ok(Self::new(match path {
+            Some(p) => weights::load(p, device)?,
+            None => weights::load_shipped(device)?,
+        }))
     }
 
     /// Encodes the scene's 3-D tokens. The stream (KV cache, anchor view) is kept: a trainer

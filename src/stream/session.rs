@@ -281,6 +281,9 @@ pub struct StepReport {
     /// The multi-view check's own verdict ([`Agreement::Undecided`] until view 16, and
     /// where no check runs).
     pub measured_agreement: Agreement,
+    /// Whether the network ran on this view (`--depth model` until a surface-like verdict
+    /// retires it, and once a scene is there; false for the other depth sources).
+    pub network_ran: bool,
 }
 
 /// The persistent reconstruction session.
@@ -297,6 +300,8 @@ pub struct Reconstructor {
     /// The network, for `DepthMode::Model`; its 3-D tokens follow `scene`.
     model: Option<crate::model::DepthModel>,
     model_scene_stale: bool,
+    /// Whether the warning that views arrive before any Gaussian scene was given.
+    warned_no_scene: bool,
     last_depth: Vec<f32>,
     /// The previous views' depths, for `DepthMode::Consistent`.
     consistency: Option<crate::depth::consistency::ConsistencyFilter>,
@@ -354,7 +359,7 @@ impl Reconstructor {
         config.mesh.min_weight = config.min_weight.after(0, config.tsdf.max_weight, config.splat.verdict(Agreement::Undecided));
         let model = match &config.depth {
             DepthMode::Model(spec) => Some({
-                let mut m = crate::model::DepthModel::load(&spec.weights, spec.device)?;
+                let mut m = crate::model::DepthModel::load(spec.weights.as_deref(), spec.device)?;
                 m.fuse = spec.fuse;
                 // Weights trained without a part always run without it; `--ablation`
                 // switches off more.
@@ -413,6 +418,7 @@ impl Reconstructor {
             agreement: AgreementMeter::default(),
             model,
             model_scene_stale: true,
+            warned_no_scene: false,
             last_depth: vec![],
             consistency,
             photometric,
@@ -537,6 +543,10 @@ impl Reconstructor {
         // The valid pixels that went into the multi-view check, where it ran.
         let mut checked: Option<usize> = None;
         let valid = |d: &[f32]| d.iter().filter(|&&x| x > 0.0).count();
+        let retired = match &self.config.depth {
+            DepthMode::Model(spec) => self.network_retired(spec) || self.network_lacks_scene(frame.sequence),
+            _ => false,
+        };
         let (depth, weight) = match (&self.config.depth, self.consistency.as_mut()) {
             (DepthMode::Consistent(spec), Some(filter)) => match (spec.choice, priors.masked_alt_median(), self.photometric.as_mut()) {
                 (_, _, Some(sweep)) => {
@@ -557,6 +567,19 @@ impl Reconstructor {
                     (filter.filter(&frame.camera, &prior), None)
                 }
             },
+            (DepthMode::Model(_), filter) if retired => {
+                // A surface-like splat under `refined-one-sided`, or no Gaussian scene yet:
+                // the prior through the network's multi-view check, as `--depth
+                // consistent` fuses it; the network does not run.
+                let prior = priors.masked_depth(crate::render::DepthChoice::Median);
+                match filter {
+                    Some(filter) => {
+                        checked = Some(valid(&prior));
+                        (filter.filter(&frame.camera, &prior), None)
+                    }
+                    None => (prior, None),
+                }
+            }
             _ => match self.config.depth.select_prior(&priors) {
                 Some(d) => (d, None),
                 None => {
@@ -616,8 +639,12 @@ impl Reconstructor {
             let before = self.agreement.verdict();
             let now = self.agreement.record(n, depth_pixels);
             if now != before && self.config.splat == SplatKind::Detect {
+                let retires = match &self.config.depth {
+                    DepthMode::Model(spec) if self.network_retired(spec) => "; the network stops: the views after this one fuse the checked median depth",
+                    _ => "",
+                };
                 tracing::info!(
-                    "the multi-view check kept {:.0} % of the pixels of views {}-{}: {}",
+                    "the multi-view check kept {:.0} % of the pixels of views {}-{}: {}{retires}",
                     100.0 * self.agreement.share().unwrap_or(1.0),
                     super::agreement::WARM_UP_VIEWS + 1,
                     super::agreement::DECIDE_AFTER,
@@ -653,6 +680,7 @@ impl Reconstructor {
             depth_pixels,
             agreement: self.verdict(),
             measured_agreement: self.agreement.verdict(),
+            network_ran: matches!(self.config.depth, DepthMode::Model(_)) && !retired,
         })
     }
 
@@ -735,6 +763,34 @@ impl Reconstructor {
 
     /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
     /// changed. Errors leave the TSDF untouched.
+    /// Whether the network has no more work in this session: its fuse rule is
+    /// [`crate::model::FusedDepth::RefinedOneSided`], which fuses the prior on a surface-like
+    /// splat, and the verdict is surface-like (final after view 16, or `--splat surface`).
+    /// Its remaining views then fuse the prior through the network's multi-view check with
+    /// no confidence cut and cost what `--depth consistent` costs (gated fusion, which
+    /// needs the network's per-pixel split, keeps it running).
+    fn network_retired(&self, spec: &crate::depth::ModelSpec) -> bool {
+        spec.fuse.depth == crate::model::FusedDepth::RefinedOneSided && self.verdict() == Agreement::High && self.gated.is_none()
+    }
+
+    /// Whether a view of a `--depth model` session arrives before any Gaussian scene (a
+    /// trainer that sends rendered priors but no `N/scene`, a recording without one): the
+    /// network needs the scene's 3-D tokens, so such views fuse their prior as `--depth
+    /// consistent` does (warned once) until a scene arrives. Gated fusion has no such
+    /// fallback: its views fail with an error naming the missing scene.
+    fn network_lacks_scene(&mut self, sequence: u64) -> bool {
+        if self.renderer.scene().is_some() || self.gated.is_some() {
+            return false;
+        }
+        if !self.warned_no_scene {
+            self.warned_no_scene = true;
+            tracing::warn!(
+                "view {sequence}: --depth model needs the Gaussian scene (its 3-D tokens) and none has arrived: views fuse the multi-view-checked median depth (as --depth consistent) until one does"
+            );
+        }
+        true
+    }
+
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
         // Until the splat is found rendering-oriented (the automatic settings' verdict after
         // view 16, or `--splat rendering`) the rules that move the prior by D* keep it
@@ -783,9 +839,10 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
         crate::fusion::GridSpace::Cropped { .. } => "dropped (nothing outside the region is integrated)",
     };
     format!(
-        "{}\nbackground {background}; voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
+        "{}\n{}\nbackground {background}; voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
          block budget {} ({:.0} MiB){}",
         cfg.roi.describe(),
+        cfg.depth.describe(),
         t.voxel_size,
         t.truncation,
         t.depth_min,
