@@ -46,8 +46,9 @@ enum Command {
     Demo {
         #[arg(short, long, default_value = "out")]
         out: PathBuf,
-        /// The recording to replay.
-        #[arg(long, default_value = "recordings/sample.mcap")]
+        /// The recording to replay (the shipped one: a fitted 3DGS of the sample object in a
+        /// room, 40k Gaussians, 32 cameras; the views are rendered from its scene).
+        #[arg(long, default_value = SAMPLE_RECORDING)]
         recording: PathBuf,
         /// Which depth to fuse (as `mesh --depth`).
         #[arg(long, value_enum, default_value = "model")]
@@ -355,6 +356,9 @@ struct CameraArgs {
     fov: f32,
 }
 
+/// The shipped recording `demo` replays (relative to the repository root).
+const SAMPLE_RECORDING: &str = "recordings/sample.mcap";
+
 #[derive(Copy, Clone, ValueEnum)]
 enum DepthArg {
     /// The Gaussians' median depth.
@@ -442,9 +446,9 @@ struct FusionArgs {
     /// learned filter), or D* with other limits.
     #[arg(long, value_enum, default_value = "refined-one-sided")]
     model_fuse: anygs2mesh::model::FusedDepth,
-    /// `--depth model`: pixels with a lower confidence are not fused (0..1; the default
-    /// 0.3 cuts nothing with the shipped weights).
-    #[arg(long, default_value_t = 0.3, value_parser = parse_unit)]
+    /// `--depth model`: pixels with a lower confidence are not fused (0..1; the default 0
+    /// cuts nothing: chosen on the validation scenes, README).
+    #[arg(long, default_value_t = 0.0, value_parser = parse_unit)]
     min_confidence: f32,
     /// `--depth model`: a multi-view check of the pixels the network keeps
     /// (`consistent-keep-unseen`: they must also agree with the previous views' network
@@ -1172,9 +1176,11 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
         record: None,
         report_json: false,
     };
-    // A coarser grid than the default (extent/256) keeps the per-view meshes in the
-    // .rrd small (tens of MB) while the mesh still scores Chamfer ~0.001.
+    // A coarser grid than the default (extent/256) and only the region of interest (the
+    // object the cameras look at, not the room around it) keep the per-view meshes in the
+    // .rrd small (tens of MB).
     let pc = PipelineConfig {
+        bounds: anygs2mesh::stream::BoundsPolicy { from: anygs2mesh::stream::BoundsFrom::Auto, given: None, background: anygs2mesh::stream::Background::Drop },
         adjust: Box::new(move |c| {
             c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default());
             c.device = device;
@@ -1184,9 +1190,18 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
         ..Default::default()
     };
     let mesh = run_pipeline(anygs2mesh::stream::sources::replay_file(recording.clone()), pc, &sinks, None)?;
-    let gt = synth::sample_scene().ground_truth(192);
-    let r = evaluate(&mesh, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
-    print_eval(&r, false)?;
+    if recording == Path::new(SAMPLE_RECORDING) {
+        // The shipped recording is a fitted 3DGS of the sample object in a textured room
+        // (`photo-scene --mesh sample`): the object scored alone, as `eval --crop-to-gt 0.05`.
+        let gt = synth::photo_sample_ground_truth();
+        let (lo, hi) = anygs2mesh::eval::padded_bounds(&gt, 0.05);
+        let object = anygs2mesh::eval::crop_to_box(&mesh, lo, hi);
+        eprintln!("the sample object (the mesh cropped to its box + 5 %, object units: longest side 1) against its ground truth:");
+        let r = evaluate(&object, &gt, &EvalSettings { threshold: 0.01, ..Default::default() });
+        print_eval(&r, false)?;
+    } else {
+        eprintln!("{}: not the shipped recording, so no ground truth to score the mesh against", recording.display());
+    }
     eprintln!("mesh: {}; view the reconstruction view by view with `rerun {}`", out.join("mesh.ply").display(), out.join("demo.rrd").display());
     Ok(())
 }

@@ -242,13 +242,19 @@ fn depth_model_meshes_with_a_weight_file_and_reports_bad_ones() {
     assert!(shipped.triangles.len() > 500);
     let info = String::from_utf8_lossy(&ok(&["weights", "info"]).stdout).to_string();
     assert!(info.contains("\"preset\": \"tiny\"") && info.contains("KV cache"), "{info}");
-    // the default is the network, not `consistent`: no --depth gives its mesh
+    // the default is the network: no --depth gives its mesh, and the network runs on every
+    // view; before a verdict on the splat (16 views) its rule fuses the prior through the
+    // multi-view check, as `consistent` does, so those meshes are equal too
     let (dflt, cons) = (d.join("default.ply"), d.join("consistent.ply"));
-    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "-o", &s(&dflt)]);
-    ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "consistent", "-o", &s(&cons)]);
+    let o = ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--report-json", "-o", &s(&dflt)]);
+    let reports: Vec<serde_json::Value> = String::from_utf8_lossy(&o.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(reports.len(), 2);
+    assert!(reports.iter().all(|r| r["network_ran"] == true), "{reports:?}");
+    let o = ok(&["mesh", &scene, "--orbit", "2", "--resolution", "96x72", "--depth", "consistent", "--report-json", "-o", &s(&cons)]);
+    assert!(String::from_utf8_lossy(&o.stdout).lines().all(|l| l.contains("\"network_ran\":false")));
     let default_mesh = anygs2mesh::fusion::read_mesh(&dflt).unwrap().triangles;
     assert_eq!(default_mesh, shipped.triangles);
-    assert_ne!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
+    assert_eq!(anygs2mesh::fusion::read_mesh(&cons).unwrap().triangles, default_mesh);
     // `photometric` runs from the command line and meshes (its effect: tests/reconstruction.rs)
     let photo = d.join("photometric.ply");
     ok(&["mesh", &scene, "--orbit", "4", "--resolution", "96x72", "--depth", "photometric", "-o", &s(&photo)]);

@@ -691,28 +691,48 @@ fn proto_files_in_schemas_match_the_embedded_descriptors() {
     }
 }
 
-#[test]
-fn recordings_decode_with_the_standard_python_mcap_tools() {
+/// The standard Python MCAP tools' reading of a recording (`tests/py/read_mcap.py`).
+fn python_read_mcap(rec: &Path) -> serde_json::Value {
     let python = std::env::var("ANYGS2MESH_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = repo_dir().join("tests/py/read_mcap.py");
-    let rec = repo_dir().join("recordings/sample.mcap");
-    let o = Command::new(&python).arg(&script).arg(&rec).output().expect("python runs");
+    let o = Command::new(&python).arg(&script).arg(rec).output().expect("python runs");
     assert!(
         o.status.success(),
         "{python} could not decode {}: {} (run the tests with `bash scripts/test.sh`, which installs mcap-protobuf-support)",
         rec.display(),
         String::from_utf8_lossy(&o.stderr)
     );
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(v["counts"]["/camera/calibration"], 24, "{v}");
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+#[test]
+fn recordings_decode_with_the_standard_python_mcap_tools() {
+    // The shipped recording: a fitted scene and its cameras (views rendered on replay).
+    let v = python_read_mcap(&repo_dir().join("recordings/sample.mcap"));
+    assert_eq!(v["counts"]["/camera/calibration"], 64, "{v}");
+    assert_eq!(v["counts"]["/camera/pose"], 64, "{v}");
     assert_eq!(v["counts"]["/scene"], 1);
-    assert_eq!(v["first"]["/camera/rgb"]["encoding"], "rgb8");
-    assert_eq!(v["first"]["/camera/depth"]["encoding"], "32FC1");
+    assert!(v["counts"]["/camera/rgb"].is_null(), "{v}");
     assert_eq!(v["first"]["/camera/pose"]["schema"], "foxglove.FrameTransform");
     assert_eq!(v["first"]["/scene"]["count"], 40000);
     let k: Vec<f64> = v["first"]["/camera/calibration"]["K"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
     assert_eq!(k.len(), 9);
     assert!(k[0] > 0.0 && k[8] == 1.0);
+    // A recording with rendered priors carries them as Foxglove raw images.
+    let dir = tempfile::tempdir().unwrap();
+    let sample = dir.path().join("sample");
+    let rec = dir.path().join("priors.mcap");
+    let run = |args: &[&str]| {
+        let o = Command::new(bin()).args(args).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    run(&["sample", "-o", sample.to_str().unwrap()]);
+    run(&["record", sample.join("scene.ply").to_str().unwrap(), "--orbit", "3", "--resolution", "40x30", "-o", rec.to_str().unwrap()]);
+    let v = python_read_mcap(&rec);
+    assert_eq!(v["counts"]["/camera/rgb"], 3, "{v}");
+    assert_eq!(v["first"]["/camera/rgb"]["encoding"], "rgb8");
+    assert_eq!(v["first"]["/camera/rgb"]["size"], serde_json::json!([40, 30]));
+    assert_eq!(v["first"]["/camera/depth"]["encoding"], "32FC1");
 }
 
 #[test]

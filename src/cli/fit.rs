@@ -374,12 +374,19 @@ pub fn run_photo_scene(a: &PhotoSceneArgs) -> Result<()> {
     if a.views < 2 {
         bail!("--views must be at least 2");
     }
-    let mut object = match anygs2mesh::synth::sheet::parse_sheet(&a.mesh) {
-        Some(seed) => anygs2mesh::synth::sheet::sheet_mesh(seed.map_err(anyhow::Error::msg)?, 128),
-        None if a.mesh == "sample" => anygs2mesh::synth::sample_scene().ground_truth(96),
-        None => read_mesh(Path::new(&a.mesh))?,
+    let object = match anygs2mesh::synth::sheet::parse_sheet(&a.mesh) {
+        Some(seed) => {
+            let mut m = anygs2mesh::synth::sheet::sheet_mesh(seed.map_err(anyhow::Error::msg)?, 128);
+            photo::normalize_mesh(&mut m);
+            m
+        }
+        None if a.mesh == "sample" => anygs2mesh::synth::photo_sample_ground_truth(),
+        None => {
+            let mut m = read_mesh(Path::new(&a.mesh))?;
+            photo::normalize_mesh(&mut m);
+            m
+        }
     };
-    photo::normalize_mesh(&mut object);
     let spec = PhotoSpec { views: a.views, width, height, seed: a.train.seed, backdrop: !a.no_backdrop, ..Default::default() };
     let cams = photo::photo_cameras(&spec);
     let out = &a.out;

@@ -256,18 +256,21 @@ pub struct FuseRule {
 impl Default for FuseRule {
     /// `D*` within 0.25 % of the prior ([`REACH`]), except where a previous view saw the
     /// pixel's point from behind (a thin sheet: the prior there), every pixel with uniform
-    /// weight (no cut: at 0.3 the network keeps every pixel), where the previous views'
-    /// output agrees or none could see the point ([`ModelCheck::ConsistentKeepUnseen`]).
-    /// Chosen on the two validation scenes under the automatic fusion settings (fifteenth
-    /// session, README "The network on fitted 3DGS"): mean Chamfer 0.00905 against 0.00925
-    /// for `--depth consistent`, 0.00939 for the rule before (the prior, confidence
-    /// weights, [`ModelCheck::Consistent`]), 0.00969 for the same trust region without the
-    /// two-sided test (best on the solid, 17 % worse on the sheet). Before the splat is
-    /// found rendering-oriented the session fuses the prior ([`FusedDepth::RefinedOneSided`]).
+    /// weight and no confidence cut, where the previous views' output agrees or none could
+    /// see the point ([`ModelCheck::ConsistentKeepUnseen`]). Chosen on the two validation
+    /// scenes under the automatic fusion settings (fifteenth session, README "The network
+    /// on fitted 3DGS"): mean Chamfer 0.00905 against 0.00925 for `--depth consistent`,
+    /// 0.00939 for the rule before (the prior, confidence weights,
+    /// [`ModelCheck::Consistent`]), 0.00969 for the same trust region without the two-sided
+    /// test (best on the solid, 17 % worse on the sheet); the cut at 0.3 of that session
+    /// gave way to none in the sixteenth (0.00903; at 0.3 it dropped pixels of the bunny's
+    /// surface splat, 4.5 % worse there). Before the splat is found rendering-oriented the
+    /// session fuses the prior ([`FusedDepth::RefinedOneSided`]), and after a surface-like
+    /// verdict the network stops.
     fn default() -> Self {
         FuseRule {
             depth: FusedDepth::RefinedOneSided,
-            min_confidence: 0.3,
+            min_confidence: 0.0,
             check: ModelCheck::ConsistentKeepUnseen,
             agreement: AGREEMENT,
             reach: REACH,

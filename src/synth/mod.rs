@@ -229,6 +229,14 @@ impl SynthScene {
     }
 }
 
+/// The object of `photo-scene --mesh sample` (and of the shipped recording, a fitted 3DGS
+/// of it): the sample's ground truth at 96 segments, centred with longest side 1.
+pub fn photo_sample_ground_truth() -> crate::fusion::Mesh {
+    let mut m = sample_scene().ground_truth(96);
+    photo::normalize_mesh(&mut m);
+    m
+}
+
 /// The shipped sample: a sphere, a box and a torus, about 1.4 units across.
 pub fn sample_scene() -> SynthScene {
     let c = |a: [f32; 3], b: [f32; 3]| Checker { a, b, frequency: 8.0 };
