@@ -399,7 +399,9 @@ enum GaussianDepthArg {
 enum BoundsFromArg {
     /// The cameras when their axes converge and they see surfaces, else the Gaussians.
     Auto,
-    /// Where the cameras look (the surfaces near their image centres).
+    /// Where the cameras look (the surfaces near their image centres). `replay`: every
+    /// camera of the recording, read before the replay starts (by default `replay`, like
+    /// `serve`, decides from the first view, so a session log replays to its session's mesh).
     Cameras,
     /// The Gaussians' 1%-trimmed bounds.
     Gaussians,
@@ -1176,19 +1178,21 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
         record: None,
         report_json: false,
     };
-    // A coarser grid than the default (extent/256) and only the region of interest (the
-    // object the cameras look at, not the room around it) keep the per-view meshes in the
-    // .rrd small (tens of MB).
-    let pc = PipelineConfig {
-        bounds: anygs2mesh::stream::BoundsPolicy { from: anygs2mesh::stream::BoundsFrom::Auto, given: None, background: anygs2mesh::stream::Background::Drop },
-        adjust: Box::new(move |c| {
-            c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default());
-            c.device = device;
-            c.scale_voxel(2.0);
-        }),
-        device,
-        ..Default::default()
+    // The region of interest from all the recording's cameras (as `mesh` chooses it: the
+    // object they look at, not the room around it), a coarser grid than the default
+    // (extent/256) and nothing integrated outside the region keep the per-view meshes in
+    // the .rrd small.
+    let bounds = anygs2mesh::stream::BoundsPolicy { from: anygs2mesh::stream::BoundsFrom::Auto, given: None, background: anygs2mesh::stream::Background::Drop };
+    let adjust = move |c: &mut SessionConfig| {
+        c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default());
+        c.device = device;
+        c.scale_voxel(2.0);
     };
+    let session = anygs2mesh::stream::sources::recording_config(&recording, &bounds, &Default::default()).map(|mut c| {
+        adjust(&mut c);
+        c
+    });
+    let pc = PipelineConfig { session, bounds, adjust: Box::new(adjust), device, ..Default::default() };
     let mesh = run_pipeline(anygs2mesh::stream::sources::replay_file(recording.clone()), pc, &sinks, None)?;
     if recording == Path::new(SAMPLE_RECORDING) {
         // The shipped recording is a fitted 3DGS of the sample object in a textured room
@@ -1224,7 +1228,17 @@ fn run_serve(a: ServeArgs) -> Result<()> {
 
 /// The `replay` subcommand.
 fn run_replay(a: ReplayArgs) -> Result<()> {
-    run_pipeline(anygs2mesh::stream::sources::replay_file(a.recording.clone()), streaming_config(&a.fusion)?, &a.sinks, None)?;
+    let mut pc = streaming_config(&a.fusion)?;
+    if matches!(a.fusion.bounds_from, BoundsFromArg::Cameras) && a.fusion.bounds.is_none() {
+        match anygs2mesh::stream::sources::recording_config(&a.recording, &pc.bounds, &pc.render) {
+            Some(mut c) => {
+                apply_overrides(&a.fusion, &mut c);
+                pc.session = Some(c);
+            }
+            None => eprintln!("--bounds-from cameras: {} holds no scene and camera to choose from: the first view decides", a.recording.display()),
+        }
+    }
+    run_pipeline(anygs2mesh::stream::sources::replay_file(a.recording.clone()), pc, &a.sinks, None)?;
     Ok(())
 }
 

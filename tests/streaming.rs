@@ -181,6 +181,36 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
 }
 
 #[test]
+fn a_whole_recording_chooses_its_region_from_all_its_cameras() {
+    // `replay --bounds-from cameras` and `demo`: the region `mesh` would choose for the
+    // recorded scene and cameras (poses pass through quaternions: equal to rounding),
+    // where a live stream decides from its first view.
+    use anygs2mesh::stream::{BoundsFrom, BoundsPolicy, RegionOfInterest, roi::RoiSource, sources::recording_config};
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("r.mcap");
+    let s = scene();
+    let cs = cams(&s, 8);
+    record(&p, &s, &cs, false);
+    let policy = BoundsPolicy { from: BoundsFrom::Cameras, given: None, background: Default::default() };
+    let c = recording_config(&p, &policy, &RenderSettings::default()).expect("a scene and cameras");
+    let want = RegionOfInterest::choose(&s, &cs, &policy, &RenderSettings::default());
+    assert!(matches!(c.roi.source, RoiSource::Cameras { cameras: 8, .. }), "{:?}", c.roi.source);
+    assert!((c.roi.lo - want.lo).abs().max_element() < 1e-3 && (c.roi.hi - want.hi).abs().max_element() < 1e-3, "{:?} vs {:?}", c.roi, want);
+    let first = live_config(&s, &cs[0]);
+    assert!((first.roi.extent() - c.roi.extent()).abs() > 1e-3, "the first view's region is the same: the test shows nothing");
+    // Without a scene there is nothing to choose from: the replay decides from its first view.
+    let bare = dir.path().join("bare.mcap");
+    let mut r = Recorder::create(&bare).unwrap();
+    for (i, c) in cs.iter().enumerate() {
+        r.write_view(&ViewFrame { sequence: i as u64, camera: c.clone(), priors: Some(render(&s, c, &RenderSettings::default())) }, (i as u64 + 1) * 1000)
+            .unwrap();
+    }
+    r.finish().unwrap();
+    assert!(recording_config(&bare, &policy, &RenderSettings::default()).is_none());
+    assert!(recording_config(&dir.path().join("missing.mcap"), &policy, &RenderSettings::default()).is_none());
+}
+
+#[test]
 fn damaged_recordings_keep_the_views_before_the_damage() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("r.mcap");

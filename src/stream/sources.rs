@@ -39,3 +39,33 @@ pub fn replay_file(path: PathBuf) -> impl FnOnce(Sender<Input>, &AtomicBool) -> 
         }
     }
 }
+
+/// The session settings for replaying a whole recording, chosen as `mesh` chooses them for
+/// a scene and its cameras: the region of interest from every camera in the file (where
+/// their axes converge and what they see at their image centres) and the first scene,
+/// instead of from the first view alone, as a live stream must (a first view of an object
+/// in a room sees the wall behind it, and a region that large meshes at a coarse voxel).
+/// `None` when the file holds no scene or no camera before any damage, or cannot be read:
+/// the replay then decides from its first view, and reports the file's errors itself.
+pub fn recording_config(path: &std::path::Path, policy: &super::BoundsPolicy, render: &crate::render::RenderSettings) -> Option<super::SessionConfig> {
+    let mut scene: Option<GaussianScene> = None;
+    let mut cameras: Vec<Camera> = Vec::new();
+    // (A view's priors are decoded and dropped: only its camera is kept.)
+    replay(path, |i| {
+        match i {
+            Input::Scene { scene: s, .. } => {
+                scene.get_or_insert(s);
+            }
+            Input::View(v) => cameras.push(v.camera),
+            Input::Rejected { .. } => {}
+        }
+        true
+    })
+    .ok()?;
+    let scene = scene?;
+    if cameras.is_empty() {
+        return None;
+    }
+    let roi = super::RegionOfInterest::choose(&scene, &cameras, policy, render);
+    Some(super::SessionConfig::for_region(roi, policy.background, Some(&scene), &cameras))
+}
