@@ -369,9 +369,10 @@ enum DepthArg {
     /// rendering-oriented splat (found after view 16, or `--splat rendering`) its refined
     /// depth D* within 0.25 % of the median, the median where an earlier view saw a thin
     /// surface from behind, kept where the previous views' output agrees; before that
-    /// verdict the median it vouches for; on a surface-like splat, from the verdict on, the
-    /// median as `consistent` fuses it (the network stops). Views that arrive before any
-    /// Gaussian scene (the network needs its 3-D tokens) fuse as `consistent`.
+    /// verdict the median (as `consistent` fuses it, while the network's KV cache fills); on
+    /// a surface-like splat, from the verdict on, the same, and the network stops. Views that
+    /// arrive before any Gaussian scene (the network needs its 3-D tokens) fuse as
+    /// `consistent`.
     Model,
     /// The median depth kept where the previous 8 views agree (2 needed; 1 px, 1 %), or
     /// where none of them could see it (see --consistency-unseen).
