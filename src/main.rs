@@ -356,6 +356,12 @@ struct CameraArgs {
     fov: f32,
 }
 
+/// The default of `--kv-views`: the most views per training sample the issue asks the
+/// network to be trained with. On the validation scenes (64 views) it meshes as the cache
+/// bounded by bytes alone does (teapot 0.00907, woody 0.00899) at 0.97 s a view instead of
+/// 1.16 (teapot); the gap grows with the stream.
+const KV_VIEWS: usize = 24;
+
 /// The shipped recording `demo` replays (relative to the repository root).
 const SAMPLE_RECORDING: &str = "recordings/sample.mcap";
 
@@ -480,6 +486,13 @@ struct FusionArgs {
     /// pixels saw stays; CPU fusion only, three volumes' memory).
     #[arg(long, value_enum, default_value = "dropped")]
     model_rejected: anygs2mesh::model::RejectedPixels,
+    /// `--depth model`: at most this many views in the network's KV cache (the first, its
+    /// anchor, included; the oldest others evicted first). A view's attention grows with
+    /// the views cached, so this bounds the time per view of a long stream (default 24,
+    /// chosen on the validation scenes). 0: the weights' byte budget alone (2 GiB for the
+    /// shipped weights: about 250 views at 640x480).
+    #[arg(long, default_value_t = KV_VIEWS)]
+    kv_views: usize,
     /// `--depth consistent`: pixels no previous view could see (outside their images, or
     /// more than 5 % behind the surface they saw) are kept (`keep`: surfaces seen for the
     /// first time need no confirmation; chosen on the fitted training and validation
@@ -739,7 +752,7 @@ fn apply_overrides(f: &FusionArgs, cfg: &mut SessionConfig) {
         weight: f.model_weight,
         rejected: f.model_rejected,
     };
-    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse);
+    cfg.depth = depth_mode(f.depth, f.weights.as_deref(), model_device(f.device), f.ablation, fuse, f.kv_views);
     if let anygs2mesh::depth::DepthMode::Consistent(c) = &mut cfg.depth {
         c.unseen = f.consistency_unseen;
     }
@@ -993,6 +1006,7 @@ fn depth_mode(
     device: anygs2mesh::model::ModelDevice,
     ablation: anygs2mesh::model::Ablation,
     fuse: anygs2mesh::model::FuseRule,
+    kv_views: usize,
 ) -> anygs2mesh::depth::DepthMode {
     use anygs2mesh::depth::DepthMode;
     match depth {
@@ -1000,9 +1014,13 @@ fn depth_mode(
         DepthArg::Expected => DepthMode::Prior(DepthChoice::Expected),
         DepthArg::Consistent => DepthMode::Consistent(Default::default()),
         DepthArg::Photometric => DepthMode::Consistent(anygs2mesh::depth::ConsistencySpec { photometric: Some(Default::default()), ..Default::default() }),
-        DepthArg::Model => {
-            DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: weights.map(Path::to_path_buf), device: network_device(device), ablation, fuse })
-        }
+        DepthArg::Model => DepthMode::Model(anygs2mesh::depth::ModelSpec {
+            weights: weights.map(Path::to_path_buf),
+            device: network_device(device),
+            ablation,
+            fuse,
+            kv_views: (kv_views > 0).then_some(kv_views),
+        }),
     }
 }
 
@@ -1185,7 +1203,7 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
     // the .rrd small.
     let bounds = anygs2mesh::stream::BoundsPolicy { from: anygs2mesh::stream::BoundsFrom::Auto, given: None, background: anygs2mesh::stream::Background::Drop };
     let adjust = move |c: &mut SessionConfig| {
-        c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default());
+        c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default(), KV_VIEWS);
         c.device = device;
         c.scale_voxel(2.0);
     };

@@ -169,6 +169,26 @@ fn kv_cache_reports_per_layer_bytes_and_keeps_its_budget() {
     }
     assert_eq!(state.cache.stats(), before);
     assert_eq!(state.views, 2);
+
+    // A view cap (`--kv-views`) under a budget that holds every view: at most 3 views,
+    // the anchor and the newest two, whatever the bytes allow; even under `Reject`.
+    for policy in [KvPolicy::SlidingWindow { anchor_views: 1 }, KvPolicy::Reject] {
+        c.kv = KvCacheConfig { budget_bytes: 100 * per_view, policy };
+        let net = Network { config: c.clone(), ..net.clone() };
+        let mut state = StreamState::new(&c);
+        state.cache.set_max_views(Some(3));
+        for (i, v) in views.iter().enumerate() {
+            net.forward_view(v, &ctx, &mut state).unwrap();
+            let cached: Vec<u64> = state.cache.views.iter().map(|v| v.view).collect();
+            let want: Vec<u64> = if i < 3 { (0..=i as u64).collect() } else { vec![0, i as u64 - 1, i as u64] };
+            assert_eq!(cached, want, "{policy:?}, after view {i}");
+        }
+        assert_eq!(state.cache.stats().views_evicted, 1);
+        // A cap below the anchors and one more is raised to that.
+        state.cache.set_max_views(Some(0));
+        net.forward_view(&views[0], &ctx, &mut state).unwrap();
+        assert_eq!(state.cache.views.len(), 2, "{policy:?}");
+    }
 }
 
 struct GradCheck<'a> {
@@ -446,6 +466,7 @@ fn micro_session_splat(
         device: Default::default(),
         ablation: Default::default(),
         fuse,
+        kv_views: None,
     });
     cfg.splat = splat;
     let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
@@ -480,6 +501,23 @@ fn through_a_reconstructor_the_kv_cache_grows_one_view_per_push_and_earlier_view
     // from 1e-3 to over 1e-2; seeded it is 9.6e-4. The network-level test above asserts
     // 1e-3 and 100x the measured streaming gap on D* itself.)
     assert!(gap > 5e-4, "earlier views changed D* by only {gap}");
+}
+
+#[test]
+fn through_a_reconstructor_the_kv_cache_holds_at_most_kv_views() {
+    let s = scene();
+    let cams = cameras(&s, &[(56, 42); 3]);
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = micro_session(dir.path(), &s, &cams).config().clone();
+    let anygs2mesh::depth::DepthMode::Model(spec) = &mut cfg.depth else { panic!("a model session") };
+    spec.kv_views = Some(2);
+    let mut r = anygs2mesh::stream::Reconstructor::new(cfg).unwrap();
+    r.set_scene(s.clone());
+    for (i, c) in cams.iter().enumerate() {
+        r.push_view(anygs2mesh::stream::ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+    }
+    let st = r.kv_stats().unwrap();
+    assert_eq!((st.views_cached, st.views_evicted), (2, 1), "{st:?}");
 }
 
 #[test]
@@ -663,8 +701,13 @@ fn gated_fusion_is_refused_on_the_gpu_before_anything_runs() {
     let cams = cameras(&s, &[(56, 42); 1]);
     let mut cfg = anygs2mesh::stream::SessionConfig::for_scene(&s, &cams);
     let fuse = FuseRule { rejected: RejectedPixels::Discounted, ..FuseRule::default() };
-    cfg.depth =
-        anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec { weights: None, device: Default::default(), ablation: Default::default(), fuse });
+    cfg.depth = anygs2mesh::depth::DepthMode::Model(anygs2mesh::depth::ModelSpec {
+        weights: None,
+        device: Default::default(),
+        ablation: Default::default(),
+        fuse,
+        kv_views: None,
+    });
     cfg.device = anygs2mesh::gpu::ComputeDevice::Wgpu;
     let e = anygs2mesh::stream::Reconstructor::new(cfg).err().expect("refused").to_string();
     assert!(e.contains("--model-rejected discounted") && e.contains("CPU only"), "{e}");

@@ -96,6 +96,10 @@ pub struct ModelSpec {
     /// Which pixels are fused and with which depth.
     #[serde(default)]
     pub fuse: crate::model::FuseRule,
+    /// At most this many views in the network's KV cache (anchor included), or `None`:
+    /// the weights' byte budget alone ([`crate::model::DepthModel::set_kv_views`]).
+    #[serde(default)]
+    pub kv_views: Option<usize>,
 }
 
 /// The library's default is the consistency-filtered median depth, which needs no weights:

@@ -64,12 +64,50 @@ pub struct KvCache {
     config: KvCacheConfig,
     bytes_per_token: u64,
     evicted: u64,
+    /// At most this many views cached, anchors included (`None`: the byte budget alone):
+    /// a view beyond it evicts the oldest non-anchor view, whatever the policy.
+    max_views: Option<usize>,
 }
 
 impl KvCache {
     /// An empty cache for `layers` causal layers of width `dim`.
     pub fn new(layers: usize, dim: usize, config: KvCacheConfig) -> Self {
-        KvCache { layers: vec![LayerKv::default(); layers], views: vec![], config, bytes_per_token: (layers * 2 * dim * 4) as u64, evicted: 0 }
+        KvCache { layers: vec![LayerKv::default(); layers], views: vec![], config, bytes_per_token: (layers * 2 * dim * 4) as u64, evicted: 0, max_views: None }
+    }
+
+    /// Caps the views held (anchors included; at least the anchors and one more), or lifts
+    /// the cap with `None`. Takes effect at the next [`KvCache::reserve`].
+    pub fn set_max_views(&mut self, max_views: Option<usize>) {
+        self.max_views = max_views.map(|m| m.max(self.anchor_views() + 1));
+    }
+
+    /// The views eviction never drops (the sliding window's anchors; the first view under
+    /// [`KvPolicy::Reject`], for the view cap).
+    fn anchor_views(&self) -> usize {
+        match self.config.policy {
+            KvPolicy::SlidingWindow { anchor_views } => anchor_views,
+            KvPolicy::Reject => 1,
+        }
+    }
+
+    /// Drops the views flagged in `drop` from every layer.
+    fn evict(&mut self, drop: &[bool]) {
+        let mut keep = vec![];
+        let mut start = 0;
+        let mut kept_views = vec![];
+        for (i, v) in self.views.iter().enumerate() {
+            if !drop[i] {
+                keep.push((start, v.tokens));
+                kept_views.push(*v);
+            } else {
+                self.evicted += 1;
+            }
+            start += v.tokens;
+        }
+        for l in &mut self.layers {
+            l.retain(&keep);
+        }
+        self.views = kept_views;
     }
 
     pub fn tokens(&self) -> usize {
@@ -91,6 +129,15 @@ impl KvCache {
     /// Makes room for a view of `tokens` tokens according to the policy. Must be called
     /// before the view's first causal layer. On `Reject` nothing changes.
     pub fn reserve(&mut self, view: u64, tokens: usize) -> Result<(), ModelError> {
+        if let Some(m) = self.max_views
+            && self.views.len() + 1 > m
+        {
+            // The oldest non-anchor views, until the new one fits under the cap.
+            let excess = self.views.len() + 1 - m;
+            let first = self.anchor_views().min(self.views.len());
+            let drop: Vec<bool> = (0..self.views.len()).map(|i| i >= first && i < first + excess).collect();
+            self.evict(&drop);
+        }
         let need = |toks: usize| (toks as u64) * self.bytes_per_token;
         if need(self.tokens() + tokens) <= self.config.budget_bytes {
             return Ok(());
@@ -107,22 +154,7 @@ impl KvCache {
                     drop[i] = true;
                     total -= self.views[i].tokens;
                 }
-                let mut keep = vec![];
-                let mut start = 0;
-                let mut kept_views = vec![];
-                for (i, v) in self.views.iter().enumerate() {
-                    if !drop[i] {
-                        keep.push((start, v.tokens));
-                        kept_views.push(*v);
-                    } else {
-                        self.evicted += 1;
-                    }
-                    start += v.tokens;
-                }
-                for l in &mut self.layers {
-                    l.retain(&keep);
-                }
-                self.views = kept_views;
+                self.evict(&drop);
                 Ok(())
             }
         }

@@ -409,12 +409,23 @@ pub struct DepthModel {
     pub fuse: FuseRule,
     scene: Option<SceneContext>,
     state: StreamState,
+    /// The KV cache's view cap ([`DepthModel::set_kv_views`]), kept across stream resets.
+    kv_views: Option<usize>,
 }
 
 impl DepthModel {
     pub fn new(network: Network) -> Self {
         let state = StreamState::new(&network.config);
-        DepthModel { network, fuse: FuseRule::default(), scene: None, state }
+        DepthModel { network, fuse: FuseRule::default(), scene: None, state, kv_views: None }
+    }
+
+    /// Holds at most `views` views in the KV cache (the anchor included; the oldest others
+    /// evicted first), on top of the weights' byte budget; `None`: the budget alone. A
+    /// view's attention cost grows with the views cached, so the cap bounds the time per
+    /// view of a long stream.
+    pub fn set_kv_views(&mut self, views: Option<usize>) {
+        self.kv_views = views;
+        self.state.cache.set_max_views(views);
     }
 
     /// Loads an own weight file, or with `None` the shipped weights built into the binary.
@@ -438,6 +449,7 @@ impl DepthModel {
     /// Starts a new stream: empty KV cache, the next view becomes the anchor.
     pub fn reset_stream(&mut self) {
         self.state = StreamState::new(&self.network.config);
+        self.state.cache.set_max_views(self.kv_views);
     }
 
     pub fn has_scene(&self) -> bool {

@@ -361,6 +361,7 @@ impl Reconstructor {
             DepthMode::Model(spec) => Some({
                 let mut m = crate::model::DepthModel::load(spec.weights.as_deref(), spec.device)?;
                 m.fuse = spec.fuse;
+                m.set_kv_views(spec.kv_views);
                 // Weights trained without a part always run without it; `--ablation`
                 // switches off more.
                 if spec.ablation != crate::model::Ablation::Full {
