@@ -762,8 +762,6 @@ impl Reconstructor {
         }
     }
 
-    /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
-    /// changed. Errors leave the TSDF untouched.
     /// Whether the network has no more work in this session: its fuse rule is
     /// [`crate::model::FusedDepth::RefinedOneSided`], which fuses the prior on a surface-like
     /// splat, and the verdict is surface-like (final after view 16, or `--splat surface`).
@@ -792,6 +790,8 @@ impl Reconstructor {
         true
     }
 
+    /// `D*` of the network for one view; the 3-D tokens are (re)computed when the scene
+    /// changed. Errors leave the TSDF untouched.
     fn model_depth(&mut self, sequence: u64, camera: &Camera, priors: &RenderOutput) -> Result<crate::model::FusedView> {
         // Until the splat is found rendering-oriented (the automatic settings' verdict after
         // view 16, or `--splat rendering`) the rules that move the prior by D* keep it
