@@ -189,6 +189,22 @@ fn kv_cache_reports_per_layer_bytes_and_keeps_its_budget() {
         net.forward_view(&views[0], &ctx, &mut state).unwrap();
         assert_eq!(state.cache.views.len(), 2, "{policy:?}");
     }
+    // Under `Reject` a view the cap would make room for but the budget cannot hold is
+    // refused before anything is evicted: two small views, then one with 4x the tokens.
+    c.kv = KvCacheConfig { budget_bytes: 2 * per_view + per_view / 2, policy: KvPolicy::Reject };
+    let net = Network { config: c.clone(), ..net };
+    let mixed = priors(&s, &cameras(&s, &[(56, 42), (56, 42), (112, 84)]));
+    let mixed = inputs(&mixed);
+    let mut state = StreamState::new(&c);
+    state.cache.set_max_views(Some(2));
+    net.forward_view(&mixed[0], &ctx, &mut state).unwrap();
+    net.forward_view(&mixed[1], &ctx, &mut state).unwrap();
+    let before = state.cache.stats();
+    match net.forward_view(&mixed[2], &ctx, &mut state) {
+        Err(ModelError::KvBudget { view: 2, .. }) => {}
+        other => panic!("expected a KV budget error, got {other:?}"),
+    }
+    assert_eq!(state.cache.stats(), before, "the refused view evicted a view");
 }
 
 struct GradCheck<'a> {

@@ -132,10 +132,17 @@ impl KvCache {
         if let Some(m) = self.max_views
             && self.views.len() + 1 > m
         {
-            // The oldest non-anchor views, until the new one fits under the cap.
+            // The oldest non-anchor views, until the new one fits under the cap (under
+            // `Reject`, only if the view then also fits the budget: a refused view changes
+            // nothing).
             let excess = self.views.len() + 1 - m;
             let first = self.anchor_views().min(self.views.len());
             let drop: Vec<bool> = (0..self.views.len()).map(|i| i >= first && i < first + excess).collect();
+            let left: usize = self.views.iter().zip(&drop).filter(|(_, d)| !**d).map(|(v, _)| v.tokens).sum();
+            let needed = ((left + tokens) as u64) * self.bytes_per_token;
+            if self.config.policy == KvPolicy::Reject && needed > self.config.budget_bytes {
+                return Err(ModelError::KvBudget { view, needed, budget: self.config.budget_bytes });
+            }
             self.evict(&drop);
         }
         let need = |toks: usize| (toks as u64) * self.bytes_per_token;
