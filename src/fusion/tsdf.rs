@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap as HashMap;
+use wide::{f32x8, i32x8};
 
 /// Voxels per block edge.
 pub const BLOCK: i32 = 8;
@@ -413,13 +414,22 @@ impl Tsdf {
             mark[s as usize] = true;
         }
         let keys = &self.keys;
-        let work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
+        let mut work: Vec<(BlockKey, &mut Box<VoxelBlock>)> = self.blocks.iter_mut().enumerate().filter(|(i, _)| mark[*i]).map(|(i, b)| (keys[i], b)).collect();
         let ctx = ProjectCtx::new(camera, depth, weight, color, &cfg);
+        // Runs of blocks in slot order, each block integrated while the next one's voxels
+        // are prefetched (its memory is not adjacent: blocks are allocated one by one).
         let results: Vec<(BlockKey, usize, u8)> = work
-            .into_par_iter()
-            .map(|(key, block)| {
-                let (n, m) = integrate_block(&ctx, key, block);
-                (key, n, m)
+            .par_chunks_mut(PREFETCH_RUN)
+            .flat_map_iter(|run| {
+                let mut out = Vec::with_capacity(run.len());
+                for i in 0..run.len() {
+                    let (head, tail) = run.split_at_mut(i + 1);
+                    let (key, block) = &mut head[i];
+                    let next = tail.first().map(|(_, b)| &***b);
+                    let (n, m) = integrate_block(&ctx, *key, block, next);
+                    out.push((*key, n, m));
+                }
+                out
             })
             .collect();
         self.finish_view(view, results)
@@ -477,8 +487,7 @@ impl Tsdf {
                 std::iter::once(key).chain(backward.filter(|nb| self.index.contains_key(nb)))
             })
             .collect();
-        dirty.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
-        dirty.dedup();
+        sort_block_keys(&mut dirty);
         IntegrationReport { blocks_touched: view.touched.len(), blocks_allocated: view.allocated, voxels_updated: updated, dirty }
     }
 
@@ -583,8 +592,7 @@ impl Tsdf {
                 out.keys
             })
             .collect();
-        keys.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
-        keys.dedup();
+        sort_block_keys(&mut keys);
         keys
     }
 
@@ -720,6 +728,26 @@ impl RecentKeys {
     }
 }
 
+/// Sorts block keys by `(x, y, z)` and removes repeats. Keys within `±2^20` on every axis
+/// (all but absurd volumes) sort as one packed `u64` each, which orders the same way and
+/// compares in one instruction instead of three.
+fn sort_block_keys(keys: &mut Vec<BlockKey>) {
+    const HALF: i32 = 1 << 20;
+    let packable = keys.iter().all(|k| k.abs().max_element() < HALF);
+    if !packable {
+        keys.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
+        keys.dedup();
+        return;
+    }
+    let field = |c: i32| (c + HALF) as u64;
+    let mut packed: Vec<u64> = keys.par_iter().map(|k| (field(k.x) << 42) | (field(k.y) << 21) | field(k.z)).collect();
+    packed.par_sort_unstable();
+    packed.dedup();
+    let mask = (1u64 << 21) - 1;
+    let unfield = |p: u64| (p & mask) as i32 - HALF;
+    *keys = packed.par_iter().map(|&p| BlockKey::new(unfield(p >> 42), unfield(p >> 21), unfield(p))).collect();
+}
+
 /// Checks a per-pixel integration weight map against its depth map: one value per pixel,
 /// each finite and `>= 0`; the error names the camera and the first bad pixel.
 pub fn check_weights(camera: &Camera, depth: &[f32], weight: Option<&[f32]>) -> Result<()> {
@@ -810,6 +838,36 @@ impl DepthTiles {
     }
 }
 
+/// Blocks per run of [`Tsdf::integrate`]'s parallel loop: a thread takes a run and
+/// prefetches each block's successor in it.
+const PREFETCH_RUN: usize = 32;
+
+/// Asks the CPU to bring the cache lines `3 row .. 3 row + 3` of `block` (192 lines of 64
+/// bytes in all) into the cache, so that the 64 rows of one block prefetch the whole of the
+/// next. A hint only: it reads nothing the program sees and never faults.
+#[inline(always)]
+fn prefetch_block_part(block: &VoxelBlock, row: usize) {
+    const LINES: usize = VoxelBlock::BYTES.div_ceil(64);
+    let base: *const u8 = (block as *const VoxelBlock).cast();
+    for line in (3 * row..3 * row + 3).filter(|&l| l < LINES) {
+        prefetch_line(base.wrapping_add(line * 64));
+    }
+}
+
+/// `prefetcht0` of the cache line at `p` (nothing on other architectures).
+#[inline(always)]
+#[allow(unsafe_code)]
+fn prefetch_line(p: *const u8) {
+    // SAFETY: a prefetch is a hint; it does not access memory as far as the program can
+    // observe and does not fault on any address (the pointer is never dereferenced).
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.cast())
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
 /// Per-view constants for voxel projection.
 struct ProjectCtx<'a> {
     cam: &'a Camera,
@@ -831,36 +889,42 @@ impl<'a> ProjectCtx<'a> {
     /// distance of each other (no blending across depth edges), else `nearest[k]`. The
     /// result differs from `nearest[k]` by at most `truncation`.
     #[inline]
-    fn bilinear_row(&self, u: &[f32; ROW], v: &[f32; ROW], nearest: &[f32; ROW]) -> [f32; ROW] {
+    fn bilinear_row(&self, u: f32x8, v: f32x8, nearest: f32x8) -> f32x8 {
         let (w, h) = (self.cam.width as i32, self.cam.height as i32);
         let wu = w as usize;
         let last = self.depth.len() - 1;
-        let (near, far, trunc) = (self.cfg.depth_min, self.cfg.depth_max, self.cfg.truncation);
-        let mut out = [0f32; ROW];
-        for k in 0..ROW {
-            let (fu, fv) = (u[k] - 0.5, v[k] - 0.5);
-            let (x0f, y0f) = (fu.floor(), fv.floor());
-            let (x0, y0) = (x0f as i32, y0f as i32);
-            let inb = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h);
-            let i = (y0.clamp(0, (h - 2).max(0)) * w + x0.clamp(0, (w - 2).max(0))) as usize;
-            let q = [self.depth[i.min(last)], self.depth[(i + 1).min(last)], self.depth[(i + wu).min(last)], self.depth[(i + wu + 1).min(last)]];
-            let lo = q[0].min(q[1]).min(q[2]).min(q[3]);
-            let hi = q[0].max(q[1]).max(q[2]).max(q[3]);
-            let good = inb & (lo > near) & (hi <= far) & (hi - lo <= trunc);
-            let (tx, ty) = (fu - x0f, fv - y0f);
-            let top = q[0] + (q[1] - q[0]) * tx;
-            let bot = q[2] + (q[3] - q[2]) * tx;
-            let b = top + (bot - top) * ty;
-            out[k] = if good { b } else { nearest[k] };
-        }
-        out
+        let (near, far, trunc) = (f32x8::splat(self.cfg.depth_min), f32x8::splat(self.cfg.depth_max), f32x8::splat(self.cfg.truncation));
+        let half = f32x8::splat(0.5);
+        let (fu, fv) = (u - half, v - half);
+        let (x0f, y0f) = (fu.floor(), fv.floor());
+        let (x0, y0) = (x0f.trunc_int(), y0f.trunc_int());
+        let zero = i32x8::splat(0);
+        // `x0 + 1 < w` as `x0 < w - 1` (no overflow where a projection saturates).
+        let inb: f32x8 = wide::bytemuck::cast(x0.simd_ge(zero) & y0.simd_ge(zero) & x0.simd_lt(i32x8::splat(w - 1)) & y0.simd_lt(i32x8::splat(h - 1)));
+        let i = (y0.max(zero).min(i32x8::splat((h - 2).max(0))) * i32x8::splat(w) + x0.max(zero).min(i32x8::splat((w - 2).max(0)))).to_array();
+        let gather = |off: usize| f32x8::from(std::array::from_fn::<f32, ROW, _>(|k| self.depth[(i[k] as usize + off).min(last)]));
+        let (q0, q1, q2, q3) = (gather(0), gather(1), gather(wu), gather(wu + 1));
+        let lo = q0.min(q1).min(q2).min(q3);
+        let hi = q0.max(q1).max(q2).max(q3);
+        let good = inb & lo.simd_gt(near) & hi.simd_le(far) & (hi - lo).simd_le(trunc);
+        let (tx, ty) = (fu - x0f, fv - y0f);
+        let top = q0 + (q1 - q0) * tx;
+        let bot = q2 + (q3 - q2) * tx;
+        let b = top + (bot - top) * ty;
+        good.select(b, nearest)
     }
 }
 
 /// Integrates the view into one block. Returns the voxels updated and the mask of
 /// [`Tsdf::finish_view`]: bit 0 when a voxel changed as the mesh may see it, bit `d`
 /// (`d = x | 2y | 4z`) for the backward neighbours whose cubes read such a voxel.
-fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (usize, u8) {
+///
+/// A block row (8 voxels along x, contiguous in memory) is one 8-lane vector (`wide`, AVX2
+/// under the crate's x86-64-v3 target): projection, masks and the running averages are
+/// vector operations; only the depth, weight and colour reads are per lane. The result is
+/// the same bit for bit as the plain per-voxel update (tested). `next`: the block the
+/// caller integrates next, prefetched row by row meanwhile.
+fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock, next: Option<&VoxelBlock>) -> (usize, u8) {
     let cam = ctx.cam;
     let cfg = ctx.cfg;
     let vs = cfg.voxel_size;
@@ -879,131 +943,111 @@ fn integrate_block(ctx: &ProjectCtx, key: BlockKey, block: &mut VoxelBlock) -> (
     // divided by the local scale (grid units, see `GridSpace`).
     let space = cfg.space;
     let warped = !space.is_identity_on(base.as_vec3() * vs, (base + IVec3::splat(BLOCK - 1)).as_vec3() * vs);
-    let mut inv_scale = [1f32; ROW];
     let (wf, hf) = (w as f32, h as f32);
     let (near, far) = (cfg.depth_min, cfg.depth_max);
+    let t_lane = f32x8::from([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]);
+    let (fx, fy, cx, cy) = (f32x8::splat(cam.fx), f32x8::splat(cam.fy), f32x8::splat(cam.cx), f32x8::splat(cam.cy));
+    let (zero, one, eps) = (f32x8::splat(0.0), f32x8::splat(1.0), f32x8::splat(1e-6));
+    let (trunc_v, neg_trunc) = (f32x8::splat(trunc), f32x8::splat(-trunc));
+    let (near_v, far_v) = (f32x8::splat(near), f32x8::splat(far));
+    let (wf_v, hf_v, wf1, hf1) = (f32x8::splat(wf), f32x8::splat(hf), f32x8::splat(wf - 1.0), f32x8::splat(hf - 1.0));
+    let (max_w, bound) = (f32x8::splat(cfg.max_weight), f32x8::splat(cfg.mesh_weight_bound));
+    let w_i = i32x8::splat(w);
     for lz in 0..BLOCK {
         for ly in 0..BLOCK {
-            // Camera-frame positions of the row's voxels, structure of arrays.
-            let (mut px, mut py, mut pz) = ([0f32; ROW], [0f32; ROW], [0f32; ROW]);
-            if warped {
+            if let Some(next) = next {
+                prefetch_block_part(next, (lz * BLOCK + ly) as usize);
+            }
+            // Camera-frame positions of the row's voxels, one lane per voxel (x).
+            let (px, py, pz, inv_scale) = if warped {
+                let (mut ax_, mut ay_, mut az_, mut is_) = ([0f32; ROW], [0f32; ROW], [0f32; ROW], [1f32; ROW]);
                 for lx in 0..ROW {
                     let q = (base + IVec3::new(lx as i32, ly, lz)).as_vec3() * vs;
-                    inv_scale[lx] = 1.0 / space.scale_at(q);
+                    is_[lx] = 1.0 / space.scale_at(q);
                     let p = cam.to_camera(space.to_world(q));
-                    (px[lx], py[lx], pz[lx]) = (p.x, p.y, p.z);
+                    (ax_[lx], ay_[lx], az_[lx]) = (p.x, p.y, p.z);
                 }
+                (f32x8::from(ax_), f32x8::from(ay_), f32x8::from(az_), f32x8::from(is_))
             } else {
                 let row = origin + ay * ly as f32 + az * lz as f32;
-                for lx in 0..ROW {
-                    let t = lx as f32;
-                    (px[lx], py[lx], pz[lx]) = (row.x + ax.x * t, row.y + ax.y * t, row.z + ax.z * t);
-                }
-            }
-            // Pass 1a, branch free over the row (8 lanes: AVX2): project, the nearest
-            // pixel's index (clamped into the image; `inside` says whether it was).
-            let mut uu = [0f32; ROW];
-            let mut vv = [0f32; ROW];
-            let mut pix = [0u32; ROW];
-            let mut inside = [false; ROW];
-            let mut rl = [0f32; ROW];
-            for lx in 0..ROW {
-                let z = pz[lx];
-                let inv_z = 1.0 / z.max(1e-6);
-                let (xn, yn) = (px[lx] * inv_z, py[lx] * inv_z);
-                let u = cam.fx * xn + cam.cx;
-                let v = cam.fy * yn + cam.cy;
-                let (fu, fv) = (u.floor(), v.floor());
-                inside[lx] = (z > 1e-6) & (fu >= 0.0) & (fv >= 0.0) & (fu < wf) & (fv < hf);
-                let (cu, cv) = (fu.max(0.0).min(wf - 1.0) as i32, fv.max(0.0).min(hf - 1.0) as i32);
-                pix[lx] = (cv * w + cu) as u32;
-                uu[lx] = u;
-                vv[lx] = v;
-                rl[lx] = (1.0 + xn * xn + yn * yn).sqrt() * inv_scale[lx];
-            }
-            // Pass 1b: fetch the depths and the pixels' weights (gathers, scalar).
-            let mut dn = [0f32; ROW];
-            for lx in 0..ROW {
-                dn[lx] = ctx.depth[(pix[lx] as usize).min(last)];
-            }
-            let mut wp = [1f32; ROW];
-            if let Some(wt) = ctx.weight {
-                for lx in 0..ROW {
-                    wp[lx] = wt[(pix[lx] as usize).min(last)];
-                }
-            }
-            // Pass 1c, branch free: which voxels get an update. A voxel farther behind the
-            // nearest pixel's surface than `trunc` plus what bilinear can move it
-            // (`trunc * ray_len`) is skipped without interpolating.
-            let (mut todo, mut band) = (0u32, 0u32);
-            for lx in 0..ROW {
-                let d = dn[lx];
-                let sdf_near = (d - pz[lx]) * rl[lx];
-                let ok = inside[lx] & (d > near) & (d <= far) & (wp[lx] > 0.0) & (sdf_near >= -trunc - trunc * rl[lx]);
-                todo |= (ok as u32) << lx;
-                band |= ((ok & (sdf_near - trunc * rl[lx] < trunc)) as u32) << lx;
-            }
+                (
+                    f32x8::splat(row.x) + f32x8::splat(ax.x) * t_lane,
+                    f32x8::splat(row.y) + f32x8::splat(ax.y) * t_lane,
+                    f32x8::splat(row.z) + f32x8::splat(ax.z) * t_lane,
+                    one,
+                )
+            };
+            // Project; the nearest pixel's index (clamped into the image; `inside` says
+            // whether it was).
+            let inv_z = one / pz.max(eps);
+            let (xn, yn) = (px * inv_z, py * inv_z);
+            let u = fx * xn + cx;
+            let v = fy * yn + cy;
+            let (fu, fv) = (u.floor(), v.floor());
+            let inside = pz.simd_gt(eps) & fu.simd_ge(zero) & fv.simd_ge(zero) & fu.simd_lt(wf_v) & fv.simd_lt(hf_v);
+            let (cu, cv) = (fu.max(zero).min(wf1).trunc_int(), fv.max(zero).min(hf1).trunc_int());
+            let pix = (cv * w_i + cu).to_array();
+            // `ray_len` converts a z difference into a grid-unit distance along the ray.
+            let rl = (one + xn * xn + yn * yn).sqrt() * inv_scale;
+            // The depths and the pixels' weights (gathers, scalar).
+            let dn = f32x8::from(std::array::from_fn::<f32, ROW, _>(|k| ctx.depth[(pix[k] as usize).min(last)]));
+            let wp = match ctx.weight {
+                Some(wt) => f32x8::from(std::array::from_fn::<f32, ROW, _>(|k| wt[(pix[k] as usize).min(last)])),
+                None => one,
+            };
+            // Which voxels get an update. A voxel farther behind the nearest pixel's
+            // surface than `trunc` plus what bilinear can move it (`trunc * ray_len`) is
+            // skipped without interpolating.
+            let sdf_near = (dn - pz) * rl;
+            let trunc_rl = trunc_v * rl;
+            let ok = inside & dn.simd_gt(near_v) & dn.simd_le(far_v) & wp.simd_gt(zero) & sdf_near.simd_ge(neg_trunc - trunc_rl);
+            let todo = ok.to_bitmask();
             if todo == 0 {
                 continue;
             }
-            // Pass 2a, branch free: the truncated distance each voxel integrates.
-            // Bilinear moves the depth by at most `trunc` (so the grid distance by at most
-            // `trunc * ray_len`): a voxel that far in front of the nearest pixel's surface
-            // takes `+trunc` as it is; the others interpolate (where the row samples).
-            let mut sv = [0f32; ROW];
-            let mut upd = [false; ROW];
-            let mut in_band = [false; ROW];
-            // (Only rows with a voxel near the surface interpolate.)
+            let band = (ok & (sdf_near - trunc_rl).simd_lt(trunc_v)).to_bitmask();
+            // The truncated distance each voxel integrates. Bilinear moves the depth by at
+            // most `trunc` (so the grid distance by at most `trunc * ray_len`): a voxel that
+            // far in front of the nearest pixel's surface takes `+trunc` as it is; the
+            // others interpolate (only rows with a voxel near the surface do).
             let depth_at = match cfg.sampling {
-                DepthSampling::Bilinear if band != 0 => ctx.bilinear_row(&uu, &vv, &dn),
+                DepthSampling::Bilinear if band != 0 => ctx.bilinear_row(u, v, dn),
                 _ => dn,
             };
-            for lx in 0..ROW {
-                // `ray_len` converts a z difference into a grid-unit distance along the ray.
-                let ray_len = rl[lx];
-                let sdf_near = (dn[lx] - pz[lx]) * ray_len;
-                let free = sdf_near - trunc * ray_len >= trunc;
-                let sdf = (depth_at[lx] - pz[lx]) * ray_len;
-                let s = if free || sdf > trunc { trunc } else { sdf };
-                sv[lx] = s;
-                upd[lx] = ((todo >> lx) & 1 != 0) & (free | (sdf >= -trunc));
-                in_band[lx] = s < trunc;
-            }
-            // Pass 2b, branch free over the row's contiguous voxels: the running average
-            // with the new sample's share w_p / (w0 + w_p) (saturating).
+            let free = (sdf_near - trunc_rl).simd_ge(trunc_v);
+            let sdf = (depth_at - pz) * rl;
+            let s = (free | sdf.simd_gt(trunc_v)).select(trunc_v, sdf);
+            let upd = ok & (free | sdf.simd_ge(neg_trunc));
+            let in_band = s.simd_lt(trunc_v);
+            // The running average with the new sample's share w_p / (w0 + w_p)
+            // (saturating), over the row's contiguous voxels.
             let i0 = VoxelBlock::index(0, ly, lz);
-            let (sdf_row, weight_row) = (&mut block.sdf[i0..i0 + ROW], &mut block.weight[i0..i0 + ROW]);
-            // `seen`: the updates the mesh may see. A voxel that was free (+trunc) and is
-            // observed free again keeps its distance bit for bit and gets no colour; only
-            // its weight grows, which the mesh cannot see once it is at the bound.
-            let (mut row_mask, mut seen) = (0u32, 0u32);
-            for lx in 0..ROW {
-                let w0 = weight_row[lx];
-                let w1 = (w0 + wp[lx]).min(cfg.max_weight);
-                let a = wp[lx] / w1;
-                let s0 = sdf_row[lx];
-                let s1 = s0 + (sv[lx] - s0) * a;
-                sdf_row[lx] = if upd[lx] { s1 } else { s0 };
-                weight_row[lx] = if upd[lx] { w1 } else { w0 };
-                row_mask |= (upd[lx] as u32) << lx;
-                let unseen = !in_band[lx] & (s0 == trunc) & (w0 >= cfg.mesh_weight_bound);
-                seen |= ((upd[lx] & !unseen) as u32) << lx;
-            }
+            let sdf_row: &mut [f32; ROW] = (&mut block.sdf[i0..i0 + ROW]).try_into().expect("a block row is ROW voxels");
+            let weight_row: &mut [f32; ROW] = (&mut block.weight[i0..i0 + ROW]).try_into().expect("a block row is ROW voxels");
+            let (s0, w0) = (f32x8::from(*sdf_row), f32x8::from(*weight_row));
+            let w1 = (w0 + wp).min(max_w);
+            let a = wp / w1;
+            let s1 = s0 + (s - s0) * a;
+            *sdf_row = upd.select(s1, s0).to_array();
+            *weight_row = upd.select(w1, w0).to_array();
+            let row_mask = upd.to_bitmask();
             if row_mask == 0 {
                 continue;
             }
+            // `seen`: the updates the mesh may see. A voxel that was free (+trunc) and is
+            // observed free again keeps its distance bit for bit and gets no colour; only
+            // its weight grows, which the mesh cannot see once it is at the bound.
+            let unseen = s0.simd_eq(trunc_v) & w0.simd_ge(bound) & !in_band;
+            let seen = (upd & !unseen).to_bitmask();
             // Colour only matters near the surface (voxblox does the same).
             if let Some(col) = ctx.color {
-                let mut near_mask = row_mask;
+                let (wpa, mut near_mask) = (wp.to_array(), (upd & in_band).to_bitmask());
                 while near_mask != 0 {
                     let lx = near_mask.trailing_zeros() as usize;
                     near_mask &= near_mask - 1;
-                    if !in_band[lx] {
-                        continue;
-                    }
                     let v = &mut block.rgbw[i0 + lx];
-                    let cw = (v[3] + wp[lx]).min(cfg.max_weight);
-                    let ca = wp[lx] / cw;
+                    let cw = (v[3] + wpa[lx]).min(cfg.max_weight);
+                    let ca = wpa[lx] / cw;
                     let px = pix[lx] as usize * 3;
                     for ch in 0..3 {
                         v[ch] += (col[px + ch] - v[ch]) * ca;
