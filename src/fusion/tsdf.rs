@@ -733,7 +733,7 @@ impl RecentKeys {
 /// compares in one instruction instead of three.
 fn sort_block_keys(keys: &mut Vec<BlockKey>) {
     const HALF: i32 = 1 << 20;
-    let packable = keys.iter().all(|k| k.abs().max_element() < HALF);
+    let packable = keys.iter().all(|k| k.to_array().iter().all(|c| c.unsigned_abs() < HALF as u32));
     if !packable {
         keys.par_sort_unstable_by_key(|k| (k.x, k.y, k.z));
         keys.dedup();
@@ -1322,6 +1322,29 @@ mod tests {
             let (p, q) = (t.block(k).unwrap(), reference.block(k).unwrap());
             let bits = |b: &VoxelBlock| (b.sdf.map(f32::to_bits), b.weight.map(f32::to_bits), b.rgbw.map(|v| v.map(f32::to_bits)));
             assert!(bits(p) == bits(q), "block {k} differs");
+        }
+    }
+
+    #[test]
+    fn packed_key_sort_orders_and_dedups_like_the_tuple_sort() {
+        // Negative and positive coordinates up to the packing's edge (2^20 - 1), repeats,
+        // and a set with one key past the edge (which takes the tuple sort instead).
+        let edge = (1 << 20) - 1;
+        let mut keys: Vec<BlockKey> = (0..5000)
+            .map(|i: i32| {
+                let h = (i as u32).wrapping_mul(0x9e37_79b1);
+                IVec3::new((h % 7) as i32 - 3, ((h >> 8) % 5) as i32 - 2, ((h >> 16) % 11) as i32 - 5)
+            })
+            .collect();
+        keys.extend([IVec3::new(edge, -edge, 0), IVec3::new(-edge, edge, -edge), IVec3::new(edge, -edge, 0), IVec3::splat(-edge)]);
+        for extra in [None, Some(IVec3::new(0, 1 << 20, 0)), Some(IVec3::new(-(1 << 21), 3, 3)), Some(IVec3::new(i32::MIN, 0, i32::MAX))] {
+            let mut k = keys.clone();
+            k.extend(extra);
+            let mut expected = k.clone();
+            expected.sort_unstable_by_key(|k| (k.x, k.y, k.z));
+            expected.dedup();
+            sort_block_keys(&mut k);
+            assert_eq!(k, expected, "extra key {extra:?}");
         }
     }
 
