@@ -278,15 +278,30 @@ struct ServeArgs {
     #[arg(long)]
     no_publish_mesh: bool,
     #[command(flatten)]
+    live: LiveRegionArgs,
+    #[command(flatten)]
     fusion: FusionArgs,
     #[command(flatten)]
     sinks: SinkArgs,
+}
+
+/// How a stream without `--bounds` chooses its region of interest.
+#[derive(Args, Clone, Copy)]
+struct LiveRegionArgs {
+    /// Views the stream waits for (at most 3 s each) before it chooses its region of
+    /// interest: where their optical axes converge, as `mesh` chooses it from all cameras;
+    /// when they do not converge, or with 1, the first view's centre decides (and the
+    /// region grows with later views).
+    #[arg(long, default_value_t = anygs2mesh::stream::pipeline::REGION_VIEWS as u64, value_parser = clap::value_parser!(u64).range(1..=64))]
+    region_views: u64,
 }
 
 #[derive(Args)]
 struct ReplayArgs {
     /// The MCAP recording.
     recording: PathBuf,
+    #[command(flatten)]
+    live: LiveRegionArgs,
     #[command(flatten)]
     fusion: FusionArgs,
     #[command(flatten)]
@@ -1241,6 +1256,7 @@ fn run_serve(a: ServeArgs) -> Result<()> {
     let processed = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let mut pc = streaming_config(&a.fusion)?;
     pc.processed = Some(processed.clone());
+    pc.region_views = a.live.region_views as usize;
     run_pipeline(move |tx, stop| serve(&name, tx, stop, opts, Some(processed)), pc, &sinks, None)?;
     Ok(())
 }
@@ -1248,6 +1264,7 @@ fn run_serve(a: ServeArgs) -> Result<()> {
 /// The `replay` subcommand.
 fn run_replay(a: ReplayArgs) -> Result<()> {
     let mut pc = streaming_config(&a.fusion)?;
+    pc.region_views = a.live.region_views as usize;
     if matches!(a.fusion.bounds_from, BoundsFromArg::Cameras) && a.fusion.bounds.is_none() {
         match anygs2mesh::stream::sources::recording_config(&a.recording, &pc.bounds, &pc.render) {
             Some(mut c) => {

@@ -199,6 +199,33 @@ fn a_live_session_takes_its_region_from_the_first_view() {
     assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::FromViews);
 }
 
+#[test]
+fn a_live_session_takes_its_region_where_its_first_views_converge() {
+    // What the stream holds before it makes the volume: its first four views.
+    let cap = capture();
+    let priors: Vec<_> = cap.cameras[..4].iter().map(|c| anygs2mesh::render::render(&cap.with_background, c, &RenderSettings::default())).collect();
+    let views: Vec<_> = cap.cameras.iter().zip(&priors).map(|(c, p)| (c, Some(p))).collect();
+    let cfg = SessionConfig::for_live_views(Some(&cap.with_background), &views, &BoundsPolicy::default()).unwrap();
+    eprintln!("{}", cfg.roi.describe());
+    assert!(matches!(cfg.roi.source, RoiSource::Cameras { cameras: 4, .. }), "{:?}", cfg.roi.source);
+    let batch = RegionOfInterest::choose(&cap.with_background, &cap.cameras, &BoundsPolicy::default(), &RenderSettings::default());
+    assert!((cfg.roi.centre() - batch.centre()).length() < 0.05 * cap.object_extent, "{:?} vs all cameras' {:?}", cfg.roi, batch);
+    assert!((cfg.roi.extent() / batch.extent() - 1.0).abs() < 0.25, "extent {} vs all cameras' {}", cfg.roi.extent(), batch.extent());
+    assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::Fixed);
+    assert!(matches!(cfg.tsdf.space, GridSpace::Contracted { .. }));
+    // Views without priors (a stream that sends none) and a single view decide from the first.
+    let one = SessionConfig::for_live_views(Some(&cap.with_background), &views[..1], &BoundsPolicy::default()).unwrap();
+    assert!(matches!(one.roi.source, RoiSource::FirstView { .. }), "{:?}", one.roi.source);
+    // --bounds and --bounds-from gaussians win over the views.
+    let given = (Vec3::splat(-1.0), Vec3::splat(1.0));
+    let cfg = SessionConfig::for_live_views(None, &views, &BoundsPolicy { given: Some(given), ..Default::default() }).unwrap();
+    assert_eq!(cfg.roi.source, RoiSource::Given);
+    let g = BoundsPolicy { from: BoundsFrom::Gaussians, ..Default::default() };
+    let cfg = SessionConfig::for_live_views(Some(&cap.with_background), &views, &g).unwrap();
+    assert!(matches!(cfg.roi.source, RoiSource::Gaussians { .. }), "{:?}", cfg.roi.source);
+    assert!(SessionConfig::for_live_views(None, &[], &BoundsPolicy::default()).is_none());
+}
+
 /// A camera at `centre` looking at `target`, y down (OpenCV), `size` pixels square.
 fn look_at(name: String, centre: Vec3, target: Vec3, size: u32) -> Camera {
     let f = (target - centre).normalize();

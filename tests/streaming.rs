@@ -23,10 +23,18 @@ fn scene() -> GaussianScene {
     anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 12_000, ..Default::default() })
 }
 
-/// The settings a streaming session derives when `first` is its first view (the region of
-/// interest from that view's priors, as `SessionConfig::for_first_view` does), for batch
-/// sessions that must equal a stream.
-fn live_config(s: &GaussianScene, first: &Camera) -> SessionConfig {
+/// The settings a streaming session derives when `cams` are its views (the region of
+/// interest from the first `pipeline::REGION_VIEWS` of them and their priors, as
+/// `SessionConfig::for_live_views` chooses it), for batch sessions that must equal a stream.
+fn live_config(s: &GaussianScene, cams: &[Camera]) -> SessionConfig {
+    let first = &cams[..cams.len().min(pipeline::REGION_VIEWS)];
+    let priors: Vec<_> = first.iter().map(|c| render(s, c, &RenderSettings::default())).collect();
+    let views: Vec<_> = first.iter().zip(&priors).map(|(c, p)| (c, Some(p))).collect();
+    SessionConfig::for_live_views(Some(s), &views, &Default::default()).unwrap()
+}
+
+/// The settings a stream derived from its first view alone (`region_views` 1).
+fn first_view_config(s: &GaussianScene, first: &Camera) -> SessionConfig {
     let priors = render(s, first, &RenderSettings::default());
     SessionConfig::for_first_view(Some(s), first, Some(&priors), &Default::default())
 }
@@ -166,8 +174,8 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
     .unwrap();
     let Input::Scene { scene: s, .. } = inputs.remove(0) else { panic!() };
     assert_eq!(cs.len(), inputs.len());
-    let Some(Input::View(first)) = inputs.first() else { panic!() };
-    let mut sess = Reconstructor::new(live_config(&s, &first.camera)).unwrap();
+    let recorded: Vec<Camera> = inputs.iter().map(|i| if let Input::View(v) = i { v.camera.clone() } else { panic!() }).collect();
+    let mut sess = Reconstructor::new(live_config(&s, &recorded)).unwrap();
     sess.set_scene(s.clone());
     for i in inputs {
         let Input::View(v) = i else { panic!() };
@@ -184,7 +192,7 @@ fn replay_is_deterministic_and_equals_the_batch_session() {
 fn a_whole_recording_chooses_its_region_from_all_its_cameras() {
     // `replay --bounds-from cameras` and `demo`: the region `mesh` would choose for the
     // recorded scene and cameras (poses pass through quaternions: equal to rounding),
-    // where a live stream decides from its first view.
+    // where a live stream decides from its first views (compared here with the first alone).
     use anygs2mesh::stream::{BoundsFrom, BoundsPolicy, RegionOfInterest, roi::RoiSource, sources::recording_config};
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("r.mcap");
@@ -196,7 +204,7 @@ fn a_whole_recording_chooses_its_region_from_all_its_cameras() {
     let want = RegionOfInterest::choose(&s, &cs, &policy, &RenderSettings::default());
     assert!(matches!(c.roi.source, RoiSource::Cameras { cameras: 8, .. }), "{:?}", c.roi.source);
     assert!((c.roi.lo - want.lo).abs().max_element() < 1e-3 && (c.roi.hi - want.hi).abs().max_element() < 1e-3, "{:?} vs {:?}", c.roi, want);
-    let first = live_config(&s, &cs[0]);
+    let first = first_view_config(&s, &cs[0]);
     assert!((first.roi.extent() - c.roi.extent()).abs() > 1e-3, "the first view's region is the same: the test shows nothing");
     // Without a scene there is nothing to choose from: the replay decides from its first view.
     let bare = dir.path().join("bare.mcap");
@@ -208,6 +216,105 @@ fn a_whole_recording_chooses_its_region_from_all_its_cameras() {
     r.finish().unwrap();
     assert!(recording_config(&bare, &policy, &RenderSettings::default()).is_none());
     assert!(recording_config(&dir.path().join("missing.mcap"), &policy, &RenderSettings::default()).is_none());
+}
+
+#[test]
+fn a_live_stream_holds_its_first_views_to_choose_its_region() {
+    // The stream holds its first views and takes the region where their axes meet, as a
+    // batch of cameras chooses it (`src/stream/roi.rs` tests that this keeps a room's wall
+    // out, where the first view's region spans it); with `region_views` 1 the first view
+    // decides, as before.
+    use anygs2mesh::stream::roi::RoiSource;
+    let s = scene();
+    let (lo, hi) = s.robust_bounds(0.005);
+    let (centre, extent) = ((lo + hi) * 0.5, (hi - lo).max_element());
+    let cs = cams(&s, 8);
+    type Regions = std::sync::Mutex<Vec<anygs2mesh::stream::RegionOfInterest>>;
+    struct Seen<'a>(&'a Regions);
+    impl Sink for Seen<'_> {
+        fn mesh_need(&self) -> pipeline::MeshNeed {
+            pipeline::MeshNeed::Nothing
+        }
+        fn on_step(&mut self, st: &pipeline::Step) -> anygs2mesh::Result<()> {
+            self.0.lock().unwrap().push(st.region.clone());
+            Ok(())
+        }
+    }
+    let run = |region_views: usize| {
+        let seen = Regions::default();
+        let config =
+            PipelineConfig { region_views, adjust: Box::new(|c| c.depth = anygs2mesh::depth::DepthMode::Consistent(Default::default())), ..Default::default() };
+        let stop = AtomicBool::new(false);
+        let mut sinks: Vec<Box<dyn Sink + '_>> = vec![Box::new(Seen(&seen))];
+        let (_, report) = pipeline::run(anygs2mesh::stream::sources::render_views(s.clone(), cs.clone()), config, &mut sinks, &stop).unwrap();
+        drop(sinks);
+        assert_eq!(report.views_integrated, 8);
+        seen.into_inner().unwrap()
+    };
+    let held = run(pipeline::REGION_VIEWS);
+    let r = &held[0];
+    eprintln!("{}", r.describe());
+    assert!(matches!(r.source, RoiSource::Cameras { cameras: pipeline::REGION_VIEWS, .. }), "{:?}", r.source);
+    assert!(r.lo.cmple(centre).all() && r.hi.cmpge(centre).all(), "the object's centre is inside {r:?}");
+    assert!(r.extent() < 1.5 * extent, "extent {} vs object {extent}", r.extent());
+    assert!(held.iter().all(|h| h == r), "a region from converging views stays fixed");
+    // The same region a session over the first views' cameras chooses (what the batch
+    // comparisons of the other tests build on).
+    assert_eq!(live_config(&s, &cs).roi, *r);
+    let first = run(1);
+    eprintln!("{}", first[0].describe());
+    assert!(matches!(first[0].source, RoiSource::FirstView { .. }), "{:?}", first[0].source);
+    assert_eq!(first[0], first_view_config(&s, &cs[0]).roi);
+}
+
+#[test]
+fn a_paused_source_gets_its_held_views_integrated_without_more_views() {
+    // A publisher with a credit window smaller than `region_views` (or a slow trainer)
+    // sends two views and waits for them to be processed: the session is made from the
+    // two after `REGION_WAIT`, not when more views (or the end) come.
+    let s = scene();
+    let cs = cams(&s, 3);
+    let started = std::sync::Arc::new(AtomicBool::new(false));
+    struct Started(std::sync::Arc<AtomicBool>);
+    impl Sink for Started {
+        fn mesh_need(&self) -> pipeline::MeshNeed {
+            pipeline::MeshNeed::Nothing
+        }
+        fn on_step(&mut self, _: &pipeline::Step) -> anygs2mesh::Result<()> {
+            self.0.store(true, std::sync::atomic::Ordering::SeqCst);
+            Ok(())
+        }
+    }
+    let flag = started.clone();
+    let waited = std::sync::Arc::new(std::sync::Mutex::new(None));
+    let w = waited.clone();
+    let stop = AtomicBool::new(false);
+    let config = PipelineConfig { adjust: Box::new(|c| c.depth = anygs2mesh::depth::DepthMode::Consistent(Default::default())), ..Default::default() };
+    let mut sinks: Vec<Box<dyn Sink>> = vec![Box::new(Started(started.clone()))];
+    let (_, report) = pipeline::run(
+        move |tx, _| {
+            tx.send(Input::Scene { scene: s, sequence: 0 }).ok();
+            for (i, c) in cs[..2].iter().enumerate() {
+                tx.send(Input::View(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None })).ok();
+            }
+            let t = std::time::Instant::now();
+            while !flag.load(std::sync::atomic::Ordering::SeqCst) && t.elapsed().as_secs_f64() < 20.0 {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            *w.lock().unwrap() = Some(t.elapsed());
+            tx.send(Input::View(ViewFrame { sequence: 2, camera: cs[2].clone(), priors: None })).ok();
+            Ok(())
+        },
+        config,
+        &mut sinks,
+        &stop,
+    )
+    .unwrap();
+    let waited = waited.lock().unwrap().expect("the source ran");
+    assert!(started.load(std::sync::atomic::Ordering::SeqCst));
+    assert!(waited < pipeline::REGION_WAIT + std::time::Duration::from_secs(5), "the held views waited {waited:?} for more views");
+    assert!(waited >= pipeline::REGION_WAIT.mul_f64(0.9), "decided after {waited:?}, before the wait");
+    assert_eq!(report.views_integrated, 3);
 }
 
 #[test]
@@ -640,7 +747,7 @@ fn a_killed_server_is_detected_by_its_publisher_and_its_log_replays_what_it_proc
     res.unwrap();
     let k = report.views_integrated as usize;
     assert!(k >= 3, "{k} views in the log");
-    let mut batch = Reconstructor::new(live_config(&s, &cs[0])).unwrap();
+    let mut batch = Reconstructor::new(live_config(&s, &cs[..k])).unwrap();
     batch.set_scene(s.clone());
     for (i, c) in cs.iter().take(k).enumerate() {
         batch.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();

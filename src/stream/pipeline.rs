@@ -109,6 +109,13 @@ pub struct PipelineReport {
     pub record_error: Option<String>,
 }
 
+/// Views a live session waits for before it chooses its region ([`PipelineConfig::region_views`]).
+pub const REGION_VIEWS: usize = crate::transport::ipc::WINDOW as usize;
+/// How long a held view waits for the next before the region is chosen without it.
+pub const REGION_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
+// Views held at a publisher's end of stream are processed before `serve` stops waiting.
+const _: () = assert!(REGION_WAIT.as_millis() < crate::transport::ipc::END_WAIT.as_millis());
+
 /// Pipeline settings.
 pub struct PipelineConfig {
     /// Fusion settings, or `None` to derive them from the first scene.
@@ -116,7 +123,7 @@ pub struct PipelineConfig {
     /// Applied to a derived configuration (CLI overrides).
     pub adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
     /// How a derived configuration chooses its region of interest and background (from
-    /// the first view: see [`SessionConfig::for_first_view`]).
+    /// the first views: see [`SessionConfig::for_live_views`]).
     pub bounds: super::BoundsPolicy,
     pub render: RenderSettings,
     /// Where the priors stage renders (`--device`; the session's own device is in its
@@ -124,6 +131,13 @@ pub struct PipelineConfig {
     pub device: crate::gpu::ComputeDevice,
     /// Views held while no scene has arrived (beyond that they are rejected).
     pub hold_views: usize,
+    /// Views a derived configuration waits for before it chooses its region of interest
+    /// ([`SessionConfig::for_live_views`]: where their axes converge, not what the first
+    /// view happens to see behind the object); 1 decides at the first view. A view is
+    /// held at most [`REGION_WAIT`] for the next: a slow or stalled source is decided
+    /// with what came. The default, [`REGION_VIEWS`], equals the iceoryx2 publishers'
+    /// credit window, so a live publisher never waits on views held here.
+    pub region_views: usize,
     /// Write-ahead log of every received scene and view.
     pub record: Option<Recorder>,
     /// When a changed region goes out before the end; `None`: [`DeltaTolerance::for_voxel`]
@@ -147,6 +161,7 @@ impl Default for PipelineConfig {
             render: RenderSettings::default(),
             device: Default::default(),
             hold_views: 64,
+            region_views: REGION_VIEWS,
             record: None,
             delta_tolerance: None,
             delta_resend_after: None,
@@ -180,8 +195,20 @@ pub fn run(
     let (tx_out, rx_out) = bounded::<std::result::Result<FusedStep, (u64, String)>>(2);
     let want_mesh = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Whole);
     let want_delta = sinks.iter().any(|s| s.mesh_need() == MeshNeed::Delta);
-    let PipelineConfig { session, adjust, bounds, render: rs, device, hold_views, record, delta_tolerance, delta_resend_after, delta_topology, processed } =
-        config;
+    let PipelineConfig {
+        session,
+        adjust,
+        bounds,
+        render: rs,
+        device,
+        hold_views,
+        region_views,
+        record,
+        delta_tolerance,
+        delta_resend_after,
+        delta_topology,
+        processed,
+    } = config;
     // The renderer is opened here, so a missing GPU fails the run before any thread starts.
     let renderer = crate::gpu::SceneRenderer::new(device)?;
     let done = |n: &Option<Arc<std::sync::atomic::AtomicU64>>| {
@@ -193,7 +220,7 @@ pub fn run(
     std::thread::scope(|sc| {
         let src = sc.spawn(move || source(tx_in, stop));
         let pri = sc.spawn(move || priors_stage(rx_in, tx_fuse, renderer, rs, hold_views, record));
-        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, session, adjust, bounds, wants));
+        let fus = sc.spawn(move || fusion_stage(rx_fuse, tx_out, FusionSetup { config: session, adjust, bounds, region_views }, wants));
         // Sinks on this thread.
         let mut report = PipelineReport::default();
         let mut sink_err = None;
@@ -353,19 +380,11 @@ struct Wants {
     delta: Option<(Option<DeltaTolerance>, Option<u64>, Option<f32>)>,
 }
 
-fn fusion_stage(
-    rx: Receiver<Fused>,
-    tx: Sender<std::result::Result<FusedStep, (u64, String)>>,
-    mut config: Option<SessionConfig>,
-    adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
-    bounds: super::BoundsPolicy,
-    wants: Wants,
-) -> Result<FusionOutcome> {
-    let mut session: Option<Reconstructor> = None;
-    let mut tracker: Option<DeltaTracker> = None;
-    let mut pending_scene: Option<Arc<GaussianScene>> = None;
-    let new_tracker = |c: &SessionConfig| {
-        wants.delta.map(|(t, k, topology)| {
+impl Wants {
+    /// The delta tracker for a session of `c` (when some sink reads deltas): the
+    /// tolerance given, or the one of its voxel size.
+    fn new_tracker(&self, c: &SessionConfig) -> Option<DeltaTracker> {
+        self.delta.map(|(t, k, topology)| {
             let mut t = t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
             if let Some(k) = k {
                 t.resend_after = k.max(1);
@@ -375,62 +394,152 @@ fn fusion_stage(
             }
             DeltaTracker::new(t)
         })
-    };
-    for item in rx.iter() {
-        match item {
-            Fused::Scene(s) => {
-                // The volume is made at the first view (its camera says where to look);
-                // until then the newest scene waits.
-                if let Some(sess) = session.as_mut() {
-                    if sess.config().scene_update == super::SceneUpdate::Reset && sess.views() > 0 {
-                        sess.reset_volume()?;
-                        // Every published region must be compared (and removed if empty).
-                        if let Some(t) = tracker.as_mut() {
-                            t.invalidate_all();
-                        }
-                    }
-                    // The priors stage renders from the scene; the network also needs it
-                    // (its 3-D tokens), so only then does the session keep a copy.
-                    if matches!(sess.config().depth, crate::depth::DepthMode::Model(_)) {
-                        sess.set_scene((*s).clone());
-                    }
+    }
+}
+
+/// How the fusion stage gets its session: a configuration given up front, or one derived
+/// from the first views (`bounds`, then `adjust`), chosen once `region_views` are held.
+struct FusionSetup {
+    config: Option<SessionConfig>,
+    adjust: Box<dyn Fn(&mut SessionConfig) + Send>,
+    bounds: super::BoundsPolicy,
+    region_views: usize,
+}
+
+/// The fusion stage's state between inputs.
+struct FusionState {
+    setup: FusionSetup,
+    wants: Wants,
+    session: Option<Reconstructor>,
+    tracker: Option<DeltaTracker>,
+    /// The newest scene (the volume is made at the first views, which say where to look).
+    scene: Option<Arc<GaussianScene>>,
+    /// Views that arrived before the session exists, in order.
+    held: Vec<(ViewFrame, f64)>,
+    /// The error that ended the session (the block budget), if one did.
+    failed: Option<Error>,
+}
+
+impl FusionState {
+    /// Whether the session still waits for views to choose its region.
+    fn waiting(&self) -> bool {
+        self.session.is_none() && !self.held.is_empty()
+    }
+
+    /// Whether the views held are enough to make the session (a given configuration
+    /// needs one).
+    fn enough_held(&self) -> bool {
+        let wanted = if self.setup.config.is_some() { 1 } else { self.setup.region_views.max(1) };
+        self.session.is_some() || self.held.len() >= wanted
+    }
+
+    /// Makes the session if there is none (from the held views, when the configuration
+    /// is derived) and integrates the held views in order. `Ok(false)`: stop (the
+    /// consumer is gone, or the session failed: `failed` says why); `Err`: the session
+    /// could not be made.
+    fn start(&mut self, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>) -> Result<bool> {
+        if self.held.is_empty() {
+            return Ok(true);
+        }
+        if self.session.is_none() {
+            let c = match self.setup.config.take() {
+                Some(c) => c,
+                None => {
+                    let views: Vec<(&Camera, Option<&RenderOutput>)> = self.held.iter().map(|(v, _)| (&v.camera, v.priors.as_ref())).collect();
+                    let mut c = SessionConfig::for_live_views(self.scene.as_deref(), &views, &self.setup.bounds).expect("views are held");
+                    (self.setup.adjust)(&mut c);
+                    c
                 }
-                pending_scene = Some(s);
+            };
+            c.validate()?;
+            tracing::info!("{}", super::describe_settings(&c));
+            self.tracker = self.wants.new_tracker(&c);
+            let mut sess = Reconstructor::new(c)?;
+            if let Some(s) = self.scene.as_ref()
+                && matches!(sess.config().depth, crate::depth::DepthMode::Model(_))
+            {
+                sess.set_scene((**s).clone());
             }
-            Fused::View(v, render_ms) => {
-                if session.is_none() {
-                    let c = match config.take() {
-                        Some(c) => c,
-                        None => {
-                            let mut c = SessionConfig::for_first_view(pending_scene.as_deref(), &v.camera, v.priors.as_ref(), &bounds);
-                            adjust(&mut c);
-                            c
-                        }
-                    };
-                    c.validate()?;
-                    tracing::info!("{}", super::describe_settings(&c));
-                    tracker = new_tracker(&c);
-                    let mut sess = Reconstructor::new(c)?;
-                    if let Some(s) = pending_scene.as_ref()
-                        && matches!(sess.config().depth, crate::depth::DepthMode::Model(_))
-                    {
-                        sess.set_scene((**s).clone());
-                    }
-                    session = Some(sess);
+            self.session = Some(sess);
+        }
+        let sess = self.session.as_mut().expect("made above");
+        for (v, render_ms) in self.held.drain(..) {
+            match push(sess, self.tracker.as_mut(), v, render_ms, tx, self.wants.mesh) {
+                Ok(true) => {}
+                Ok(false) => return Ok(false),
+                Err(e) => {
+                    self.failed = Some(e);
+                    return Ok(false);
                 }
-                let sess = session.as_mut().expect("created above");
-                match push(sess, tracker.as_mut(), v, render_ms, &tx, wants.mesh) {
-                    Ok(true) => {}
-                    Ok(false) => break,
-                    Err(e) => return Ok((session, tracker, Some(e))),
-                }
-            }
-            Fused::Rejected(seq, r) => {
-                let _ = tx.send(Err((seq, r)));
             }
         }
+        Ok(true)
     }
-    Ok((session, tracker, None))
+
+    /// A new scene: the views held from before it are integrated first, as they came;
+    /// then a `Reset` session clears its volume, and a network session takes the scene.
+    fn on_scene(&mut self, s: Arc<GaussianScene>, tx: &Sender<std::result::Result<FusedStep, (u64, String)>>) -> Result<bool> {
+        if !self.start(tx)? {
+            return Ok(false);
+        }
+        if let Some(sess) = self.session.as_mut() {
+            if sess.config().scene_update == super::SceneUpdate::Reset && sess.views() > 0 {
+                sess.reset_volume()?;
+                // Every published region must be compared (and removed if empty).
+                if let Some(t) = self.tracker.as_mut() {
+                    t.invalidate_all();
+                }
+            }
+            // The priors stage renders from the scene; the network also needs it (its
+            // 3-D tokens), so only then does the session keep a copy.
+            if matches!(sess.config().depth, crate::depth::DepthMode::Model(_)) {
+                sess.set_scene((*s).clone());
+            }
+        }
+        self.scene = Some(s);
+        Ok(true)
+    }
+
+    fn outcome(self) -> FusionOutcome {
+        (self.session, self.tracker, self.failed)
+    }
+}
+
+fn fusion_stage(rx: Receiver<Fused>, tx: Sender<std::result::Result<FusedStep, (u64, String)>>, setup: FusionSetup, wants: Wants) -> Result<FusionOutcome> {
+    let mut st = FusionState { setup, wants, session: None, tracker: None, scene: None, held: Vec::new(), failed: None };
+    loop {
+        let item = if st.waiting() {
+            match rx.recv_timeout(REGION_WAIT) {
+                Ok(item) => Some(item),
+                Err(crossbeam::channel::RecvTimeoutError::Timeout) => None,
+                Err(crossbeam::channel::RecvTimeoutError::Disconnected) => break,
+            }
+        } else {
+            match rx.recv() {
+                Ok(item) => Some(item),
+                Err(_) => break,
+            }
+        };
+        let go_on = match item {
+            // The source paused with views held: the region is chosen from what came.
+            None => st.start(&tx)?,
+            Some(Fused::Scene(s)) => st.on_scene(s, &tx)?,
+            Some(Fused::View(v, render_ms)) => {
+                st.held.push((v, render_ms));
+                !st.enough_held() || st.start(&tx)?
+            }
+            Some(Fused::Rejected(seq, r)) => {
+                let _ = tx.send(Err((seq, r)));
+                true
+            }
+        };
+        if !go_on {
+            return Ok(st.outcome());
+        }
+    }
+    // The stream ended with views still held (fewer than the region waits for).
+    st.start(&tx)?;
+    Ok(st.outcome())
 }
 
 /// Integrates one view and hands the step on. `Ok(false)` when the consumer is gone;

@@ -9,6 +9,11 @@
 //! low-resolution render, the central eighth of each image side); if they face outward (a
 //! room scanned from inside) or see nothing there, the Gaussians' 1 %-trimmed bounds. The voxel is `extent / 512` of the region, and
 //! [`Background`] says what the grid does outside it.
+//!
+//! A live stream knows only the views that came: it holds its first few and chooses the
+//! same way from their own priors ([`RegionOfInterest::from_views`]); when they cannot
+//! place a meeting point, the first view's central surfaces decide
+//! ([`RegionOfInterest::from_view`]) and the region grows with later views.
 
 use crate::camera::{AxesFocus, Camera, optical_axes_focus};
 use crate::fusion::GridSpace;
@@ -60,7 +65,8 @@ pub enum RoiSource {
     /// The cameras: where their axes meet, and the surface points seen at the image
     /// centres that set the radius.
     Cameras { focus: Vec3, cameras: usize, points: usize },
-    /// The first view of a live stream (the only camera known when the volume is made).
+    /// The first view of a live stream (when its first views cannot place where their
+    /// axes meet, or it decides from one).
     FirstView { camera: String, points: usize },
     /// The Gaussians' trimmed bounds, and why the cameras were not used.
     Gaussians { reason: String },
@@ -85,6 +91,9 @@ const MIN_POINTS: usize = 64;
 /// Renders for the region use at most this many cameras, at most this many pixels a side.
 const MAX_CAMERAS: usize = 32;
 const MAX_SIDE: u32 = 96;
+/// Live views place their axes' meeting point only when their centres spread over at
+/// least this fraction of the viewing distance ([`RegionOfInterest::from_views`]).
+pub const MIN_BASELINE: f32 = 0.1;
 
 impl RegionOfInterest {
     /// Longest side (scene units).
@@ -178,14 +187,56 @@ impl RegionOfInterest {
             .flat_map_iter(|cam| {
                 let small = downsized(cam);
                 let r = render(scene, &small, settings);
-                // A centre ray that hits nothing before the focus has passed the object
-                // (a gap, the silhouette): what it hits behind is background.
-                let focus_depth = cam.to_camera(focus.point).z;
-                central_surface_points(&small, &r.depth_median, &r.mask, 8).into_iter().filter(move |p| cam.to_camera(*p).z <= 1.1 * focus_depth)
+                points_before_focus(&small, &r.depth_median, &r.mask, focus.point, 8)
             })
             .collect();
+        Self::around_focus(&focus, &points)
+    }
+
+    /// The region of a live stream's first views, from their own priors (no scene
+    /// needed): as [`RegionOfInterest::from_cameras`] chooses it for a batch, the cube
+    /// centred where the views' optical axes converge whose radius covers the median-depth
+    /// surfaces they see around their image centres, the background past the focus
+    /// ignored: the central half of each side (at most [`MAX_SIDE`] / 2 samples a side),
+    /// where a batch reads the central eighth of many more cameras (the centres of a few
+    /// views see too little of an elongated object). Each view is
+    /// `(camera, median depth, mask)`, `H x W` maps. `Err` says why not: fewer than two
+    /// views, axes that do not meet in front of the cameras, or cameras too close
+    /// together to place the point they meet at (their centres must spread over at least
+    /// [`MIN_BASELINE`] of the viewing distance: about 6 degrees of parallax), or too few
+    /// surface points.
+    pub fn from_views(views: &[(&Camera, &[f32], &[bool])]) -> Result<Self, String> {
+        if views.len() < 2 {
+            return Err(format!("{} view: no convergence point", views.len()));
+        }
+        let focus = optical_axes_focus(views.iter().map(|v| v.0)).ok_or("no cameras")?;
+        if !focus.converges() {
+            return Err(outward_reason(&focus));
+        }
+        let spread = camera_spread(views.iter().map(|v| v.0.centre()));
+        if !(spread >= MIN_BASELINE * focus.median_distance) {
+            return Err(format!(
+                "the first {} cameras stand within {:.4} of each other, too close for where their axes meet ({:.4} away) to be placed",
+                views.len(),
+                spread,
+                focus.median_distance
+            ));
+        }
+        let points: Vec<Vec3> = views
+            .iter()
+            .flat_map(|(cam, depth, mask)| {
+                let stride = (cam.width.max(cam.height) / MAX_SIDE).max(1) as usize;
+                points_before_focus(cam, depth, mask, focus.point, 2).into_iter().step_by(stride * stride)
+            })
+            .collect();
+        Self::around_focus(&focus, &points)
+    }
+
+    /// The cube centred on `focus` whose max-norm radius covers `points`
+    /// ([`robust_radius`]); `Err` when too few points remain.
+    fn around_focus(focus: &AxesFocus, points: &[Vec3]) -> Result<Self, String> {
         let radius =
-            robust_radius(&points, focus.point).ok_or_else(|| format!("the cameras see only {} surface points at their image centres", points.len()))?;
+            robust_radius(points, focus.point).ok_or_else(|| format!("the cameras see only {} surface points at their image centres", points.len()))?;
         Ok(RegionOfInterest {
             lo: focus.point - Vec3::splat(radius),
             hi: focus.point + Vec3::splat(radius),
@@ -228,6 +279,21 @@ fn downsized(camera: &Camera) -> Camera {
     let s = (MAX_SIDE as f32 / camera.width.max(camera.height) as f32).min(1.0);
     let (w, h) = (((camera.width as f32 * s).round() as u32).max(1), ((camera.height as f32 * s).round() as u32).max(1));
     camera.resized(w, h)
+}
+
+/// The surface points of the central `1 / fraction` of each side ([`central_surface_points`])
+/// no farther from the camera than 1.1 times `focus`: a centre ray that hits nothing before the focus has
+/// passed the object (a gap, the silhouette), and what it hits behind is background.
+fn points_before_focus(camera: &Camera, depth: &[f32], mask: &[bool], focus: Vec3, fraction: usize) -> Vec<Vec3> {
+    let focus_depth = camera.to_camera(focus).z;
+    let mut points = central_surface_points(camera, depth, mask, fraction);
+    points.retain(|p| camera.to_camera(*p).z <= 1.1 * focus_depth);
+    points
+}
+
+/// The largest distance between two of `centres` (scene units).
+fn camera_spread(centres: impl Iterator<Item = Vec3> + Clone) -> f32 {
+    centres.clone().flat_map(|a| centres.clone().map(move |b| (a - b).length())).fold(0.0, f32::max)
 }
 
 /// World points of the valid depths in the central `1 / fraction` of each image side
@@ -329,6 +395,71 @@ mod tests {
         assert!(parse_bounds("0,0,x..1,1,1").unwrap_err().contains("'x'"));
         assert!(parse_bounds("0,0,0..1,-1,1").unwrap_err().contains("below"));
         assert!(parse_bounds("0,0,0..1,inf,1").unwrap_err().contains("finite"));
+    }
+
+    /// Median depth and mask of `camera` looking at a sphere of radius `r` at the origin
+    /// inside a spherical room of radius `room` (its inside wall).
+    fn sphere_in_room(camera: &Camera, r: f32, room: f32) -> (Vec<f32>, Vec<bool>) {
+        let c = camera.centre();
+        let mut depth = Vec::new();
+        for y in 0..camera.height {
+            for x in 0..camera.width {
+                // Rays with z = 1 in the camera frame: the hit's parameter is its depth.
+                let dir = camera.to_world(camera.ray_cam(x as f32 + 0.5, y as f32 + 0.5)) - c;
+                let (a, b) = (dir.length_squared(), 2.0 * dir.dot(c));
+                let hit = |radius: f32, near: bool| {
+                    let disc = b * b - 4.0 * a * (c.length_squared() - radius * radius);
+                    (disc >= 0.0).then(|| (-b + if near { -disc.sqrt() } else { disc.sqrt() }) / (2.0 * a)).filter(|t| *t > 0.0)
+                };
+                depth.push(hit(r, true).or_else(|| hit(room, false)).unwrap_or(0.0));
+            }
+        }
+        let mask = depth.iter().map(|d| *d > 0.0).collect();
+        (depth, mask)
+    }
+
+    #[test]
+    fn live_views_take_the_region_where_their_axes_meet_not_the_room_behind() {
+        use crate::camera::{OrbitSpec, orbit_cameras};
+        // Cameras framing a 2-unit box look at a sphere of radius 0.3 in a room of radius
+        // 3: their image centres see the sphere and the wall around it.
+        let cams = orbit_cameras(Vec3::splat(-1.0), Vec3::splat(1.0), &OrbitSpec { count: 16, width: 64, height: 48, ..Default::default() });
+        let maps: Vec<(Vec<f32>, Vec<bool>)> = cams.iter().map(|c| sphere_in_room(c, 0.3, 3.0)).collect();
+        let views: Vec<(&Camera, &[f32], &[bool])> = cams.iter().zip(&maps).map(|(c, (d, m))| (c, d.as_slice(), m.as_slice())).collect();
+        let roi = RegionOfInterest::from_views(&views[..4]).unwrap();
+        assert!(matches!(roi.source, RoiSource::Cameras { cameras: 4, .. }), "{:?}", roi.source);
+        assert!(roi.centre().length() < 0.02, "{roi:?}");
+        // The sphere's radius + 10 %, as a batch of cameras sizes it.
+        assert!((roi.extent() - 2.0 * 1.1 * 0.3).abs() < 0.05, "extent {}", roi.extent());
+        // The first view alone spans the wall it sees behind the sphere.
+        let first = RegionOfInterest::from_view(&cams[0], &maps[0].0, &maps[0].1).unwrap();
+        assert!(first.extent() > 3.0 * roi.extent(), "the first view's region {} is no larger: the test shows nothing", first.extent());
+        // What cannot place a meeting point is refused, saying why.
+        assert!(RegionOfInterest::from_views(&views[..1]).unwrap_err().contains("1 view"));
+        let near: Vec<Camera> = (0..4)
+            .map(|i| {
+                let mut c = cams[0].clone();
+                c.translation += Vec3::new(0.001 * i as f32, 0.0, 0.0);
+                c
+            })
+            .collect();
+        let close: Vec<(&Camera, &[f32], &[bool])> = near.iter().map(|c| (c, maps[0].0.as_slice(), maps[0].1.as_slice())).collect();
+        let e = RegionOfInterest::from_views(&close).unwrap_err();
+        assert!(e.contains("too close") || e.contains("outward"), "{e}");
+        // Cameras at the centre looking out (a room scanned from inside) do not converge.
+        let out: Vec<Camera> = cams[..4]
+            .iter()
+            .map(|c| {
+                let mut o = c.clone();
+                // The same orientation, moved to where it faces away from the origin.
+                let forward = (o.rotation.transpose() * Vec3::Z).normalize();
+                let centre = 0.5 * forward;
+                o.translation = -(o.rotation * centre);
+                o
+            })
+            .collect();
+        let outward: Vec<(&Camera, &[f32], &[bool])> = out.iter().map(|c| (c, maps[0].0.as_slice(), maps[0].1.as_slice())).collect();
+        assert!(RegionOfInterest::from_views(&outward).unwrap_err().contains("outward"));
     }
 
     #[test]

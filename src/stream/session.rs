@@ -184,8 +184,8 @@ impl SessionConfig {
         }
     }
 
-    /// Settings for a live stream, made when its first view arrives (the only camera
-    /// known then): the region given or from the Gaussians when `policy` says so, else
+    /// Settings for a live stream from its first view alone (`region_views` 1, or first
+    /// views whose axes do not converge: [`SessionConfig::for_live_views`]): the region given or from the Gaussians when `policy` says so, else
     /// from that view's priors ([`RegionOfInterest::from_view`]), else the Gaussians,
     /// else the view's depth range. A region from the first view or its depth range
     /// grows with later views ([`RegionGrowth::FromViews`]); nothing integrated is
@@ -219,6 +219,37 @@ impl SessionConfig {
 }
 
 impl SessionConfig {
+    /// Settings for a live stream, made from its first views (held until
+    /// [`crate::stream::pipeline::PipelineConfig::region_views`] have arrived): with no
+    /// region given and none asked of the Gaussians, the region is where these views'
+    /// optical axes converge, sized by what they see there ([`RegionOfInterest::from_views`],
+    /// as a batch of known cameras chooses it: the object, not the room behind it), and it
+    /// stays fixed as in a batch run. When they do not converge (one view, a room scanned
+    /// from inside, cameras too close together) it is [`SessionConfig::for_first_view`] of
+    /// the first. Each view is its camera and its priors, if it has them.
+    pub fn for_live_views(scene: Option<&GaussianScene>, views: &[(&Camera, Option<&RenderOutput>)], policy: &BoundsPolicy) -> Option<Self> {
+        let (first, first_priors) = *views.first()?;
+        let asks_views = policy.given.is_none() && !(policy.from == BoundsFrom::Gaussians && scene.is_some());
+        let with_priors: Vec<(&Camera, &[f32], &[bool])> =
+            views.iter().filter_map(|(c, p)| p.map(|p| (*c, p.depth_median.as_slice(), p.mask.as_slice()))).collect();
+        if asks_views && with_priors.len() >= 2 {
+            match RegionOfInterest::from_views(&with_priors) {
+                Ok(roi) => {
+                    let cameras: Vec<Camera> = views.iter().map(|(c, _)| (*c).clone()).collect();
+                    let mut c = Self::for_region(roi, policy.background, scene, &cameras);
+                    if policy.background == Background::Drop {
+                        // Later cameras may stand farther away: the crop box bounds what is
+                        // integrated, not a depth limit from the first cameras.
+                        c.tsdf.depth_max = f32::INFINITY;
+                    }
+                    return Some(c);
+                }
+                Err(why) => tracing::info!("the region of interest comes from the first view: {why}"),
+            }
+        }
+        Some(Self::for_first_view(scene, first, first_priors, policy))
+    }
+
     /// Sets the voxel size (scene units) and with it the default truncation (4 voxels) and
     /// the false-surface jump rule (1.5 truncations), as [`TsdfConfig::for_extent`] and
     /// [`MeshSettings::for_truncation`] derive them.

@@ -60,6 +60,9 @@ pub const KEYFRAME_EVERY: u64 = 16;
 /// flow control on `N/progress`: iceoryx2 0.10 drops samples silently when a lossless
 /// publisher outruns its subscriber by more than the subscriber's buffer).
 pub const WINDOW: u64 = 4;
+/// After a publisher's end of stream, `serve` waits at most this long without progress
+/// for the views it took to be processed before it acknowledges the end.
+pub const END_WAIT: Duration = Duration::from_secs(5);
 /// Payloads above this are rejected.
 pub const MAX_PAYLOAD: u64 = 1 << 30;
 
@@ -636,7 +639,7 @@ pub fn serve(base: &str, tx: crossbeam::channel::Sender<Input>, stop: &AtomicBoo
         if ended && !any {
             let mut last_n = done(taken);
             let mut since = std::time::Instant::now();
-            while done(taken) < taken && since.elapsed() < Duration::from_secs(5) && !stop.load(Ordering::SeqCst) {
+            while done(taken) < taken && since.elapsed() < END_WAIT && !stop.load(Ordering::SeqCst) {
                 std::thread::sleep(Duration::from_millis(2));
                 report(taken, &mut reported);
                 if done(taken) != last_n {
