@@ -194,6 +194,8 @@ fn errors_are_clear_and_fail_the_command() {
     for (args, needle) in [
         (vec!["serve", "-o", "/tmp/never.ply", "--idle-timeout", "-1"], "-1 s: expected 0..=604800 seconds"),
         (vec!["serve", "-o", "/tmp/never.ply", "--idle-timeout", "nan"], "NaN s"),
+        (vec!["serve", "-o", "/tmp/never.ply", "--region-views", "0"], "--region-views"),
+        (vec!["replay", not_mcap.to_str().unwrap(), "-o", "/tmp/never.ply", "--region-views", "65"], "--region-views"),
         (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--wait", "1e30"], "expected 0..=604800 seconds"),
         (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--rate", "-1"], "-1 views/s"),
         (vec!["publish", scene.to_str().unwrap(), "--orbit", "2", "--rate", "nan"], "NaN views/s"),

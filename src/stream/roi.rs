@@ -197,7 +197,7 @@ impl RegionOfInterest {
     /// needed): as [`RegionOfInterest::from_cameras`] chooses it for a batch, the cube
     /// centred where the views' optical axes converge whose radius covers the median-depth
     /// surfaces they see around their image centres, the background past the focus
-    /// ignored: the central half of each side (at most [`MAX_SIDE`] / 2 samples a side),
+    /// ignored: the central half of each side (subsampled to about 50 samples a side),
     /// where a batch reads the central eighth of many more cameras (the centres of a few
     /// views see too little of an elongated object). Each view is
     /// `(camera, median depth, mask)`, `H x W` maps. `Err` says why not: fewer than two
