@@ -213,6 +213,11 @@ fn a_live_session_takes_its_region_where_its_first_views_converge() {
     assert!((cfg.roi.extent() / batch.extent() - 1.0).abs() < 0.25, "extent {} vs all cameras' {}", cfg.roi.extent(), batch.extent());
     assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::Fixed);
     assert!(matches!(cfg.tsdf.space, GridSpace::Contracted { .. }));
+    // The voxel: extent / 512, but no finer than half a pixel of the views at the centre.
+    let pixel = anygs2mesh::stream::pixel_footprint(&cap.cameras[..4], cfg.roi.centre()).unwrap();
+    let want = (cfg.roi.extent() / 512.0).max(anygs2mesh::stream::LIVE_VOXEL_PER_PIXEL * pixel);
+    assert!((cfg.tsdf.voxel_size - want).abs() < 1e-7 && (cfg.tsdf.truncation - 4.0 * want).abs() < 1e-6, "{:?}, pixel {pixel}", cfg.tsdf);
+    assert!(want > cfg.roi.extent() / 512.0, "192x192 views resolve less than extent / 512: the floor is not tested");
     // Views without priors (a stream that sends none) and a single view decide from the first.
     let one = SessionConfig::for_live_views(Some(&cap.with_background), &views[..1], &BoundsPolicy::default()).unwrap();
     assert!(matches!(one.roi.source, RoiSource::FirstView { .. }), "{:?}", one.roi.source);

@@ -13,8 +13,8 @@ pub mod sources;
 pub use agreement::{Agreement, FreeSpaceRule, SplatKind};
 pub use roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 pub use session::{
-    GROWTH_TRIGGER, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, ViewFrame,
-    describe_settings,
+    GROWTH_TRIGGER, LIVE_VOXEL_PER_PIXEL, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport,
+    ViewFrame, describe_settings, pixel_footprint,
 };
 
 use crate::scene::GaussianScene;

@@ -218,13 +218,38 @@ impl SessionConfig {
     }
 }
 
+/// A live region's voxel is at least this many of the views' pixel footprints at its
+/// centre ([`SessionConfig::for_live_views`]).
+pub const LIVE_VOXEL_PER_PIXEL: f32 = 0.5;
+
+/// The median over `cameras` of the size one pixel covers at `point` (its depth over the
+/// focal length, scene units); `None` when no camera has it in front.
+pub fn pixel_footprint(cameras: &[Camera], point: Vec3) -> Option<f32> {
+    let mut f: Vec<f32> = cameras
+        .iter()
+        .filter_map(|c| {
+            let z = c.to_camera(point).z;
+            (z > 0.0 && c.fx > 0.0 && c.fy > 0.0).then(|| z / c.fx.max(c.fy))
+        })
+        .filter(|f| f.is_finite())
+        .collect();
+    if f.is_empty() {
+        return None;
+    }
+    let k = f.len() / 2;
+    Some(*f.select_nth_unstable_by(k, f32::total_cmp).1)
+}
+
 impl SessionConfig {
     /// Settings for a live stream, made from its first views (held until
     /// [`crate::stream::pipeline::PipelineConfig::region_views`] have arrived): with no
     /// region given and none asked of the Gaussians, the region is where these views'
     /// optical axes converge, sized by what they see there ([`RegionOfInterest::from_views`],
     /// as a batch of known cameras chooses it: the object, not the room behind it), and it
-    /// stays fixed as in a batch run. When they do not converge (one view, a room scanned
+    /// stays fixed as in a batch run. Its voxel is the region's extent / 512 but no finer
+    /// than [`LIVE_VOXEL_PER_PIXEL`] of the views' pixel footprint at the region's centre
+    /// ([`pixel_footprint`]): finer than the views resolve, fitting noise and floaters
+    /// become surface. When they do not converge (one view, a room scanned
     /// from inside, cameras too close together) it is [`SessionConfig::for_first_view`] of
     /// the first. Each view is its camera and its priors, if it has them.
     pub fn for_live_views(scene: Option<&GaussianScene>, views: &[(&Camera, Option<&RenderOutput>)], policy: &BoundsPolicy) -> Option<Self> {
@@ -236,7 +261,14 @@ impl SessionConfig {
             match RegionOfInterest::from_views(&with_priors) {
                 Ok(roi) => {
                     let cameras: Vec<Camera> = views.iter().map(|(c, _)| (*c).clone()).collect();
+                    let footprint = pixel_footprint(&cameras, roi.centre());
                     let mut c = Self::for_region(roi, policy.background, scene, &cameras);
+                    // No finer than the views resolve: half a pixel at the region's centre.
+                    if let Some(f) = footprint
+                        && LIVE_VOXEL_PER_PIXEL * f > c.tsdf.voxel_size
+                    {
+                        c.set_voxel_size(LIVE_VOXEL_PER_PIXEL * f);
+                    }
                     if policy.background == Background::Drop {
                         // Later cameras may stand farther away: the crop box bounds what is
                         // integrated, not a depth limit from the first cameras.
@@ -892,6 +924,25 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
             (FreeSpaceRule::Band, _) | (FreeSpaceRule::Auto, SplatKind::Surface) => "",
         }
     )
+}
+
+#[cfg(test)]
+mod footprint_tests {
+    use super::pixel_footprint;
+    use crate::camera::Camera;
+    use glam::{Mat3, Vec3};
+
+    #[test]
+    fn a_pixel_covers_depth_over_focal_length_and_points_behind_count_for_nothing() {
+        // Looking down +z from z = -2 (identity rotation), fx = fy = 100.
+        let cam = |z: f32, f: f32| Camera::from_cam_to_world("c".into(), 64, 64, [f, f, 32.0, 32.0], Mat3::IDENTITY, Vec3::new(0.0, 0.0, z));
+        assert!((pixel_footprint(&[cam(-2.0, 100.0)], Vec3::ZERO).unwrap() - 0.02).abs() < 1e-6);
+        // The median of three: 0.01, 0.02, 0.04.
+        let f = pixel_footprint(&[cam(-1.0, 100.0), cam(-2.0, 100.0), cam(-2.0, 50.0)], Vec3::ZERO).unwrap();
+        assert!((f - 0.02).abs() < 1e-6, "{f}");
+        assert_eq!(pixel_footprint(&[cam(2.0, 100.0)], Vec3::ZERO), None);
+        assert_eq!(pixel_footprint(&[], Vec3::ZERO), None);
+    }
 }
 
 #[cfg(test)]
