@@ -705,8 +705,7 @@ fn session_config(f: &FusionArgs, scene: &GaussianScene, cams: &[Camera]) -> Res
     check_fusion_args(f)?;
     let policy = bounds_policy(f);
     let render = render_settings(f.gaussian_depth);
-    let roi = anygs2mesh::stream::RegionOfInterest::choose(scene, cams, &policy, &render);
-    let mut cfg = SessionConfig::for_region(roi, policy.background, Some(scene), cams);
+    let mut cfg = SessionConfig::for_cameras(scene, cams, &policy, &render);
     apply_overrides(f, &mut cfg);
     Ok(cfg)
 }
@@ -1213,14 +1212,12 @@ fn run_demo(out: PathBuf, recording: PathBuf, depth: DepthArg, weights: Option<P
         report_json: false,
     };
     // The region of interest from all the recording's cameras (as `mesh` chooses it: the
-    // object they look at, not the room around it), a coarser grid than the default
-    // (extent/256) and nothing integrated outside the region keep the per-view meshes in
-    // the .rrd small.
+    // object they look at, not the room around it) with `mesh`'s voxel rule, and nothing
+    // integrated outside the region (which keeps the per-view meshes in the .rrd small).
     let bounds = anygs2mesh::stream::BoundsPolicy { from: anygs2mesh::stream::BoundsFrom::Auto, given: None, background: anygs2mesh::stream::Background::Drop };
     let adjust = move |c: &mut SessionConfig| {
         c.depth = depth_mode(depth, weights.as_deref(), model_device(device), Default::default(), Default::default(), KV_VIEWS);
         c.device = device;
-        c.scale_voxel(2.0);
     };
     let session = anygs2mesh::stream::sources::recording_config(&recording, &bounds, &Default::default()).map(|mut c| {
         adjust(&mut c);

@@ -102,3 +102,58 @@ fn a_rendering_oriented_splat_is_fused_with_carving_and_meshed_from_weight_one_a
         }
     }
 }
+
+/// Streams `cams` through a session of `scene` with `cfg`; the voxel after each view and
+/// the final mesh.
+fn voxels_and_mesh(scene: &GaussianScene, cams: &[Camera], cfg: SessionConfig) -> (Vec<f32>, Mesh) {
+    let mut s = Reconstructor::new(cfg).unwrap();
+    s.set_scene(scene.clone());
+    let voxels = cams
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap_or_else(|e| panic!("view {i}: {e}"));
+            s.config().tsdf.voxel_size
+        })
+        .collect();
+    (voxels, s.mesh())
+}
+
+#[test]
+fn a_rendering_oriented_splat_is_rebuilt_at_half_the_views_pixel_as_if_it_had_been_known_from_the_start() {
+    let scene = in_fog(&object(), 6000);
+    let cams = cameras(&scene);
+    let cfg = SessionConfig::for_scene(&scene, &cams);
+    let fine = cfg.tsdf.voxel_size;
+    // 128x128 views of a unit object resolve less than its region's extent / 512.
+    let coarse = cfg.rendering_voxel.expect("a coarser voxel is planned");
+    assert!(coarse > 1.5 * fine, "{coarse} vs {fine}");
+    let (voxels, mesh) = voxels_and_mesh(&scene, &cams, cfg.clone());
+    let n = DECIDE_AFTER as usize;
+    assert!(voxels[..n - 1].iter().all(|&v| v == fine), "{voxels:?}");
+    assert!(voxels[n - 1..].iter().all(|&v| v == coarse), "{voxels:?}");
+    // The same splat given as rendering-oriented (`--splat rendering`): that voxel, and
+    // carving, from the first view. The rebuilt volume integrated the first 16 views
+    // again at that voxel with carving, so the two end with the same mesh.
+    let given = SessionConfig { splat: anygs2mesh::stream::SplatKind::Rendering, ..cfg };
+    let (given_voxels, given_mesh) = voxels_and_mesh(&scene, &cams, given);
+    assert!(given_voxels.iter().all(|&v| v == coarse), "{given_voxels:?}");
+    assert!(!mesh.triangles.is_empty());
+    assert_eq!(mesh.positions, given_mesh.positions);
+    assert_eq!(mesh.triangles, given_mesh.triangles);
+}
+
+#[test]
+fn a_surface_like_splat_keeps_the_finer_voxel() {
+    let scene = object();
+    let cams = cameras(&scene);
+    let cfg = SessionConfig::for_scene(&scene, &cams);
+    let fine = cfg.tsdf.voxel_size;
+    assert!(cfg.rendering_voxel.is_some_and(|v| v > fine), "{:?} vs {fine}: the test shows nothing", cfg.rendering_voxel);
+    let (voxels, _) = voxels_and_mesh(&scene, &cams, cfg.clone());
+    assert!(voxels.iter().all(|&v| v == fine), "{voxels:?}");
+    // An explicit voxel (`--voxel-size`) is final.
+    let mut explicit = cfg;
+    explicit.set_voxel_size(fine);
+    assert_eq!(explicit.rendering_voxel, None);
+}

@@ -200,6 +200,40 @@ fn a_live_session_takes_its_region_from_the_first_view() {
 }
 
 #[test]
+fn a_batch_region_from_the_cameras_plans_half_their_pixel_for_a_rendering_oriented_splat() {
+    let cap = capture();
+    let policy = BoundsPolicy::default();
+    let render = RenderSettings::default();
+    let cfg = SessionConfig::for_cameras(&cap.with_background, &cap.cameras, &policy, &render);
+    assert!(matches!(cfg.roi.source, RoiSource::Cameras { cameras: 32, .. }), "{:?}", cfg.roi.source);
+    // The voxel: extent / 512; half a pixel of the cameras at the centre once the splat
+    // is found rendering-oriented (the session's part: tests/agreement.rs).
+    let pixel = anygs2mesh::stream::pixel_footprint(&cap.cameras, cfg.roi.centre()).unwrap();
+    let want = anygs2mesh::stream::VOXEL_PER_PIXEL * pixel;
+    assert!(want > cfg.roi.extent() / 512.0, "192x192 views resolve less than extent / 512: the floor is not tested");
+    assert!((cfg.tsdf.voxel_size - cfg.roi.extent() / 512.0).abs() < 1e-7, "{:?}", cfg.tsdf);
+    assert!(cfg.rendering_voxel.is_some_and(|v| (v - want).abs() < 1e-7), "{:?}, pixel {pixel}", cfg.rendering_voxel);
+    // Given as rendering-oriented (`--splat rendering`), the session takes it at once,
+    // with its truncation and the mesher's false-surface rule.
+    let given = anygs2mesh::stream::SessionConfig { splat: anygs2mesh::stream::SplatKind::Rendering, ..cfg.clone() };
+    let s = Reconstructor::new(given).unwrap();
+    let t = s.config().tsdf;
+    assert!((t.voxel_size - want).abs() < 1e-7 && (t.truncation - 4.0 * want).abs() < 1e-6, "{t:?}");
+    let rule = anygs2mesh::fusion::MeshSettings::for_truncation(t.truncation).max_crossing_jump;
+    assert_eq!(s.config().mesh.max_crossing_jump, rule);
+    // `for_scene` is the default policy.
+    let default = SessionConfig::for_scene(&cap.with_background, &cap.cameras);
+    assert_eq!((default.tsdf.voxel_size, default.roi.lo, default.roi.hi), (cfg.tsdf.voxel_size, cfg.roi.lo, cfg.roi.hi));
+    // A region given (`--bounds`) or from the Gaussians plans nothing: the cameras' pixel
+    // says nothing about a box they were not chosen for.
+    let given = BoundsPolicy { given: Some((cfg.roi.lo, cfg.roi.hi)), ..policy };
+    let g = SessionConfig::for_cameras(&cap.with_background, &cap.cameras, &given, &render);
+    assert!((g.tsdf.voxel_size - cfg.roi.extent() / 512.0).abs() < 1e-7 && g.rendering_voxel.is_none(), "{:?}", g.rendering_voxel);
+    let gaussians = SessionConfig::for_cameras(&cap.with_background, &cap.cameras, &BoundsPolicy { from: BoundsFrom::Gaussians, ..policy }, &render);
+    assert!(gaussians.rendering_voxel.is_none());
+}
+
+#[test]
 fn a_live_session_takes_its_region_where_its_first_views_converge() {
     // What the stream holds before it makes the volume: its first four views.
     let cap = capture();
@@ -213,10 +247,12 @@ fn a_live_session_takes_its_region_where_its_first_views_converge() {
     assert!((cfg.roi.extent() / batch.extent() - 1.0).abs() < 0.25, "extent {} vs all cameras' {}", cfg.roi.extent(), batch.extent());
     assert_eq!(cfg.region_growth, anygs2mesh::stream::RegionGrowth::Fixed);
     assert!(matches!(cfg.tsdf.space, GridSpace::Contracted { .. }));
-    // The voxel: extent / 512, but no finer than half a pixel of the views at the centre.
+    // The voxel: extent / 512; half a pixel of the views at the centre once the splat is
+    // found rendering-oriented.
     let pixel = anygs2mesh::stream::pixel_footprint(&cap.cameras[..4], cfg.roi.centre()).unwrap();
-    let want = (cfg.roi.extent() / 512.0).max(anygs2mesh::stream::LIVE_VOXEL_PER_PIXEL * pixel);
-    assert!((cfg.tsdf.voxel_size - want).abs() < 1e-7 && (cfg.tsdf.truncation - 4.0 * want).abs() < 1e-6, "{:?}, pixel {pixel}", cfg.tsdf);
+    let want = anygs2mesh::stream::VOXEL_PER_PIXEL * pixel;
+    assert!((cfg.tsdf.voxel_size - cfg.roi.extent() / 512.0).abs() < 1e-7 && (cfg.tsdf.truncation - 4.0 * cfg.tsdf.voxel_size).abs() < 1e-6, "{:?}", cfg.tsdf);
+    assert!(cfg.rendering_voxel.is_some_and(|v| (v - want).abs() < 1e-7), "{:?}, pixel {pixel}", cfg.rendering_voxel);
     assert!(want > cfg.roi.extent() / 512.0, "192x192 views resolve less than extent / 512: the floor is not tested");
     // Views without priors (a stream that sends none) and a single view decide from the first.
     let one = SessionConfig::for_live_views(Some(&cap.with_background), &views[..1], &BoundsPolicy::default()).unwrap();

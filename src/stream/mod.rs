@@ -6,6 +6,7 @@
 
 pub mod agreement;
 pub mod pipeline;
+pub mod resolution;
 pub mod roi;
 mod session;
 pub mod sources;
@@ -13,7 +14,7 @@ pub mod sources;
 pub use agreement::{Agreement, FreeSpaceRule, SplatKind};
 pub use roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
 pub use session::{
-    GROWTH_TRIGGER, LIVE_VOXEL_PER_PIXEL, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport,
+    GROWTH_TRIGGER, MAX_GROWTH, MinWeight, Reconstructor, RegionGrowth, Remeshed, SceneUpdate, SessionConfig, StageTimings, StepReport, VOXEL_PER_PIXEL,
     ViewFrame, describe_settings, pixel_footprint,
 };
 

@@ -6,9 +6,11 @@
 //! the region comes from the cameras: if their optical axes converge
 //! ([`AxesFocus::converges`]), it is the cube around the point they converge on whose
 //! radius covers the surfaces they see at their image centres (median depth of a
-//! low-resolution render, the central eighth of each image side); if they face outward (a
-//! room scanned from inside) or see nothing there, the Gaussians' 1 %-trimmed bounds. The voxel is `extent / 512` of the region, and
-//! [`Background`] says what the grid does outside it.
+//! low-resolution render, the central half of each image side); if they face outward (a
+//! room scanned from inside) or see nothing there, the Gaussians' 1 %-trimmed bounds. The
+//! voxel is `extent / 512` of the region, half the cameras' pixel there on a
+//! rendering-oriented splat ([`crate::stream::resolution`]), and [`Background`] says what
+//! the grid does outside it.
 //!
 //! A live stream knows only the views that came: it holds its first few and chooses the
 //! same way from their own priors ([`RegionOfInterest::from_views`]); when they cannot
@@ -91,6 +93,11 @@ const MIN_POINTS: usize = 64;
 /// Renders for the region use at most this many cameras, at most this many pixels a side.
 const MAX_CAMERAS: usize = 32;
 const MAX_SIDE: u32 = 96;
+/// The region's radius is read from the central `1 / CENTRAL_FRACTION` of each image
+/// side (the half): the centres alone of an elongated object, or of one seen from a few
+/// views, cover too little of it (measured on the training fitted scenes, README "The
+/// region of interest").
+const CENTRAL_FRACTION: usize = 2;
 /// Live views place their axes' meeting point only when their centres spread over at
 /// least this fraction of the viewing distance ([`RegionOfInterest::from_views`]).
 pub const MIN_BASELINE: f32 = 0.1;
@@ -168,7 +175,7 @@ impl RegionOfInterest {
     /// The cube centred where the optical axes converge whose radius (max-norm) covers
     /// the median-depth surfaces the cameras see at their image centres: the 95th
     /// percentile of those points' distances, + 10 % (at most 32 cameras, rendered at most
-    /// 96 px a side, the central eighth of each side). Points farther from the camera than
+    /// 96 px a side, the central half of each side). Points farther from the camera than
     /// the focus (+10 %) are background seen past the object and are ignored, as are
     /// points beyond 4 median distances. With `need_convergence`, cameras
     /// whose axes do not meet in front of them are refused. `Err` says why the cameras
@@ -187,7 +194,7 @@ impl RegionOfInterest {
             .flat_map_iter(|cam| {
                 let small = downsized(cam);
                 let r = render(scene, &small, settings);
-                points_before_focus(&small, &r.depth_median, &r.mask, focus.point, 8)
+                points_before_focus(&small, &r.depth_median, &r.mask, focus.point, CENTRAL_FRACTION)
             })
             .collect();
         Self::around_focus(&focus, &points)
@@ -197,9 +204,8 @@ impl RegionOfInterest {
     /// needed): as [`RegionOfInterest::from_cameras`] chooses it for a batch, the cube
     /// centred where the views' optical axes converge whose radius covers the median-depth
     /// surfaces they see around their image centres, the background past the focus
-    /// ignored: the central half of each side (subsampled to about 50 samples a side),
-    /// where a batch reads the central eighth of many more cameras (the centres of a few
-    /// views see too little of an elongated object). Each view is
+    /// ignored: the central half of each side, subsampled to about 50 samples a side (a
+    /// batch renders its cameras at 96 px a side). Each view is
     /// `(camera, median depth, mask)`, `H x W` maps. `Err` says why not: fewer than two
     /// views, axes that do not meet in front of the cameras, or cameras too close
     /// together to place the point they meet at (their centres must spread over at least
@@ -226,7 +232,7 @@ impl RegionOfInterest {
             .iter()
             .flat_map(|(cam, depth, mask)| {
                 let stride = (cam.width.max(cam.height) / MAX_SIDE).max(1) as usize;
-                points_before_focus(cam, depth, mask, focus.point, 2).into_iter().step_by(stride * stride)
+                points_before_focus(cam, depth, mask, focus.point, CENTRAL_FRACTION).into_iter().step_by(stride * stride)
             })
             .collect();
         Self::around_focus(&focus, &points)

@@ -3,7 +3,8 @@
 //! goes through [`Reconstructor::push_view`].
 
 use super::agreement::{Agreement, AgreementMeter, FreeSpaceRule, SplatKind};
-use super::roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest};
+use super::resolution::PendingVoxel;
+use super::roi::{Background, BoundsFrom, BoundsPolicy, RegionOfInterest, RoiSource};
 use crate::camera::Camera;
 use crate::depth::DepthMode;
 use crate::error::{Error, Result};
@@ -106,6 +107,12 @@ pub struct SessionConfig {
     pub free_space: FreeSpaceRule,
     /// Whether the splat's kind, which the automatic settings follow, is measured or given.
     pub splat: SplatKind,
+    /// The coarser voxel (scene units) the volume moves to once the splat is found
+    /// rendering-oriented ([`super::resolution`]); `None`: `tsdf.voxel_size` stays. Set for
+    /// a region from the cameras whose views resolve less than `tsdf.voxel_size`
+    /// ([`SessionConfig::plan_rendering_voxel`]); an explicit voxel
+    /// ([`SessionConfig::set_voxel_size`]) clears it.
+    pub rendering_voxel: Option<f32>,
 }
 
 /// Whether a session's region of interest follows the views.
@@ -135,17 +142,36 @@ impl SessionConfig {
     /// [`Reconstructor::new`] does, so a caller can reject a configuration before it
     /// describes or uses it; the error names the flag and the value.
     pub fn validate(&self) -> Result<()> {
+        if let Some(v) = self.rendering_voxel
+            && !(v.is_finite() && v > 0.0)
+        {
+            return Err(Error::Config(format!("the voxel for a rendering-oriented splat must be positive and finite, got {v}")));
+        }
         self.tsdf.validate()?;
         self.min_weight.validate(self.tsdf.max_weight)
     }
 
-    /// Defaults for a batch of known cameras: the region of interest where they look
-    /// ([`RegionOfInterest::choose`] with the default policy) and a contracted
-    /// background; see [`SessionConfig::for_region`].
+    /// Defaults for a batch of known cameras: [`SessionConfig::for_cameras`] with the
+    /// default policy (the region where they look, a contracted background) and the
+    /// default render settings.
     pub fn for_scene(scene: &GaussianScene, cameras: &[Camera]) -> Self {
-        let policy = BoundsPolicy::default();
-        let roi = RegionOfInterest::choose(scene, cameras, &policy, &RenderSettings::default());
-        Self::for_region(roi, policy.background, Some(scene), cameras)
+        Self::for_cameras(scene, cameras, &BoundsPolicy::default(), &RenderSettings::default())
+    }
+
+    /// Settings for a batch of known cameras under `policy`: the region of interest
+    /// ([`RegionOfInterest::choose`]) and [`SessionConfig::for_region`]'s settings for it;
+    /// a region that came from the cameras is meshed no finer than [`VOXEL_PER_PIXEL`] of
+    /// their pixel footprint at its centre once the splat is found rendering-oriented
+    /// ([`SessionConfig::plan_rendering_voxel`]), as a live stream's region from its first
+    /// views is. `render` is what the region's low-resolution renders use.
+    pub fn for_cameras(scene: &GaussianScene, cameras: &[Camera], policy: &BoundsPolicy, render: &RenderSettings) -> Self {
+        let roi = RegionOfInterest::choose(scene, cameras, policy, render);
+        let from_cameras = matches!(roi.source, RoiSource::Cameras { .. });
+        let mut c = Self::for_region(roi, policy.background, Some(scene), cameras);
+        if from_cameras {
+            c.plan_rendering_voxel(cameras);
+        }
+        c
     }
 
     /// Settings for region `roi`: voxel = its extent / 512, truncation 4 voxels, the
@@ -181,6 +207,7 @@ impl SessionConfig {
             region_growth: RegionGrowth::Fixed,
             free_space: Default::default(),
             splat: Default::default(),
+            rendering_voxel: None,
         }
     }
 
@@ -218,9 +245,11 @@ impl SessionConfig {
     }
 }
 
-/// A live region's voxel is at least this many of the views' pixel footprints at its
-/// centre ([`SessionConfig::for_live_views`]).
-pub const LIVE_VOXEL_PER_PIXEL: f32 = 0.5;
+/// A region from the cameras, on a rendering-oriented splat, has a voxel of at least this
+/// many of their pixel footprints at its centre ([`SessionConfig::plan_rendering_voxel`]):
+/// a batch's region ([`SessionConfig::for_cameras`]) and a live stream's from its first
+/// views ([`SessionConfig::for_live_views`]).
+pub const VOXEL_PER_PIXEL: f32 = 0.5;
 
 /// The median over `cameras` of the size one pixel covers at `point` (its depth over the
 /// focal length, scene units); `None` when no camera has it in front.
@@ -246,10 +275,8 @@ impl SessionConfig {
     /// region given and none asked of the Gaussians, the region is where these views'
     /// optical axes converge, sized by what they see there ([`RegionOfInterest::from_views`],
     /// as a batch of known cameras chooses it: the object, not the room behind it), and it
-    /// stays fixed as in a batch run. Its voxel is the region's extent / 512 but no finer
-    /// than [`LIVE_VOXEL_PER_PIXEL`] of the views' pixel footprint at the region's centre
-    /// ([`pixel_footprint`]): finer than the views resolve, fitting noise and floaters
-    /// become surface. When they do not converge (one view, a room scanned
+    /// stays fixed as in a batch run, meshed on a rendering-oriented splat no finer than
+    /// the views resolve ([`SessionConfig::plan_rendering_voxel`]). When they do not converge (one view, a room scanned
     /// from inside, cameras too close together) it is [`SessionConfig::for_first_view`] of
     /// the first. Each view is its camera and its priors, if it has them.
     pub fn for_live_views(scene: Option<&GaussianScene>, views: &[(&Camera, Option<&RenderOutput>)], policy: &BoundsPolicy) -> Option<Self> {
@@ -261,14 +288,8 @@ impl SessionConfig {
             match RegionOfInterest::from_views(&with_priors) {
                 Ok(roi) => {
                     let cameras: Vec<Camera> = views.iter().map(|(c, _)| (*c).clone()).collect();
-                    let footprint = pixel_footprint(&cameras, roi.centre());
                     let mut c = Self::for_region(roi, policy.background, scene, &cameras);
-                    // No finer than the views resolve: half a pixel at the region's centre.
-                    if let Some(f) = footprint
-                        && LIVE_VOXEL_PER_PIXEL * f > c.tsdf.voxel_size
-                    {
-                        c.set_voxel_size(LIVE_VOXEL_PER_PIXEL * f);
-                    }
+                    c.plan_rendering_voxel(&cameras);
                     if policy.background == Background::Drop {
                         // Later cameras may stand farther away: the crop box bounds what is
                         // integrated, not a depth limit from the first cameras.
@@ -282,10 +303,23 @@ impl SessionConfig {
         Some(Self::for_first_view(scene, first, first_priors, policy))
     }
 
+    /// Plans [`SessionConfig::rendering_voxel`]: [`VOXEL_PER_PIXEL`] of `cameras`' pixel
+    /// footprint at the region's centre ([`pixel_footprint`]) when that is coarser than
+    /// the voxel. On a rendering-oriented splat a voxel finer than the views resolve turns
+    /// fitting noise and floaters into surface; on a surface splat it pays (measured on
+    /// the training fitted scenes and the mesh-to-splat bunny: README, "The region of
+    /// interest"), so the session takes it only on that verdict ([`super::resolution`]).
+    /// A voxel already coarser, or no camera facing the centre, plans nothing.
+    pub fn plan_rendering_voxel(&mut self, cameras: &[Camera]) {
+        self.rendering_voxel = pixel_footprint(cameras, self.roi.centre()).map(|f| VOXEL_PER_PIXEL * f).filter(|&v| v > self.tsdf.voxel_size);
+    }
+
     /// Sets the voxel size (scene units) and with it the default truncation (4 voxels) and
     /// the false-surface jump rule (1.5 truncations), as [`TsdfConfig::for_extent`] and
-    /// [`MeshSettings::for_truncation`] derive them.
+    /// [`MeshSettings::for_truncation`] derive them. The voxel is final: no
+    /// [`SessionConfig::rendering_voxel`] is left.
     pub fn set_voxel_size(&mut self, voxel: f32) {
+        self.rendering_voxel = None;
         self.tsdf.voxel_size = voxel;
         self.set_truncation(4.0 * voxel);
     }
@@ -299,6 +333,7 @@ impl SessionConfig {
     /// Scales voxel size, truncation and jump rule together (a coarser or finer volume
     /// with the same shape of signed-distance band).
     pub fn scale_voxel(&mut self, factor: f32) {
+        self.rendering_voxel = self.rendering_voxel.map(|v| v * factor);
         self.tsdf.voxel_size *= factor;
         self.set_truncation(self.tsdf.truncation * factor);
     }
@@ -382,6 +417,9 @@ pub struct Reconstructor {
     seen: Option<(Vec3, Vec3)>,
     first_half_side: f32,
     growth_stopped: bool,
+    /// The coarser voxel of a rendering-oriented verdict still to come, and the views
+    /// fused until it comes ([`super::resolution`]).
+    pending_voxel: Option<PendingVoxel>,
 }
 
 /// Which block meshes changed since the previous view (what a mesh delta must look at).
@@ -414,6 +452,16 @@ impl Reconstructor {
     /// A session with no scene yet.
     pub fn new(mut config: SessionConfig) -> Result<Self> {
         config.validate()?;
+        // A coarser voxel for a rendering-oriented splat: taken now when the splat is given
+        // as one, dropped when given as a surface, else kept for the verdict.
+        let pending_voxel = match (config.rendering_voxel.take(), config.splat) {
+            (Some(v), SplatKind::Rendering) => {
+                config.set_voxel_size(v);
+                None
+            }
+            (Some(v), SplatKind::Detect) => Some(PendingVoxel::new(v)),
+            _ => None,
+        };
         // Updates that only raise weights above every threshold this session meshes with
         // leave the blocks clean (re-meshing them would give the same triangles).
         config.tsdf.mesh_weight_bound = config.min_weight.bound(config.tsdf.max_weight);
@@ -470,6 +518,8 @@ impl Reconstructor {
             DepthMode::Model(m) if m.fuse.depth == crate::model::FusedDepth::RefinedOneSided => Some(crate::depth::two_sided::TwoSidedTest::new()),
             _ => None,
         };
+        // Gated fusion's two volumes are not rebuilt: its voxel stays.
+        let pending_voxel = pending_voxel.filter(|_| gated.is_none());
         let renderer = crate::gpu::SceneRenderer::new(config.device)?;
         let integrator = crate::gpu::VolumeIntegrator::new(config.device)?;
         Ok(Reconstructor {
@@ -492,6 +542,7 @@ impl Reconstructor {
             seen: None,
             first_half_side,
             growth_stopped: false,
+            pending_voxel,
         })
     }
 
@@ -531,6 +582,10 @@ impl Reconstructor {
         }
         if let Some(g) = self.gated.as_mut() {
             g.clear();
+        }
+        // (A voxel already settled stays; one still pending waits for the new verdict.)
+        if let Some(p) = self.pending_voxel.as_mut() {
+            p.clear();
         }
         Ok(())
     }
@@ -694,7 +749,9 @@ impl Reconstructor {
             _ => (self.integrator.integrate(&mut self.tsdf, &frame.camera, &depth, weight.as_deref(), Some(&priors.rgb), free_space)?, depth),
         };
         let depth_pixels = depth.iter().filter(|&&d| d > 0.0).count();
-        let t3 = Instant::now();
+        if let Some(p) = self.pending_voxel.as_mut() {
+            p.keep(&frame.camera, &depth, weight.as_deref(), &priors.rgb);
+        }
         self.last_depth = depth;
         self.views += 1;
         // Only a view that was integrated counts towards the verdict (on error above
@@ -719,9 +776,11 @@ impl Reconstructor {
                 );
             }
         }
+        let rebuilt = self.settle_voxel();
+        let t3 = Instant::now();
         let w = self.config.min_weight.after(self.views, self.config.tsdf.max_weight, self.verdict());
-        if w != self.config.mesh.min_weight {
-            // The threshold changed: every block's mesh may change.
+        if w != self.config.mesh.min_weight || rebuilt {
+            // The threshold or the volume changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
             self.mesher = self.integrator.mesh_all(&mut self.tsdf, &self.config.mesh);
             self.remeshed = Remeshed::All;
@@ -746,6 +805,50 @@ impl Reconstructor {
             measured_agreement: self.agreement.verdict(),
             network_ran: matches!(self.config.depth, DepthMode::Model(_)) && !retired,
         })
+    }
+
+    /// Settles a pending coarser voxel ([`super::resolution`]) by the verdict after this
+    /// view: on a rendering-oriented one the volume is rebuilt at that voxel from the
+    /// views kept so far (true: it was replaced; on an error, a warning, and the volume
+    /// stays as it was at its voxel); a surface-like one, or none after
+    /// [`super::agreement::DECIDE_AFTER`] views, keeps the voxel.
+    fn settle_voxel(&mut self) -> bool {
+        let Some(pending) = self.pending_voxel.take() else { return false };
+        match self.verdict() {
+            Agreement::Low => {}
+            Agreement::High => return false,
+            Agreement::Undecided if self.views >= super::agreement::DECIDE_AFTER => return false,
+            Agreement::Undecided => {
+                self.pending_voxel = Some(pending);
+                return false;
+            }
+        }
+        let old = self.config.tsdf.voxel_size;
+        let mut coarser = self.config.clone();
+        coarser.set_voxel_size(pending.voxel);
+        // The old volume complete on the CPU first: if the rebuild fails it stays.
+        let rebuilt = self
+            .integrator
+            .download(&mut self.tsdf)
+            .and_then(|()| pending.rebuild(coarser.tsdf, &mut self.integrator, self.config.free_space.resolve(Agreement::Low)));
+        match rebuilt {
+            Ok(tsdf) => {
+                self.tsdf = tsdf;
+                self.config.tsdf = coarser.tsdf;
+                self.config.mesh.max_crossing_jump = coarser.mesh.max_crossing_jump;
+                tracing::info!(
+                    "a rendering-oriented splat: the volume is rebuilt at voxel {:.5} (was {old:.5}, finer than the views resolve) from the {} views so far",
+                    pending.voxel,
+                    pending.len()
+                );
+                true
+            }
+            Err(e) => {
+                self.integrator.forget();
+                tracing::warn!("the volume stays at voxel {old:.5} (a rendering-oriented splat would be meshed at {:.5}): {e}", pending.voxel);
+                false
+            }
+        }
     }
 
     /// [`RegionGrowth::FromViews`]: adds what this view sees near its image centre to the
@@ -903,11 +1006,16 @@ pub fn describe_settings(cfg: &SessionConfig) -> String {
         crate::fusion::GridSpace::Cropped { .. } => "dropped (nothing outside the region is integrated)",
     };
     format!(
-        "{}\n{}\nbackground {background}; voxel {:.5}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
+        "{}\n{}\nbackground {background}; voxel {:.5}{}, truncation {:.5}, depth range {:.3}..{:.3}, max weight {}, min mesh weight {:?}, \
          block budget {} ({:.0} MiB){}",
         cfg.roi.describe(),
         cfg.depth.describe(),
         t.voxel_size,
+        match (cfg.rendering_voxel, cfg.splat) {
+            (Some(v), SplatKind::Detect) => format!(" ({v:.5}, half the views' pixel, if the splat is found rendering-oriented)"),
+            (Some(v), SplatKind::Rendering) => format!(" (then {v:.5}, half the views' pixel: a rendering-oriented splat, as given)"),
+            _ => String::new(),
+        },
         t.truncation,
         t.depth_min,
         t.depth_max,

@@ -66,6 +66,5 @@ pub fn recording_config(path: &std::path::Path, policy: &super::BoundsPolicy, re
     if cameras.is_empty() {
         return None;
     }
-    let roi = super::RegionOfInterest::choose(&scene, &cameras, policy, render);
-    Some(super::SessionConfig::for_region(roi, policy.background, Some(&scene), &cameras))
+    Some(super::SessionConfig::for_cameras(&scene, &cameras, policy, render))
 }
