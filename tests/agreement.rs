@@ -6,43 +6,16 @@
 //! crosses one half depends on the ray, and the previous views do not agree. From then on
 //! that session is fused with carving and meshed from weight 1.5.
 
+mod common;
+
 use anygs2mesh::camera::{Camera, OrbitSpec, orbit_cameras};
 use anygs2mesh::fusion::Mesh;
 use anygs2mesh::scene::GaussianScene;
 use anygs2mesh::stream::agreement::DECIDE_AFTER;
 use anygs2mesh::stream::{Agreement, FreeSpaceRule, Reconstructor, SessionConfig, StepReport, ViewFrame};
-use glam::{Quat, Vec3};
 
 fn object() -> GaussianScene {
     anygs2mesh::synth::sample_scene().splats(&anygs2mesh::synth::SplatParams { count: 20_000, ..Default::default() })
-}
-
-/// `object` with `n` faint isotropic Gaussians (opacity 0.12, sigma 4 % of its extent)
-/// spread uniformly through its bounds, grey (SH DC only). Deterministic.
-fn in_fog(object: &GaussianScene, n: usize) -> GaussianScene {
-    let (lo, hi) = object.robust_bounds(0.005);
-    let extent = (hi - lo).max_element();
-    let k = object.sh_coeffs();
-    let mut fog = GaussianScene { sh_degree: object.sh_degree, ..Default::default() };
-    let mut state = 0x9e37_79b9_7f4a_7c15u64;
-    let mut unit = move || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32
-    };
-    for _ in 0..n {
-        let t = Vec3::new(unit(), unit(), unit());
-        fog.means.push(lo + (hi - lo) * t);
-        fog.scales.push(Vec3::splat(0.04 * extent));
-        fog.rotations.push(Quat::IDENTITY);
-        fog.opacities.push(0.12);
-        fog.sh.push([0.3, 0.3, 0.3]);
-        fog.sh.extend(std::iter::repeat_n([0.0; 3], k - 1));
-    }
-    let mut s = object.clone();
-    s.append(&fog).unwrap();
-    s
 }
 
 fn cameras(scene: &GaussianScene) -> Vec<Camera> {
@@ -81,7 +54,7 @@ fn a_surface_like_splat_keeps_the_band_and_meshes_as_before() {
 
 #[test]
 fn a_rendering_oriented_splat_is_fused_with_carving_and_meshed_from_weight_one_and_a_half() {
-    let scene = in_fog(&object(), 6000);
+    let scene = common::in_fog(&object(), 6000);
     let cams = cameras(&scene);
     let (auto, _, min_weight) = run(&scene, &cams, FreeSpaceRule::Auto);
     let (band, _, band_min_weight) = run(&scene, &cams, FreeSpaceRule::Band);
@@ -121,7 +94,7 @@ fn voxels_and_mesh(scene: &GaussianScene, cams: &[Camera], cfg: SessionConfig) -
 
 #[test]
 fn a_rendering_oriented_splat_is_rebuilt_at_half_the_views_pixel_as_if_it_had_been_known_from_the_start() {
-    let scene = in_fog(&object(), 6000);
+    let scene = common::in_fog(&object(), 6000);
     let cams = cameras(&scene);
     let cfg = SessionConfig::for_scene(&scene, &cams);
     let fine = cfg.tsdf.voxel_size;

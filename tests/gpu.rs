@@ -383,6 +383,38 @@ fn a_session_on_wgpu_meshes_like_one_on_the_cpu() {
 }
 
 #[test]
+fn a_rendering_oriented_splat_is_rebuilt_at_its_coarser_voxel_on_wgpu_as_on_the_cpu() {
+    use anygs2mesh::eval::{EvalSettings, evaluate};
+    use anygs2mesh::stream::{Agreement, Reconstructor, SessionConfig, ViewFrame};
+    let _ = gpu();
+    let synth = sample_scene();
+    let scene = common::in_fog(&synth.splats(&SplatParams { count: 20_000, ..Default::default() }), 6000);
+    let (lo, hi) = bounds(&scene);
+    let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 18, width: 96, height: 96, ..Default::default() });
+    let mesh_on = |device| {
+        let mut cfg = SessionConfig::for_scene(&scene, &cams);
+        cfg.device = device;
+        let coarse = cfg.rendering_voxel.expect("96x96 views plan a coarser voxel");
+        let mut s = Reconstructor::new(cfg).unwrap();
+        s.set_scene(scene.clone());
+        for (i, c) in cams.iter().enumerate() {
+            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+        }
+        assert_eq!(s.verdict(), Agreement::Low);
+        assert_eq!(s.config().tsdf.voxel_size, coarse, "{device:?}: rebuilt at the coarser voxel");
+        s.mesh()
+    };
+    let (cpu, wgpu) = (mesh_on(anygs2mesh::gpu::ComputeDevice::Cpu), mesh_on(anygs2mesh::gpu::ComputeDevice::Wgpu));
+    let gt = synth.ground_truth(128);
+    let settings = EvalSettings { threshold: 0.01, ..Default::default() };
+    let (a, b) = (evaluate(&cpu, &gt, &settings), evaluate(&wgpu, &gt, &settings));
+    eprintln!("cpu: {} triangles, Chamfer {:.5}; wgpu: {} triangles, Chamfer {:.5}", cpu.triangles.len(), a.chamfer, wgpu.triangles.len(), b.chamfer);
+    assert!(!cpu.triangles.is_empty() && (a.chamfer - b.chamfer).abs() < 0.01 * a.chamfer, "Chamfer {} (cpu) vs {} (wgpu)", a.chamfer, b.chamfer);
+    let rel = (cpu.triangles.len() as f64 - wgpu.triangles.len() as f64).abs() / cpu.triangles.len() as f64;
+    assert!(rel < 1e-3, "triangles {} vs {}", cpu.triangles.len(), wgpu.triangles.len());
+}
+
+#[test]
 fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
     let _ = gpu();
     let dir = tempfile::tempdir().unwrap();

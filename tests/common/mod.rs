@@ -109,3 +109,32 @@ pub fn assert_close(name: &str, ours: &[f32], reference: &[f32], tol: Tolerance)
     };
     assert!(worst.is_finite() && worst <= bound, "{name}: max abs difference {worst:e} > {bound:e}");
 }
+
+/// `object` in a fog (a rendering-oriented splat: the multi-view check keeps few of its
+/// pixels, tests/agreement.rs): `n` faint isotropic Gaussians (opacity 0.12, sigma 4 % of its extent)
+/// spread uniformly through its bounds, grey (SH DC only). Deterministic.
+pub fn in_fog(object: &anygs2mesh::scene::GaussianScene, n: usize) -> anygs2mesh::scene::GaussianScene {
+    let (lo, hi) = object.robust_bounds(0.005);
+    let extent = (hi - lo).max_element();
+    let k = object.sh_coeffs();
+    let mut fog = anygs2mesh::scene::GaussianScene { sh_degree: object.sh_degree, ..Default::default() };
+    let mut state = 0x9e37_79b9_7f4a_7c15u64;
+    let mut unit = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 40) as f32 / (1u64 << 24) as f32
+    };
+    for _ in 0..n {
+        let t = glam::Vec3::new(unit(), unit(), unit());
+        fog.means.push(lo + (hi - lo) * t);
+        fog.scales.push(glam::Vec3::splat(0.04 * extent));
+        fog.rotations.push(glam::Quat::IDENTITY);
+        fog.opacities.push(0.12);
+        fog.sh.push([0.3, 0.3, 0.3]);
+        fog.sh.extend(std::iter::repeat_n([0.0; 3], k - 1));
+    }
+    let mut s = object.clone();
+    s.append(&fog).unwrap();
+    s
+}
