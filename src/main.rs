@@ -523,7 +523,9 @@ struct FusionArgs {
     /// Per-Gaussian depth model of the rasterizer.
     #[arg(long, value_enum, default_value = "plane")]
     gaussian_depth: GaussianDepthArg,
-    /// Voxel edge (scene units, inside the region of interest); default: the region's extent / 512.
+    /// Voxel edge (scene units, inside the region of interest); default: the region's extent
+    /// / 512, or, for a region from the cameras on a rendering-oriented splat, half the
+    /// views' pixel at its centre where that is coarser (the volume is rebuilt at the verdict).
     #[arg(long)]
     voxel_size: Option<f32>,
     /// Truncation distance; default: 4 voxels.
@@ -555,7 +557,7 @@ struct FusionArgs {
     #[arg(long, value_enum, default_value = "auto")]
     free_space: anygs2mesh::stream::FreeSpaceRule,
     /// What kind of splat the automatic settings (`--free-space auto`, the default
-    /// `--min-weight`) adapt to: `detect` it from the multi-view check, or take it as given:
+    /// `--min-weight` and `--voxel-size`) adapt to: `detect` it from the multi-view check, or take it as given:
     /// `surface` (mesh-to-splat disks; never adapt, the behaviour before they could) or
     /// `rendering` (a photometric fit; adapt from the first view).
     #[arg(long, value_enum, default_value = "detect")]
