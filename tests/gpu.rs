@@ -353,65 +353,64 @@ fn gpu_integration_keeps_the_volume_when_the_budget_is_exceeded() {
     assert!(e.to_string().contains(&cams[0].name), "{e}");
 }
 
+/// Streams `cams` through a default session (`SessionConfig::for_scene`) of `scene` on
+/// `device`; the session after the last view.
+fn streamed_session(scene: &GaussianScene, cams: &[Camera], device: anygs2mesh::gpu::ComputeDevice) -> anygs2mesh::stream::Reconstructor {
+    use anygs2mesh::stream::{Reconstructor, SessionConfig, ViewFrame};
+    let mut cfg = SessionConfig::for_scene(scene, cams);
+    cfg.device = device;
+    let mut s = Reconstructor::new(cfg).unwrap();
+    s.set_scene(scene.clone());
+    for (i, c) in cams.iter().enumerate() {
+        s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
+    }
+    s
+}
+
+/// The meshes of one session on the CPU and on wgpu are alike: Chamfer against `gt`
+/// within 1 %, triangle counts within 0.1 %. Returns the CPU's Chamfer.
+fn assert_meshes_alike(cpu: &anygs2mesh::fusion::Mesh, wgpu: &anygs2mesh::fusion::Mesh, gt: &anygs2mesh::fusion::Mesh) -> f64 {
+    use anygs2mesh::eval::{EvalSettings, evaluate};
+    let settings = EvalSettings { threshold: 0.01, ..Default::default() };
+    let (a, b) = (evaluate(cpu, gt, &settings), evaluate(wgpu, gt, &settings));
+    eprintln!("cpu: {} triangles, Chamfer {:.5}; wgpu: {} triangles, Chamfer {:.5}", cpu.triangles.len(), a.chamfer, wgpu.triangles.len(), b.chamfer);
+    assert!(!cpu.triangles.is_empty() && (a.chamfer - b.chamfer).abs() < 0.01 * a.chamfer, "Chamfer {} (cpu) vs {} (wgpu)", a.chamfer, b.chamfer);
+    let rel = (cpu.triangles.len() as f64 - wgpu.triangles.len() as f64).abs() / cpu.triangles.len() as f64;
+    assert!(rel < 1e-3, "triangles {} vs {}", cpu.triangles.len(), wgpu.triangles.len());
+    a.chamfer
+}
+
 #[test]
 fn a_session_on_wgpu_meshes_like_one_on_the_cpu() {
-    use anygs2mesh::eval::{EvalSettings, evaluate};
-    use anygs2mesh::stream::{Reconstructor, SessionConfig, ViewFrame};
+    use anygs2mesh::gpu::ComputeDevice;
     let _ = gpu();
     let synth = sample_scene();
     let scene = synth.splats(&SplatParams { count: 20_000, ..Default::default() });
     let (lo, hi) = bounds(&scene);
     let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 8, width: 160, height: 120, ..Default::default() });
-    let mesh_on = |device| {
-        let mut cfg = SessionConfig::for_scene(&scene, &cams);
-        cfg.device = device;
-        let mut s = Reconstructor::new(cfg).unwrap();
-        s.set_scene(scene.clone());
-        for (i, c) in cams.iter().enumerate() {
-            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
-        }
-        s.mesh()
-    };
-    let (cpu, wgpu) = (mesh_on(anygs2mesh::gpu::ComputeDevice::Cpu), mesh_on(anygs2mesh::gpu::ComputeDevice::Wgpu));
-    let gt = synth.ground_truth(128);
-    let settings = EvalSettings { threshold: 0.01, ..Default::default() };
-    let (a, b) = (evaluate(&cpu, &gt, &settings), evaluate(&wgpu, &gt, &settings));
-    eprintln!("cpu: {} triangles, Chamfer {:.5}; wgpu: {} triangles, Chamfer {:.5}", cpu.triangles.len(), a.chamfer, wgpu.triangles.len(), b.chamfer);
-    assert!(a.chamfer < 0.01 && (a.chamfer - b.chamfer).abs() < 0.01 * a.chamfer, "Chamfer {} (cpu) vs {} (wgpu)", a.chamfer, b.chamfer);
-    let rel = (cpu.triangles.len() as f64 - wgpu.triangles.len() as f64).abs() / cpu.triangles.len() as f64;
-    assert!(rel < 1e-3, "triangles {} vs {}", cpu.triangles.len(), wgpu.triangles.len());
+    let (cpu, wgpu) = (streamed_session(&scene, &cams, ComputeDevice::Cpu).mesh(), streamed_session(&scene, &cams, ComputeDevice::Wgpu).mesh());
+    let chamfer = assert_meshes_alike(&cpu, &wgpu, &synth.ground_truth(128));
+    assert!(chamfer < 0.01, "Chamfer {chamfer}");
 }
 
 #[test]
 fn a_rendering_oriented_splat_is_rebuilt_at_its_coarser_voxel_on_wgpu_as_on_the_cpu() {
-    use anygs2mesh::eval::{EvalSettings, evaluate};
-    use anygs2mesh::stream::{Agreement, Reconstructor, SessionConfig, ViewFrame};
+    use anygs2mesh::gpu::ComputeDevice;
+    use anygs2mesh::stream::{Agreement, SessionConfig};
     let _ = gpu();
     let synth = sample_scene();
     let scene = common::in_fog(&synth.splats(&SplatParams { count: 20_000, ..Default::default() }), 6000);
     let (lo, hi) = bounds(&scene);
     let cams = orbit_cameras(lo, hi, &OrbitSpec { count: 18, width: 96, height: 96, ..Default::default() });
+    let coarse = SessionConfig::for_scene(&scene, &cams).rendering_voxel.expect("96x96 views plan a coarser voxel");
     let mesh_on = |device| {
-        let mut cfg = SessionConfig::for_scene(&scene, &cams);
-        cfg.device = device;
-        let coarse = cfg.rendering_voxel.expect("96x96 views plan a coarser voxel");
-        let mut s = Reconstructor::new(cfg).unwrap();
-        s.set_scene(scene.clone());
-        for (i, c) in cams.iter().enumerate() {
-            s.push_view(ViewFrame { sequence: i as u64, camera: c.clone(), priors: None }).unwrap();
-        }
+        let s = streamed_session(&scene, &cams, device);
         assert_eq!(s.verdict(), Agreement::Low);
         assert_eq!(s.config().tsdf.voxel_size, coarse, "{device:?}: rebuilt at the coarser voxel");
         s.mesh()
     };
-    let (cpu, wgpu) = (mesh_on(anygs2mesh::gpu::ComputeDevice::Cpu), mesh_on(anygs2mesh::gpu::ComputeDevice::Wgpu));
-    let gt = synth.ground_truth(128);
-    let settings = EvalSettings { threshold: 0.01, ..Default::default() };
-    let (a, b) = (evaluate(&cpu, &gt, &settings), evaluate(&wgpu, &gt, &settings));
-    eprintln!("cpu: {} triangles, Chamfer {:.5}; wgpu: {} triangles, Chamfer {:.5}", cpu.triangles.len(), a.chamfer, wgpu.triangles.len(), b.chamfer);
-    assert!(!cpu.triangles.is_empty() && (a.chamfer - b.chamfer).abs() < 0.01 * a.chamfer, "Chamfer {} (cpu) vs {} (wgpu)", a.chamfer, b.chamfer);
-    let rel = (cpu.triangles.len() as f64 - wgpu.triangles.len() as f64).abs() / cpu.triangles.len() as f64;
-    assert!(rel < 1e-3, "triangles {} vs {}", cpu.triangles.len(), wgpu.triangles.len());
+    let (cpu, wgpu) = (mesh_on(ComputeDevice::Cpu), mesh_on(ComputeDevice::Wgpu));
+    assert_meshes_alike(&cpu, &wgpu, &synth.ground_truth(128));
 }
 
 #[test]

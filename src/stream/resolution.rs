@@ -51,13 +51,9 @@ impl PendingVoxel {
         PendingVoxel { voxel, views: Vec::new() }
     }
 
-    /// Views kept so far.
-    pub fn len(&self) -> usize {
+    /// How many views are kept so far.
+    pub fn kept(&self) -> usize {
         self.views.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.views.is_empty()
     }
 
     /// Forgets the kept views (the volume was reset).

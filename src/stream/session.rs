@@ -839,7 +839,7 @@ impl Reconstructor {
                 tracing::info!(
                     "a rendering-oriented splat: the volume is rebuilt at voxel {:.5} (was {old:.5}, finer than the views resolve) from the {} views so far",
                     pending.voxel,
-                    pending.len()
+                    pending.kept()
                 );
                 true
             }
