@@ -215,6 +215,18 @@ impl DeltaTracker {
         self.delta(mesher, candidates, sequence, DeltaKind::View, self.tolerance)
     }
 
+    /// The delta after view `sequence` when the volume moved into another grid (a
+    /// coarser voxel, a grown region): block keys now name other places, so every region
+    /// that differs in any way from what was published goes out now, none held back,
+    /// and a client's mesh equals the session's after it (as after [`DeltaTracker::flush`],
+    /// but a [`DeltaKind::View`] update: more follow).
+    pub fn update_regridded(&mut self, mesher: &IncrementalMesher, sequence: u64) -> MeshDelta {
+        let mut candidates = std::mem::take(&mut self.pending);
+        candidates.extend(self.published.keys().copied());
+        candidates.extend(mesher.block_keys().into_iter().map(RegionKey::of_block));
+        self.delta(mesher, candidates, sequence, DeltaKind::View, DeltaTolerance::EXACT)
+    }
+
     /// The final delta after view `sequence`: every region that differs in any way from
     /// what was published.
     pub fn flush(&mut self, mesher: &IncrementalMesher, sequence: u64) -> MeshDelta {
@@ -474,6 +486,32 @@ mod tests {
         let (sent, after) = sent_with(0.0);
         assert!(flushed > 8 && held * 10 <= flushed, "half the triangles tolerated: {held} sent, {flushed} left for the final update");
         assert!(sent > 8 && after * 10 <= sent, "no change tolerated: {sent} sent, {after} left");
+    }
+
+    #[test]
+    fn after_a_regrid_every_region_goes_out_at_once() {
+        let settings = MeshSettings::for_truncation(0.03);
+        let a = sphere_tsdf(0.5, glam::Vec3::ZERO);
+        let ma = IncrementalMesher::full(&a, &settings);
+        let mut tr = DeltaTracker::new(DeltaTolerance { resend_after: 6, ..DeltaTolerance::for_voxel(0.01) });
+        let mut client = RegionMeshes::default();
+        for r in tr.update(&ma, &a.block_keys(), 0).regions {
+            client.apply(r.key, r.assemble());
+        }
+        // Another surface under the same keys one view later: `update_all` holds the
+        // regions sent a view ago; after a regrid they all go out.
+        let b = sphere_tsdf(0.3, glam::Vec3::new(0.1, 0.0, 0.0));
+        let mb = IncrementalMesher::full(&b, &settings);
+        let mut held = tr.clone();
+        let d = held.update_all(&mb, 1);
+        assert!(d.regions.iter().all(|r| r.is_removal()), "only removals go out at once");
+        let d = tr.update_regridded(&mb, 1);
+        assert_eq!(d.kind, DeltaKind::View);
+        for r in d.regions {
+            client.apply(r.key, r.assemble());
+        }
+        assert_eq!(canonical_triangles(&client.assemble()), canonical_triangles(&mb.assemble()));
+        assert!(tr.flush(&mb, 1).regions.is_empty(), "nothing left for the final flush");
     }
 
     #[test]

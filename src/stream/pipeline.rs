@@ -565,6 +565,7 @@ fn push(
             let delta = tracker.map(|t| match sess.remeshed() {
                 super::Remeshed::Blocks(b) => t.update(sess.mesher(), b, seq),
                 super::Remeshed::All => t.update_all(sess.mesher(), seq),
+                super::Remeshed::Regridded => t.update_regridded(sess.mesher(), seq),
             });
             let region = sess.config().roi.clone();
             Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot, delta, region })).is_ok())

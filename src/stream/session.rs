@@ -430,6 +430,10 @@ pub enum Remeshed {
     /// The whole mesh was rebuilt or cleared (a new weight threshold, a volume reset).
     #[default]
     All,
+    /// The volume moved into another grid (rebuilt at a coarser voxel, or its region grew):
+    /// block keys now name other places, so a mesh delta must replace every region at once
+    /// ([`crate::fusion::DeltaTracker::update_regridded`]).
+    Regridded,
 }
 
 /// The centre and half side of the cube a grid space keeps at full resolution (the
@@ -783,7 +787,7 @@ impl Reconstructor {
             // The threshold or the volume changed: every block's mesh may change.
             self.config.mesh.min_weight = w;
             self.mesher = self.integrator.mesh_all(&mut self.tsdf, &self.config.mesh);
-            self.remeshed = Remeshed::All;
+            self.remeshed = if rebuilt { Remeshed::Regridded } else { Remeshed::All };
         } else {
             self.integrator.remesh(&mut self.tsdf, &mut self.mesher, &ir.dirty, &self.config.mesh);
             self.remeshed = Remeshed::Blocks(ir.dirty.clone());
@@ -915,7 +919,7 @@ impl Reconstructor {
                     source: super::roi::RoiSource::Grown { views: self.views, from },
                 };
                 self.mesher = self.integrator.mesh_all(&mut self.tsdf, &self.config.mesh);
-                self.remeshed = Remeshed::All;
+                self.remeshed = Remeshed::Regridded;
                 tracing::info!("{}", self.config.roi.describe());
                 if new_half >= cap {
                     self.growth_stopped = true;
