@@ -18,13 +18,17 @@
 //! none by view 16, drops them and the voxel stays. The kept views cost
 //! `16 x pixels x 20` bytes at most (4 for a depth, 4 for a weight, 12 for a colour) and
 //! exist only where the views resolve less than the region's extent / 512, i.e. at low
-//! resolutions: 25 MB at 320x240.
+//! resolutions: 25 MB at 320x240. Past [`MAX_KEPT_BYTES`] the session stops keeping them
+//! and its voxel stays (a log line says so).
 
 use super::agreement::DECIDE_AFTER;
 use crate::camera::Camera;
 use crate::error::Result;
 use crate::fusion::{FreeSpace, Tsdf, TsdfConfig};
 use crate::gpu::VolumeIntegrator;
+
+/// The most the kept views may take; past it the voxel stays ([`PendingVoxel::keep`]).
+pub const MAX_KEPT_BYTES: usize = 1 << 30;
 
 /// One view as it was fused: what a rebuilt volume integrates again.
 #[derive(Debug, Clone)]
@@ -44,11 +48,15 @@ pub struct PendingVoxel {
     /// The voxel (scene units) to move to on a rendering-oriented verdict.
     pub voxel: f32,
     views: Vec<FusedView>,
+    /// Bytes the kept views take.
+    bytes: usize,
+    /// A view did not fit [`MAX_KEPT_BYTES`]: no rebuild is possible.
+    overflowed: bool,
 }
 
 impl PendingVoxel {
     pub fn new(voxel: f32) -> Self {
-        PendingVoxel { voxel, views: Vec::new() }
+        PendingVoxel { voxel, views: Vec::new(), bytes: 0, overflowed: false }
     }
 
     /// How many views are kept so far.
@@ -56,17 +64,35 @@ impl PendingVoxel {
         self.views.len()
     }
 
+    /// Whether every view fused so far is kept (false once one did not fit
+    /// [`MAX_KEPT_BYTES`]: the volume can no longer be rebuilt).
+    pub fn complete(&self) -> bool {
+        !self.overflowed
+    }
+
     /// Forgets the kept views (the volume was reset).
     pub fn clear(&mut self) {
         self.views.clear();
+        self.bytes = 0;
+        self.overflowed = false;
     }
 
     /// Keeps one fused view (the verdict comes after [`DECIDE_AFTER`] views: more are
-    /// never kept).
+    /// never kept); one that would take the kept views past [`MAX_KEPT_BYTES`] drops them
+    /// all ([`PendingVoxel::complete`] is then false).
     pub fn keep(&mut self, camera: &Camera, depth: &[f32], weight: Option<&[f32]>, rgb: &[f32]) {
-        if (self.views.len() as u64) < DECIDE_AFTER {
-            self.views.push(FusedView { camera: camera.clone(), depth: depth.to_vec(), weight: weight.map(<[f32]>::to_vec), rgb: rgb.to_vec() });
+        if self.overflowed || (self.views.len() as u64) >= DECIDE_AFTER {
+            return;
         }
+        let bytes = 4 * (depth.len() + weight.map_or(0, <[f32]>::len) + rgb.len());
+        if self.bytes + bytes > MAX_KEPT_BYTES {
+            self.views = Vec::new();
+            self.bytes = 0;
+            self.overflowed = true;
+            return;
+        }
+        self.bytes += bytes;
+        self.views.push(FusedView { camera: camera.clone(), depth: depth.to_vec(), weight: weight.map(<[f32]>::to_vec), rgb: rgb.to_vec() });
     }
 
     /// A volume with configuration `config` (the old one's at [`PendingVoxel::voxel`])
@@ -82,5 +108,33 @@ impl PendingVoxel {
             integrator.integrate(&mut tsdf, &v.camera, &v.depth, v.weight.as_deref(), Some(&v.rgb), free_space)?;
         }
         Ok(tsdf)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::{Mat3, Vec3};
+
+    #[test]
+    fn views_are_kept_up_to_the_verdict_and_within_the_memory_cap() {
+        let cam = Camera::from_cam_to_world("c".into(), 4, 2, [4.0, 4.0, 2.0, 1.0], Mat3::IDENTITY, Vec3::ZERO);
+        let (depth, rgb) = (vec![1.0; 8], vec![0.5; 24]);
+        let mut p = PendingVoxel::new(0.01);
+        for _ in 0..DECIDE_AFTER + 3 {
+            p.keep(&cam, &depth, None, &rgb);
+        }
+        assert_eq!((p.kept(), p.complete()), (DECIDE_AFTER as usize, true));
+        // A view past the cap drops them all: no rebuild from some of the views.
+        let huge = vec![0.0; MAX_KEPT_BYTES / 4];
+        let mut p = PendingVoxel::new(0.01);
+        p.keep(&cam, &depth, None, &rgb);
+        p.keep(&cam, &huge, None, &rgb);
+        assert_eq!((p.kept(), p.complete()), (0, false));
+        p.keep(&cam, &depth, None, &rgb);
+        assert_eq!(p.kept(), 0, "nothing is kept after an overflow");
+        p.clear();
+        p.keep(&cam, &depth, None, &rgb);
+        assert_eq!((p.kept(), p.complete()), (1, true), "a reset starts over");
     }
 }

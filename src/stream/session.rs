@@ -819,6 +819,15 @@ impl Reconstructor {
     fn settle_voxel(&mut self) -> bool {
         let Some(pending) = self.pending_voxel.take() else { return false };
         match self.verdict() {
+            Agreement::Low if !pending.complete() => {
+                tracing::info!(
+                    "a rendering-oriented splat: the voxel stays {:.5} ({:.5} would need its first views kept, over {} MiB)",
+                    self.config.tsdf.voxel_size,
+                    pending.voxel,
+                    super::resolution::MAX_KEPT_BYTES >> 20
+                );
+                return false;
+            }
             Agreement::Low => {}
             Agreement::High => return false,
             Agreement::Undecided if self.views >= super::agreement::DECIDE_AFTER => return false,
