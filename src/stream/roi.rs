@@ -95,8 +95,8 @@ const MAX_CAMERAS: usize = 32;
 const MAX_SIDE: u32 = 96;
 /// The region's radius is read from the central `1 / CENTRAL_FRACTION` of each image
 /// side (the half): the centres alone of an elongated object, or of one seen from a few
-/// views, cover too little of it (measured on the training fitted scenes, README "The
-/// region of interest").
+/// views, cover too little of it (measured on the training fitted scenes, README, Results,
+/// the nineteenth session's "the voxel follows the splat").
 const CENTRAL_FRACTION: usize = 2;
 /// Live views place their axes' meeting point only when their centres spread over at
 /// least this fraction of the viewing distance ([`RegionOfInterest::from_views`]).

@@ -307,8 +307,8 @@ impl SessionConfig {
     /// footprint at the region's centre ([`pixel_footprint`]) when that is coarser than
     /// the voxel. On a rendering-oriented splat a voxel finer than the views resolve turns
     /// fitting noise and floaters into surface; on a surface splat it pays (measured on
-    /// the training fitted scenes and the mesh-to-splat bunny: README, "The region of
-    /// interest"), so the session takes it only on that verdict ([`super::resolution`]).
+    /// the training fitted scenes and the mesh-to-splat bunny: README, Results,
+    /// the nineteenth session's "the voxel follows the splat"), so the session takes it only on that verdict ([`super::resolution`]).
     /// A voxel already coarser, or no camera facing the centre, plans nothing.
     pub fn plan_rendering_voxel(&mut self, cameras: &[Camera]) {
         self.rendering_voxel = pixel_footprint(cameras, self.roi.centre()).map(|f| VOXEL_PER_PIXEL * f).filter(|&v| v > self.tsdf.voxel_size);
