@@ -1468,6 +1468,7 @@ fn weights_command(w: WeightsCommand) -> Result<()> {
         WeightsCommand::Init { config, seed, out } => {
             dev.seed(seed);
             let net = Network::new(preset(&config)?, dev)?;
+            net.materialise();
             weights::save(&net, &out)?;
             println!("{}: {} parameters ({} preset)", out.display(), net.net.num_params(), config);
         }

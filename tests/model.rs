@@ -66,12 +66,16 @@ fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
 }
 
 /// A network of `config` on `device`, initialised under [`rng_lock`] (seeded when `seed` is given).
+/// (Loading a weight file draws nothing, so sessions built meanwhile leave the stream alone.)
 fn new_net(config: ModelConfig, device: Device, seed: Option<u64>) -> Network {
     let _g = rng_lock();
     if let Some(seed) = seed {
         device.seed(seed);
     }
-    Network::new(config, device).unwrap()
+    let net = Network::new(config, device).unwrap();
+    // drawn here, under the lock (a new network is lazy)
+    net.materialise();
+    net
 }
 
 /// The init keeps the depth logit near 0 (`D2D` starts at the prior) and the residual

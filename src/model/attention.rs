@@ -5,7 +5,7 @@
 
 use super::rope::RopeTables;
 use burn::module::Param;
-use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Gelu, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::module::attention;
 use burn::tensor::ops::AttentionModuleOptions;
@@ -47,7 +47,7 @@ pub struct LayerScale {
 
 impl LayerScale {
     pub fn new(dim: usize, init: f32, device: &Device) -> Self {
-        LayerScale { gamma: Param::from_tensor(Tensor::full([dim], init, device)) }
+        LayerScale { gamma: Initializer::Constant { value: init as f64 }.init([dim], device) }
     }
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         let mut shape = [1usize; D];

@@ -92,8 +92,8 @@ impl DptHead {
         let half = (f / 2).max(1);
         // The depth logit is a log-residual on the prior: start near 0 so D2D starts at D0.
         let mut last = conv(c.head_features, 2, 1, 1, true, device);
-        last.weight = last.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
-        last.bias = last.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
+        last.weight = last.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.01)));
+        last.bias = last.bias.map(|b| b.init_mapper(|t| super::util::leaf(t.zeros_like())));
         DptHead {
             norm: LayerNormConfig::new(dim_in).init(device),
             projects: oc.iter().map(|&o| conv(dim_in, o, 1, 1, true, device)).collect(),

@@ -42,7 +42,7 @@ impl GaussianHead {
     pub fn new(dim_in: usize, hidden: usize, device: &Device) -> Self {
         let mut fc2 = LinearConfig::new(hidden, 11).init(device);
         // small outputs at init: the head starts at the voxel aggregates
-        fc2.weight = fc2.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
+        fc2.weight = fc2.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.01)));
         GaussianHead { fc1: LinearConfig::new(dim_in, hidden).init(device), fc2, act: Gelu::new() }
     }
 

@@ -318,6 +318,21 @@ impl Network {
         Ok(Network { net, config, device, ablation, shdr_crop: None })
     }
 
+    /// Draws every parameter's initial value now, in module order. A new network is lazy
+    /// (nothing is drawn until a parameter is read, so one built to receive a weight file
+    /// skips the random init); a fresh one that will be trained or saved is materialised
+    /// right after the backend is seeded, so its values depend on the seed alone and not on
+    /// which layer a first pass happens to read first.
+    pub fn materialise(&self) {
+        struct Read;
+        impl burn::module::ModuleVisitor for Read {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        self.net.visit(&mut Read);
+    }
+
     pub fn specials(&self) -> usize {
         1 + self.config.registers
     }
@@ -597,5 +612,49 @@ impl Network {
         let rope = RopeTables::cat(prepared.iter().map(|p| p.rope.clone()).collect());
         let mask = block_causal_mask(&lens, &self.device);
         Ok(self.run(&prepared, &poses, &first, scene, &mut Causal::Batch { lens, rope, mask }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::{ModuleVisitor, Param};
+
+    /// Counts a module's float parameters and those already holding a value.
+    #[derive(Default)]
+    struct Initialised {
+        params: usize,
+        initialised: usize,
+    }
+
+    impl ModuleVisitor for Initialised {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.params += 1;
+            self.initialised += param.is_initialized() as usize;
+        }
+    }
+
+    fn initialised(net: &Network) -> Initialised {
+        let mut v = Initialised::default();
+        net.net.visit(&mut v);
+        v
+    }
+
+    #[test]
+    fn a_new_network_draws_nothing_until_read_so_loading_weights_skips_the_random_init() {
+        // Every parameter is lazy: a network built to receive a weight file neither spends
+        // time on a random init nor consumes the backend's one random stream (which a seeded
+        // init elsewhere in the process relies on).
+        let config = super::super::weights::shipped_config().unwrap();
+        let fresh = initialised(&Network::new(config, Device::flex()).unwrap());
+        assert!(fresh.params > 50, "{} parameters", fresh.params);
+        assert_eq!(fresh.initialised, 0, "of {} parameters", fresh.params);
+        // Materialised or loaded, every one holds a value.
+        let config = super::super::weights::shipped_config().unwrap();
+        let drawn = Network::new(config, Device::flex()).unwrap();
+        drawn.materialise();
+        assert_eq!(initialised(&drawn).initialised, fresh.params);
+        let loaded = initialised(&super::super::weights::load_shipped(Device::flex()).unwrap());
+        assert_eq!((loaded.params, loaded.initialised), (fresh.params, fresh.params));
     }
 }

@@ -12,9 +12,8 @@ use super::config::Ptv3Config;
 use super::util::{boolean, float, int1};
 use super::voxel::{Hierarchy, ORDERS, VOXEL_FEATURES, Voxels};
 use burn::module::Param;
-use burn::nn::{Gelu, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Gelu, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::Distribution;
 
 /// Submanifold 3x3x3 sparse convolution: `out[i] = sum_o W_o f[nbr(i, o)] + b`.
 #[derive(Module, Debug)]
@@ -28,8 +27,8 @@ impl SparseConv {
     pub fn new(cin: usize, cout: usize, bias: bool, device: &Device) -> Self {
         let k = (1.0 / (27.0 * cin as f64)).sqrt();
         SparseConv {
-            weight: Param::from_tensor(Tensor::random([27 * cin, cout], Distribution::Uniform(-k, k), device)),
-            bias: bias.then(|| Param::from_tensor(Tensor::zeros([cout], device))),
+            weight: Initializer::Uniform { min: -k, max: k }.init([27 * cin, cout], device),
+            bias: bias.then(|| Initializer::Zeros.init([cout], device)),
         }
     }
 

@@ -97,10 +97,10 @@ impl Shdr {
         let mut scale = LinearConfig::new(cin, 1).init(device);
         let mut shift = LinearConfig::new(cin, 1).init(device);
         // start at a = softplus(0.5413) = 1, b = 0
-        scale.weight = scale.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
-        scale.bias = scale.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like() + 0.5413)));
-        shift.weight = shift.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
-        shift.bias = shift.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
+        scale.weight = scale.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.01)));
+        scale.bias = scale.bias.map(|b| b.init_mapper(|t| super::util::leaf(t.zeros_like() + 0.5413)));
+        shift.weight = shift.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.01)));
+        shift.bias = shift.bias.map(|b| b.init_mapper(|t| super::util::leaf(t.zeros_like())));
         let fc = &c.fusion_channels;
         let mut enc = vec![];
         let mut cin = fusion_inputs(c.cues);
@@ -112,11 +112,11 @@ impl Shdr {
         let mut out = conv(fc[0], 3, 1, 1, true, device);
         // small residual dD, W starts at sigmoid(2) = 0.88 (trust the aligned 2-D depth,
         // which starts at the prior), the confidence logit at the prior's validity offset
-        out.weight = out.weight.map(|w| super::util::leaf(w.mul_scalar(0.01)));
-        out.bias = out.bias.map(|b| b.map(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0, 0.0], [3]), &t.device()))));
+        out.weight = out.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.01)));
+        out.bias = out.bias.map(|b| b.init_mapper(|t| super::util::leaf(Tensor::from_data(TensorData::new(vec![2.0f32, 0.0, 0.0], [3]), &t.device()))));
         let mut confidence_skip = conv(fusion_inputs(c.cues), 1, 1, 1, true, device);
-        confidence_skip.weight = confidence_skip.weight.map(|w| super::util::leaf(w.zeros_like()));
-        confidence_skip.bias = confidence_skip.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
+        confidence_skip.weight = confidence_skip.weight.init_mapper(|w| super::util::leaf(w.zeros_like()));
+        confidence_skip.bias = confidence_skip.bias.map(|b| b.init_mapper(|t| super::util::leaf(t.zeros_like())));
         Shdr { align: AlignHead { convs, scale, shift }, fusion: FusionNet { enc, dec, out, confidence_skip } }
     }
 

@@ -12,7 +12,7 @@ use super::rope::{Positions, RopeTables, view_positions};
 use super::util::{boolean, int1, resize};
 use burn::module::Param;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
 
@@ -30,8 +30,8 @@ impl PatchEmbed {
     /// pretrained stem starts as a no-op.
     pub fn new_adapter(cin: usize, dim: usize, patch: usize, device: &Device) -> Self {
         let mut p = Self::new(cin, dim, patch, device);
-        p.proj.weight = p.proj.weight.map(|w| super::util::leaf(Tensor::random(w.shape(), Distribution::Normal(0.0, 1e-4), &w.device())));
-        p.proj.bias = p.proj.bias.map(|b| b.map(|t| super::util::leaf(t.zeros_like())));
+        p.proj.weight = p.proj.weight.init_mapper(|w| super::util::leaf(Tensor::random(w.shape(), Distribution::Normal(0.0, 1e-4), &w.device())));
+        p.proj.bias = p.proj.bias.map(|b| b.init_mapper(|t| super::util::leaf(t.zeros_like())));
         p
     }
     pub fn forward(&self, x: Tensor<4>) -> Tensor<3> {
@@ -58,7 +58,7 @@ impl DinoStem {
     pub fn new(c: &ModelConfig, device: &Device) -> Self {
         let d = c.dim;
         let deep = c.stem_blocks > 0;
-        let p = |shape: [usize; 3]| Param::from_tensor(Tensor::random(shape, Distribution::Normal(0.0, 0.02), device));
+        let p = |shape: [usize; 3]| Initializer::Normal { mean: 0.0, std: 0.02 }.init(shape, device);
         DinoStem {
             patch_embed: PatchEmbed::new(3, d, c.patch_size, device),
             cls_token: deep.then(|| p([1, 1, d])),
@@ -210,13 +210,13 @@ impl Spge {
         let d = c.dim;
         let blocks = |n: usize| (0..n).map(|_| Block::new(d, c.heads, c.mlp_ratio, BlockKind::Vggt, device)).collect::<Vec<_>>();
         let mut pose_embed = LinearConfig::new(9, d).init(device);
-        pose_embed.weight = pose_embed.weight.map(|w| super::util::leaf(w.mul_scalar(0.1)));
+        pose_embed.weight = pose_embed.weight.init_mapper(|w| super::util::leaf(w.mul_scalar(0.1)));
         Spge {
             rgb: DinoStem::new(c, device),
             depth_embed: PatchEmbed::new_adapter(2, d, c.patch_size, device),
             normal_embed: PatchEmbed::new_adapter(4, d, c.patch_size, device),
-            camera_token: Param::from_tensor(Tensor::random([1, 2, 1, d], Distribution::Normal(0.0, 1e-6), device)),
-            register_token: Param::from_tensor(Tensor::random([1, 2, c.registers, d], Distribution::Normal(0.0, 1e-6), device)),
+            camera_token: Initializer::Normal { mean: 0.0, std: 1e-6 }.init([1, 2, 1, d], device),
+            register_token: Initializer::Normal { mean: 0.0, std: 1e-6 }.init([1, 2, c.registers, d], device),
             pose_embed,
             local_blocks: blocks(c.spge_groups),
             cross_blocks: blocks(c.spge_groups),

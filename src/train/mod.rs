@@ -389,6 +389,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, rrd: Option<&Path>, progress: bool, 
     let device = Device::flex().autodiff();
     device.seed(cfg.seed);
     let mut net = Network::new(cfg.model.clone(), device.clone())?;
+    if cfg.init.is_none() {
+        net.materialise();
+    }
     let mut pretrained = vec![];
     if let Some(init) = &cfg.init {
         let (mut src, reinit) = weights::load_upgrading(init, device.clone())?;
