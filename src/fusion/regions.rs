@@ -172,11 +172,36 @@ pub struct DeltaTracker {
     /// published ones after a reset of the volume).
     pending: BTreeSet<RegionKey>,
     updates: u64,
+    /// The voxel size (scene units) the position tolerance is a fraction of, when it is
+    /// one ([`DeltaTracker::following_voxel`]): a regrid to another voxel rescales it.
+    voxel: Option<f32>,
 }
 
 impl DeltaTracker {
     pub fn new(tolerance: DeltaTolerance) -> Self {
-        DeltaTracker { tolerance, published: HashMap::default(), sent_at: HashMap::default(), held: BTreeSet::new(), pending: BTreeSet::new(), updates: 0 }
+        DeltaTracker {
+            tolerance,
+            published: HashMap::default(),
+            sent_at: HashMap::default(),
+            held: BTreeSet::new(),
+            pending: BTreeSet::new(),
+            updates: 0,
+            voxel: None,
+        }
+    }
+
+    /// This tracker's position tolerance is a fraction of the session's voxel `voxel`
+    /// (as [`DeltaTolerance::for_voxel`] makes it), not a length given by the user: when
+    /// the volume moves to another voxel ([`DeltaTracker::update_regridded`]) it scales
+    /// with it.
+    pub fn following_voxel(mut self, voxel: f32) -> Self {
+        self.voxel = Some(voxel);
+        self
+    }
+
+    /// The tolerances later view updates use.
+    pub fn tolerance(&self) -> DeltaTolerance {
+        self.tolerance
     }
 
     /// The regions as last published (what a client holds), sorted: a keyframe.
@@ -219,8 +244,13 @@ impl DeltaTracker {
     /// coarser voxel, a grown region): block keys now name other places, so every region
     /// that differs in any way from what was published goes out now, none held back,
     /// and a client's mesh equals the session's after it (as after [`DeltaTracker::flush`],
-    /// but a [`DeltaKind::View`] update: more follow).
-    pub fn update_regridded(&mut self, mesher: &IncrementalMesher, sequence: u64) -> MeshDelta {
+    /// but a [`DeltaKind::View`] update: more follow). `voxel` is the new grid's voxel
+    /// size: a position tolerance that follows the voxel scales to it.
+    pub fn update_regridded(&mut self, mesher: &IncrementalMesher, sequence: u64, voxel: f32) -> MeshDelta {
+        if let Some(old) = self.voxel.filter(|&old| old > 0.0 && voxel.is_finite() && voxel > 0.0) {
+            self.tolerance.position *= voxel / old;
+            self.voxel = Some(voxel);
+        }
         let mut candidates = std::mem::take(&mut self.pending);
         candidates.extend(self.published.keys().copied());
         candidates.extend(mesher.block_keys().into_iter().map(RegionKey::of_block));
@@ -505,13 +535,18 @@ mod tests {
         let mut held = tr.clone();
         let d = held.update_all(&mb, 1);
         assert!(d.regions.iter().all(|r| r.is_removal()), "only removals go out at once");
-        let d = tr.update_regridded(&mb, 1);
+        let d = tr.update_regridded(&mb, 1, 0.02);
         assert_eq!(d.kind, DeltaKind::View);
+        assert_eq!(tr.tolerance().position, 0.1 * 0.01, "a tolerance given as a length stays");
         for r in d.regions {
             client.apply(r.key, r.assemble());
         }
         assert_eq!(canonical_triangles(&client.assemble()), canonical_triangles(&mb.assemble()));
         assert!(tr.flush(&mb, 1).regions.is_empty(), "nothing left for the final flush");
+        // One that follows the voxel scales with it.
+        let mut follows = DeltaTracker::new(DeltaTolerance::for_voxel(0.01)).following_voxel(0.01);
+        follows.update_regridded(&mb, 0, 0.02);
+        assert!((follows.tolerance().position - DeltaTolerance::for_voxel(0.02).position).abs() < 1e-9);
     }
 
     #[test]

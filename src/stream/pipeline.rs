@@ -382,17 +382,20 @@ struct Wants {
 
 impl Wants {
     /// The delta tracker for a session of `c` (when some sink reads deltas): the
-    /// tolerance given, or the one of its voxel size.
+    /// tolerance given, or the one of its voxel size (which then follows the voxel through a regrid).
     fn new_tracker(&self, c: &SessionConfig) -> Option<DeltaTracker> {
-        self.delta.map(|(t, k, topology)| {
-            let mut t = t.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
+        self.delta.map(|(given, k, topology)| {
+            let mut t = given.unwrap_or_else(|| DeltaTolerance::for_voxel(c.tsdf.voxel_size));
             if let Some(k) = k {
                 t.resend_after = k.max(1);
             }
             if let Some(f) = topology {
                 t.topology = f;
             }
-            DeltaTracker::new(t)
+            match given {
+                Some(_) => DeltaTracker::new(t),
+                None => DeltaTracker::new(t).following_voxel(c.tsdf.voxel_size),
+            }
         })
     }
 }
@@ -565,7 +568,7 @@ fn push(
             let delta = tracker.map(|t| match sess.remeshed() {
                 super::Remeshed::Blocks(b) => t.update(sess.mesher(), b, seq),
                 super::Remeshed::All => t.update_all(sess.mesher(), seq),
-                super::Remeshed::Regridded => t.update_regridded(sess.mesher(), seq),
+                super::Remeshed::Regridded => t.update_regridded(sess.mesher(), seq, sess.config().tsdf.voxel_size),
             });
             let region = sess.config().roi.clone();
             Ok(tx.send(Ok(FusedStep { report, camera, priors, fused_depth, snapshot, delta, region })).is_ok())
