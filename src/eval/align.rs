@@ -9,8 +9,10 @@
 //!    (axis order and sign are ambiguous; reflections are never tried, so a mirror-symmetric
 //!    shape cannot come out mirrored). Each candidate, with the centroids matched and the
 //!    scale from the RMS radii, is refined by point-to-point ICP (Umeyama's closed form,
-//!    SVD through faer) and scored by its truncated mean distance; the best one is refined
-//!    to convergence.
+//!    SVD through faer) and scored by its truncated mean distance both ways; the best ones
+//!    are refined further and the winner to convergence. The candidates are matched to the
+//!    nearest vertex or sample of the other surface (cheap); without `--icp` the winner is
+//!    refined on exact closest points.
 //! 2. **Fine** (`--icp`): point-to-plane ICP (the target triangle's plane), linearised per
 //!    iteration into a 6x6 (rigid) or 7x7 (similarity) normal system solved with faer,
 //!    until the update falls below 1e-10.
@@ -222,12 +224,32 @@ struct Match {
 /// Inlier rule: at most this many times the median match distance.
 const TRIM: f64 = 2.5;
 
-fn matches(points: &[DVec3], t: &Similarity, index: &SurfaceIndex) -> Vec<Match> {
+/// How a transformed point finds its match on the target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Lookup {
+    /// The exact closest surface point ([`SurfaceIndex::closest`]): the refinement and the
+    /// reported fit.
+    Exact,
+    /// The nearest indexed vertex or sample ([`SurfaceIndex::nearest_point`]): the coarse
+    /// stage, a few times cheaper, which only has to reach the right basin.
+    NearestPoint,
+}
+
+impl Lookup {
+    fn find(self, index: &SurfaceIndex, p: DVec3) -> Option<super::surface_index::Closest> {
+        match self {
+            Lookup::Exact => index.closest(p),
+            Lookup::NearestPoint => index.nearest_point(p),
+        }
+    }
+}
+
+fn matches(points: &[DVec3], t: &Similarity, index: &SurfaceIndex, lookup: Lookup) -> Vec<Match> {
     points
         .par_iter()
         .filter_map(|p| {
             let p = t.apply(*p);
-            index.closest(p).map(|c| Match { p, q: c.point, n: c.normal, d: c.distance })
+            lookup.find(index, p).map(|c| Match { p, q: c.point, n: c.normal, d: c.distance })
         })
         .collect()
 }
@@ -271,8 +293,8 @@ fn inliers(m: Vec<Match>, trim: Trim) -> (Vec<Match>, f64) {
 }
 
 /// One point-to-point step (Umeyama on the trimmed matches). `None` when too few match.
-fn point_to_point_step(points: &[DVec3], t: &Similarity, index: &SurfaceIndex, with_scale: bool, trim: Trim) -> Option<Similarity> {
-    let (inl, _) = inliers(matches(points, t, index), trim);
+fn point_to_point_step(points: &[DVec3], t: &Similarity, index: &SurfaceIndex, lookup: Lookup, with_scale: bool, trim: Trim) -> Option<Similarity> {
+    let (inl, _) = inliers(matches(points, t, index, lookup), trim);
     let (p, q): (Vec<DVec3>, Vec<DVec3>) = inl.iter().map(|m| (m.p, m.q)).unzip();
     umeyama(&p, &q, with_scale).map(|delta| t.then(&delta))
 }
@@ -286,8 +308,8 @@ const CONVERGED: f64 = 1e-10;
 /// with lever arms `u = (x - c) / L` (L their RMS radius) so the unknowns
 /// `(w, t / L, s)` are of one magnitude; the 6x6 or 7x7 normal system is solved with faer.
 /// Returns the new transform and the step's size.
-fn point_to_plane_step(points: &[DVec3], t: &Similarity, index: &SurfaceIndex, with_scale: bool, trim: Trim) -> Option<(Similarity, f64)> {
-    let (inl, _) = inliers(matches(points, t, index), trim);
+fn point_to_plane_step(points: &[DVec3], t: &Similarity, index: &SurfaceIndex, lookup: Lookup, with_scale: bool, trim: Trim) -> Option<(Similarity, f64)> {
+    let (inl, _) = inliers(matches(points, t, index, lookup), trim);
     if inl.len() < 7 {
         return None;
     }
@@ -355,8 +377,12 @@ pub fn align(source: &Mesh, target: &Mesh, s: &AlignSettings) -> Result<Alignmen
 
     let clock = std::time::Instant::now();
     if s.mode != AlignMode::None {
-        let (t, candidates, iterations, converged) = coarse(&src, &tgt, &index, &SurfaceIndex::new(source, &src_samples), with_scale, s.max_iterations)
-            .ok_or_else(|| Error::Config("cannot align: a mesh's samples are degenerate (all on one point)".into()))?;
+        // The coarse winner's refinement: exact matches when it is the result, the cheap
+        // ones when point-to-plane ICP follows (it starts from the basin either way).
+        let coarse_last = if s.icp { Lookup::NearestPoint } else { Lookup::Exact };
+        let (t, candidates, iterations, converged) =
+            coarse(&src, &tgt, &index, &SurfaceIndex::new(source, &src_samples), with_scale, s.max_iterations, coarse_last)
+                .ok_or_else(|| Error::Config("cannot align: a mesh's samples are degenerate (all on one point)".into()))?;
         result.transform = t;
         result.candidates = candidates;
         result.iterations = iterations;
@@ -372,7 +398,7 @@ pub fn align(source: &Mesh, target: &Mesh, s: &AlignSettings) -> Result<Alignmen
             converged = false;
             for _ in 0..s.max_iterations {
                 iterations += 1;
-                let Some((next, step)) = point_to_plane_step(&src, &t, &index, with_scale, trim) else { break };
+                let Some((next, step)) = point_to_plane_step(&src, &t, &index, Lookup::Exact, with_scale, trim) else { break };
                 t = next;
                 if step < CONVERGED {
                     converged = true;
@@ -386,7 +412,7 @@ pub fn align(source: &Mesh, target: &Mesh, s: &AlignSettings) -> Result<Alignmen
         tracing::debug!("point-to-plane ICP: {iterations} iterations, {:.2} s in all", clock.elapsed().as_secs_f64());
     }
     let fine = Trim { floor: FINE_FLOORS[FINE_FLOORS.len() - 1] * radius };
-    let m = matches(&src, &result.transform, &index);
+    let m = matches(&src, &result.transform, &index, Lookup::Exact);
     let total = m.len().max(1);
     let (inl, median) = inliers(m, fine);
     result.median = median;
@@ -419,18 +445,21 @@ fn axis_candidates(from: DMat3, to: DMat3) -> Vec<DMat3> {
 /// (target units). Scoring both ways tells a pose that covers only part of the target
 /// (a partial prediction seen from the wrong side) from the right one.
 fn pose_score(src: &[DVec3], tgt: &[DVec3], t: &Similarity, index: &SurfaceIndex, src_index: &SurfaceIndex, cap: f64) -> f64 {
-    let fwd = matches(src, t, index);
+    let lookup = Lookup::NearestPoint;
+    let fwd = matches(src, t, index, lookup);
     let inv = t.inverse();
-    let back: Vec<f64> = tgt.par_iter().filter_map(|q| src_index.closest(inv.apply(*q)).map(|c| c.distance * t.scale)).collect();
+    let back: Vec<f64> = tgt.par_iter().filter_map(|q| lookup.find(src_index, inv.apply(*q)).map(|c| c.distance * t.scale)).collect();
     let mean = |v: &mut dyn Iterator<Item = f64>, n: usize| v.map(|d| d.min(cap)).sum::<f64>() / n.max(1) as f64;
     0.5 * (mean(&mut fwd.iter().map(|m| m.d), fwd.len()) + mean(&mut back.iter().copied(), back.len()))
 }
 
-/// The coarse stage: principal-axes candidates, each refined by a few point-to-point
-/// iterations on 1000 points and scored both ways; the three best refined further on
-/// 2000 points and scored again; the winner refined on 5000 points. The coarse stage only
-/// has to land in the basin of the right pose (point-to-plane ICP converges from there
-/// in a few iterations). Returns the transform, the candidates tried, the iterations of
+/// The coarse stage: principal-axes candidates (and each turned by +-35 degrees), each
+/// refined by ten point-to-point iterations on 300 points and scored both ways; the
+/// `TOP_CANDIDATES` best refined further on 2000 points (twenty point-to-point, then up to
+/// thirty point-to-plane iterations) and scored again; all of it matched to the nearest
+/// indexed vertex or sample ([`Lookup::NearestPoint`]). The winner is refined on 5000
+/// points, matched by `last` (exact when no ICP follows). The coarse stage only has to land in the basin of
+/// the right pose (point-to-plane ICP converges from there in a few iterations). Returns the transform, the candidates tried, the iterations of
 /// the last refinement and whether it converged.
 fn coarse(
     src: &[DVec3],
@@ -439,6 +468,7 @@ fn coarse(
     src_index: &SurfaceIndex,
     with_scale: bool,
     max_iterations: usize,
+    last: Lookup,
 ) -> Option<(Similarity, usize, usize, bool)> {
     let (mu_s, axes_s, ev_s) = principal_frame(src)?;
     let (mu_t, axes_t, ev_t) = principal_frame(tgt)?;
@@ -465,7 +495,7 @@ fn coarse(
     }
     let refine = |mut t: Similarity, pts: &[DVec3], n: usize, trim: Trim| -> Option<Similarity> {
         for _ in 0..n {
-            t = point_to_point_step(pts, &t, index, with_scale, trim)?;
+            t = point_to_point_step(pts, &t, index, Lookup::NearestPoint, with_scale, trim)?;
         }
         Some(t)
     };
@@ -486,7 +516,10 @@ fn coarse(
             // Point-to-plane from there: a wider basin than point-to-point, which crawls
             // when the start is tens of degrees off.
             for _ in 0..30 {
-                let Some((next, step)) = point_to_plane_step(&mid, &t, index, with_scale, Trim { floor: COARSE_REFINE_FLOOR * rt }) else { break };
+                let Some((next, step)) = point_to_plane_step(&mid, &t, index, Lookup::NearestPoint, with_scale, Trim { floor: COARSE_REFINE_FLOOR * rt })
+                else {
+                    break;
+                };
                 t = next;
                 if step < 1e-9 {
                     break;
@@ -502,7 +535,7 @@ fn coarse(
     let mut iterations = 0;
     for _ in 0..max_iterations {
         iterations += 1;
-        let Some(next) = point_to_point_step(&fine_pts, &t, index, with_scale, trim) else { break };
+        let Some(next) = point_to_point_step(&fine_pts, &t, index, last, with_scale, trim) else { break };
         let step = next.rotation.transpose().mul_mat3(&t.rotation);
         let size = Similarity { rotation: step, ..Similarity::IDENTITY }.angle()
             + (next.translation - t.translation).length() / rt

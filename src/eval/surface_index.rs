@@ -18,6 +18,8 @@ pub(crate) struct SurfaceIndex<'a> {
     /// For point `i`: `triangles[offsets[i]..offsets[i + 1]]`.
     offsets: Vec<u32>,
     triangles: Vec<u32>,
+    /// The indexed points, in the tree's item order (for [`SurfaceIndex::nearest_point`]).
+    points: Vec<Vec3>,
 }
 
 /// The closest surface point to a query, in f64.
@@ -33,7 +35,7 @@ impl<'a> SurfaceIndex<'a> {
     /// Indexes `mesh` with its vertices and `samples` (points on it with their triangle).
     pub fn new(mesh: &'a Mesh, samples: &[(Vec3, u32)]) -> Self {
         if mesh.triangles.is_empty() {
-            return SurfaceIndex { mesh, tree: None, offsets: vec![0], triangles: vec![] };
+            return SurfaceIndex { mesh, tree: None, offsets: vec![0], triangles: vec![], points: vec![] };
         }
         let nv = mesh.positions.len();
         // Vertex -> incident triangles (CSR).
@@ -73,7 +75,8 @@ impl<'a> SurfaceIndex<'a> {
             triangles.push(*t);
             offsets.push(triangles.len() as u32);
         }
-        SurfaceIndex { mesh, tree: Some(ImmutableKdTree::new_from_slice(&pts)), offsets, triangles }
+        let tree = ImmutableKdTree::new_from_slice(&pts);
+        SurfaceIndex { mesh, tree: Some(tree), offsets, triangles, points: pts.into_iter().map(Vec3::from).collect() }
     }
 
     /// Calls `f` with each candidate triangle for `q` (possibly repeated).
@@ -97,6 +100,21 @@ impl<'a> SurfaceIndex<'a> {
             best = best.min(super::point_triangle_distance(q, a, b, c));
         });
         best
+    }
+
+    /// The indexed point nearest to `q` (a vertex or a surface sample) with the normal of
+    /// a triangle it lies on: one k-d tree descent and no triangle test, so a few times
+    /// cheaper than [`SurfaceIndex::closest`] and off the exact closest point by up to the
+    /// spacing of the indexed points. For the coarse alignment stage, which only has to
+    /// land in the basin of the right pose. `None` without triangles.
+    pub fn nearest_point(&self, q: DVec3) -> Option<Closest> {
+        let tree = self.tree.as_ref()?;
+        let i = tree.nearest_one::<SquaredEuclidean>(&q.as_vec3().to_array()).item as usize;
+        let point = self.points[i].as_dvec3();
+        let [a, b, c] = self.mesh.triangles[self.triangles[self.offsets[i] as usize] as usize].map(|v| self.mesh.positions[v as usize].as_dvec3());
+        let n = (b - a).cross(c - a);
+        let normal = if n.length_squared() > 0.0 { n.normalize() } else { (q - point).normalize_or_zero() };
+        Some(Closest { point, normal, distance: (q - point).length() })
     }
 
     /// The closest point to `q` on the best candidate triangle, computed in f64 (ICP needs
@@ -187,6 +205,27 @@ mod tests {
         }
         // A degenerate triangle gives a point on it, not NaN.
         assert!(closest_point_on_triangle(DVec3::ONE, DVec3::ZERO, DVec3::ZERO, DVec3::ZERO).is_finite());
+    }
+
+    #[test]
+    fn the_nearest_point_is_an_indexed_point_on_the_surface_never_closer_than_the_exact_one() {
+        // A 2 x 1 rectangle of two triangles in z = 0, indexed with its four corners and a
+        // grid of samples 0.1 apart.
+        let positions = vec![Vec3::ZERO, Vec3::new(2.0, 0.0, 0.0), Vec3::new(2.0, 1.0, 0.0), Vec3::new(0.0, 1.0, 0.0)];
+        let mesh = Mesh { positions, triangles: vec![[0, 1, 2], [0, 2, 3]], ..Default::default() };
+        let samples: Vec<(Vec3, u32)> =
+            (0..=20).flat_map(|i| (0..=10).map(move |j| (Vec3::new(i as f32 * 0.1, j as f32 * 0.1, 0.0), u32::from(j * 2 > i)))).collect();
+        let index = SurfaceIndex::new(&mesh, &samples);
+        for q in [DVec3::new(0.73, 0.41, 0.3), DVec3::new(1.96, 0.02, -0.2), DVec3::new(-0.5, 0.5, 0.0), DVec3::new(1.0, 0.55, 1e-3)] {
+            let exact = index.closest(q).unwrap();
+            let near = index.nearest_point(q).unwrap();
+            assert!(near.distance >= exact.distance - 1e-9, "{q}: {} < exact {}", near.distance, exact.distance);
+            // Within half a grid diagonal of the exact foot, and on the surface.
+            assert!((near.point - exact.point).length() <= 0.0708, "{q}: {} vs {}", near.point, exact.point);
+            assert!(near.point.z.abs() < 1e-9 && (near.normal.z.abs() - 1.0).abs() < 1e-9);
+        }
+        let empty = Mesh { positions: vec![Vec3::ZERO], ..Default::default() };
+        assert!(SurfaceIndex::new(&empty, &[]).nearest_point(DVec3::ZERO).is_none());
     }
 
     #[test]
