@@ -435,8 +435,10 @@ fn the_command_line_renders_and_meshes_on_wgpu_and_names_the_adapter() {
         let err = run(&[
             "mesh",
             scene.to_str().unwrap(),
+            // Four views: the network on lavapipe costs about 3 s a view (12.8 s here
+            // against 22.6 s for eight), and four already run the KV cache over past views.
             "--orbit",
-            "8",
+            "4",
             "--resolution",
             "128x128",
             "--depth",
