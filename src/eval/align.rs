@@ -458,9 +458,10 @@ fn pose_score(src: &[DVec3], tgt: &[DVec3], t: &Similarity, index: &SurfaceIndex
 /// `TOP_CANDIDATES` best refined further on 2000 points (twenty point-to-point, then up to
 /// thirty point-to-plane iterations) and scored again; all of it matched to the nearest
 /// indexed vertex or sample ([`Lookup::NearestPoint`]). The winner is refined on 5000
-/// points, matched by `last` (exact when no ICP follows). The coarse stage only has to land in the basin of
-/// the right pose (point-to-plane ICP converges from there in a few iterations). Returns the transform, the candidates tried, the iterations of
-/// the last refinement and whether it converged.
+/// points, matched by `last` (exact when no ICP follows). The coarse stage only has to
+/// land in the basin of the right pose (point-to-plane ICP converges from there in a few
+/// iterations). Returns the transform, the candidates tried, the iterations of the last
+/// refinement and whether it converged.
 fn coarse(
     src: &[DVec3],
     tgt: &[DVec3],
